@@ -1,0 +1,1 @@
+"""Hydra configuration groups of omnimap (installed as ``omnimap_configs``; see config.yaml)."""

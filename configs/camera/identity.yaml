@@ -1,0 +1,2 @@
+# Sensor image = raw render (no blur / exposure model): the paper's "w/o camera model" ablation.
+name: identity

@@ -1,0 +1,2 @@
+# Camera model switched off (only the Gaussian stage uses one).
+name: none

@@ -1,0 +1,28 @@
+# omnimap run configuration: one group per stage, each selecting a registered plugin by name.
+#   omnimap run                                   # synthetic room, Open3D TSDF, geometry only
+#   omnimap run volumetric=torch_tsdf dataset.num_frames=50
+#   omnimap run -m volumetric.voxel_size=0.03,0.05     # Hydra multirun (sweep)
+#   omnimap run experiment=sensor_effects        # presets in experiment/ override everything
+defaults:
+  - omnimap_schema          # structured schema (omnimap_core/config.py): unknown keys fail
+  - _self_
+  - dataset: synthetic
+  - detector: none
+  - segmenter: none
+  - encoder: none
+  - volumetric: open3d_tsdf
+  - gaussians: none
+  - camera: identity
+  - mapping: default
+  - eval: default
+  - experiment: null
+
+# null: Hydra's run directory (hydra.run.dir below; multirun: hydra.sweep.dir/<job number>)
+output_dir: null
+
+hydra:
+  run:
+    dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}
+  sweep:
+    dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    subdir: ${hydra.job.num}

@@ -1,0 +1,2 @@
+# The detector stage switched off.
+name: none

@@ -1,0 +1,2 @@
+# The encoder stage switched off.
+name: none

@@ -1,0 +1,2 @@
+# The gaussians stage switched off.
+name: none

@@ -1,0 +1,4 @@
+# How the pipeline runs (schema: omnimap_core.config.MappingConfig).
+num_threads: 2              # torch CPU threads (reference machine: 2 cores)
+progress_bar: true
+mesh_weight_threshold: 3.0  # Open3D extract_triangle_mesh default

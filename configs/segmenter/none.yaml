@@ -1,0 +1,2 @@
+# The segmenter stage switched off.
+name: none

@@ -1,0 +1,110 @@
+"""The top-level configuration schema and its registration with Hydra.
+
+The run config composes one section per stage (``dataset``, ``volumetric``, ...) from the config
+groups in ``configs/``. The top level is a structured config (:class:`OmniMapConfig`): an
+unknown top-level key fails when Hydra composes the config. A stage section holds ``name`` (the
+registered plugin) plus that plugin's parameters; the registry validates those against the
+plugin's own dataclass when it builds the stage, so that third-party plugins bring their schema
+with them. Plugins without a YAML file in ``configs/<stage>/`` are offered to Hydra from their
+dataclass defaults, so ``dataset=my_plugin`` works for an installed third-party plugin.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from importlib import resources
+from typing import Any, Optional
+
+from hydra.core.config_store import ConfigStore
+from omegaconf import DictConfig, ListConfig, OmegaConf
+
+from .errors import ConfigError
+from .registry import DISABLED, STAGES, PluginRegistry
+
+
+@dataclass
+class MappingConfig:
+    """How the pipeline runs (not what it computes)."""
+
+    #: torch / Open3D CPU threads (this project's reference machine has 2 cores)
+    num_threads: int = 2
+    #: show a tqdm progress bar with frames/s
+    progress_bar: bool = True
+    #: TSDF voxels need at least this integration weight to be meshed. 3.0 is Open3D
+    #: VoxelBlockGrid.extract_triangle_mesh's default.
+    mesh_weight_threshold: float = 3.0
+
+
+@dataclass
+class EvalConfig:
+    """Evaluation done at the end of ``omnimap run`` when the dataset has ground truth."""
+
+    enabled: bool = True
+    #: distance threshold of completion ratio / precision / F-score, metres. 5 cm as in the
+    #: NICE-SLAM / OmniMap mesh protocol.
+    f_score_threshold: float = 0.05
+    #: points sampled on the predicted mesh for accuracy and precision
+    mesh_samples: int = 200_000
+    seed: int = 0
+
+
+@dataclass
+class OmniMapConfig:
+    dataset: Any = None
+    detector: Any = None
+    segmenter: Any = None
+    encoder: Any = None
+    volumetric: Any = None
+    gaussians: Any = None
+    camera: Any = None
+    mapping: MappingConfig = field(default_factory=MappingConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    #: where outputs go; null = Hydra's run directory (outputs/<date>/<time>)
+    output_dir: Optional[str] = None
+
+
+SCHEMA_NAME = "omnimap_schema"
+
+
+def _has_yaml(group: str, name: str) -> bool:
+    return resources.files("omnimap_configs").joinpath(group, f"{name}.yaml").is_file()
+
+
+def register_configs(registry: PluginRegistry) -> None:
+    """Store the schema and every YAML-less plugin's defaults in Hydra's ConfigStore."""
+    cs = ConfigStore.instance()
+    cs.store(name=SCHEMA_NAME, node=OmniMapConfig)
+    for stage in STAGES:
+        for name, plugin in registry.available(stage).items():
+            if not _has_yaml(stage, name):
+                defaults = OmegaConf.to_container(OmegaConf.structured(plugin.spec.config))
+                cs.store(group=stage, name=name, node={"name": name, **defaults})
+
+
+def reject_targets(cfg: DictConfig | ListConfig, path: str = "") -> None:
+    """omnimap never instantiates ``_target_``: refuse configs that try to (see README)."""
+    items = cfg.items() if isinstance(cfg, DictConfig) else enumerate(cfg)
+    for key, value in items:
+        where = f"{path}.{key}" if path else str(key)
+        if key == "_target_":
+            raise ConfigError(
+                f"{where}: omnimap does not instantiate '_target_' classes from configs; "
+                "select a registered plugin by name instead (see `omnimap plugins`)"
+            )
+        if isinstance(value, (DictConfig, ListConfig)):
+            reject_targets(value, where)
+
+
+def validate(cfg: DictConfig, registry: PluginRegistry) -> dict[str, tuple[str, Any]]:
+    """Validate every stage section; return stage -> (plugin name, config dataclass or None)."""
+    reject_targets(cfg)
+    parsed = {}
+    for stage in STAGES:
+        section = cfg.get(stage)
+        if section is None:
+            if not STAGES[stage].optional:
+                raise ConfigError(f"{stage}: required stage is missing from the config")
+            parsed[stage] = (DISABLED, None)
+            continue
+        parsed[stage] = registry.parse_config(stage, section)
+    return parsed

@@ -1,0 +1,69 @@
+"""Camera geometry shared by stages (pinhole, pixel centres at integer coordinates)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def pixel_grid(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """float64 [H, W] u (column) and v (row) coordinates of pixel centres."""
+    v, u = np.meshgrid(np.arange(height, dtype=np.float64), np.arange(width, dtype=np.float64), indexing="ij")
+    return u, v
+
+
+def backproject_depth(depth: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+    """World points float64 [N, 3] of the valid (depth > 0, and ``mask``) pixels, row-major order.
+
+    p_world = T_world_cam · (depth[v, u] · K⁻¹ · [u, v, 1]) — the paper's Eq. (pixel2voxel)
+    before voxelisation.
+    """
+    valid = depth > 0
+    if mask is not None:
+        valid &= mask
+    v, u = np.nonzero(valid)
+    z = depth[v, u].astype(np.float64)
+    x = (u - K[0, 2]) / K[0, 0] * z
+    y = (v - K[1, 2]) / K[1, 1] * z
+    points_cam = np.stack([x, y, z], axis=1)
+    return points_cam @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
+
+
+def quaternion_to_matrix(qx: float, qy: float, qz: float, qw: float) -> np.ndarray:
+    """Unit quaternion (Hamilton, x y z w order as TUM stores it) -> float64 [3, 3] rotation."""
+    q = np.array([qw, qx, qy, qz], dtype=np.float64)
+    n = np.linalg.norm(q)
+    if not np.isfinite(n) or n < 1e-8:
+        raise ValueError(f"quaternion {q.tolist()} has no direction")
+    w, x, y, z = q / n
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
+    """Camera-to-world pose (OpenCV axes: z towards ``target``, y down along -``up``)."""
+    z = np.asarray(target, float) - np.asarray(eye, float)
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, y, z, eye
+    return T
+
+
+def resize_intrinsics(K: np.ndarray, scale_x: float, scale_y: float) -> np.ndarray:
+    """Intrinsics after resizing an image by (scale_x, scale_y), pixel centres at integers.
+
+    Pixel u covers [u - 0.5, u + 0.5]; continuous coordinate x maps to (x + 0.5) s - 0.5.
+    """
+    K2 = K.astype(np.float64).copy()
+    K2[0, 0] *= scale_x
+    K2[1, 1] *= scale_y
+    K2[0, 2] = (K[0, 2] + 0.5) * scale_x - 0.5
+    K2[1, 2] = (K[1, 2] + 0.5) * scale_y - 0.5
+    return K2

@@ -1,0 +1,40 @@
+"""Abstract stage interfaces and the dataclasses that flow between stages.
+
+Every stage of the map is one of these interfaces; concrete implementations are plugins
+(:mod:`omnimap_core.hookspecs`). Shapes, dtypes, units and frames are documented on each
+definition and checked at stage boundaries.
+"""
+
+from .camera import CameraModel
+from .dataset import DatasetSource
+from .detector import Detector
+from .encoder import TextEncoder
+from .gaussians import GaussianOptimizer
+from .segmenter import SegmenterCaptioner
+from .types import (
+    Detection,
+    Frame,
+    InstanceMask,
+    NovelView,
+    SceneGroundTruth,
+    VoxelUpdate,
+    VoxelValues,
+)
+from .volumetric import VolumetricBackend
+
+__all__ = [
+    "CameraModel",
+    "DatasetSource",
+    "Detection",
+    "Detector",
+    "Frame",
+    "GaussianOptimizer",
+    "InstanceMask",
+    "NovelView",
+    "SceneGroundTruth",
+    "SegmenterCaptioner",
+    "TextEncoder",
+    "VolumetricBackend",
+    "VoxelUpdate",
+    "VoxelValues",
+]

@@ -1,0 +1,191 @@
+"""Plugin discovery and construction.
+
+:class:`PluginRegistry` loads every entry point of the ``omnimap`` group into a pluggy
+``PluginManager``, calls each stage hook of each plugin, checks what comes back, and builds a
+stage from its config section (``{name: <plugin>, <param>: <value>, ...}``) after validating the
+parameters against the plugin's config dataclass. Nothing is built from a dotted path in a
+config: only registered names can be selected.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import pluggy
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from . import hookspecs
+from .errors import ConfigError, PluginError
+from .interfaces import (
+    CameraModel,
+    DatasetSource,
+    Detector,
+    GaussianOptimizer,
+    SegmenterCaptioner,
+    TextEncoder,
+    VolumetricBackend,
+)
+
+log = logging.getLogger(__name__)
+
+ENTRY_POINT_GROUP = "omnimap"
+#: the config value that switches an optional stage off
+DISABLED = "none"
+
+
+@dataclass(frozen=True)
+class PluginSpec:
+    """What a hook returns for one implementation.
+
+    Attributes:
+        name: the name configs select it by (``volumetric: open3d_tsdf``); unique per stage.
+        factory: the implementing class, a subclass of the stage's interface, constructed as
+            ``factory(config)`` with an instance of ``config``.
+        config: a dataclass of the implementation's parameters (types and defaults).
+        description: one line for ``omnimap plugins``.
+    """
+
+    name: str
+    factory: Callable[[Any], Any]
+    config: type
+    description: str = ""
+
+
+@dataclass(frozen=True)
+class Stage:
+    key: str  # config group and top-level config key
+    hook: str
+    interface: type
+    optional: bool
+
+
+STAGES: dict[str, Stage] = {
+    s.key: s
+    for s in (
+        Stage("dataset", "omnimap_dataset_sources", DatasetSource, optional=False),
+        Stage("detector", "omnimap_detectors", Detector, optional=True),
+        Stage("segmenter", "omnimap_segmenters", SegmenterCaptioner, optional=True),
+        Stage("encoder", "omnimap_text_encoders", TextEncoder, optional=True),
+        Stage("volumetric", "omnimap_volumetric_backends", VolumetricBackend, optional=False),
+        Stage("gaussians", "omnimap_gaussian_optimizers", GaussianOptimizer, optional=True),
+        Stage("camera", "omnimap_camera_models", CameraModel, optional=True),
+    )
+}
+
+
+@dataclass(frozen=True)
+class RegisteredPlugin:
+    stage: str
+    spec: PluginSpec
+    plugin_name: str  # the pluggy plugin (entry point) that provided it
+    distribution: str  # "name version" of the installing distribution, or "(not installed)"
+
+
+class PluginRegistry:
+    """All stage implementations available in this environment."""
+
+    def __init__(self, extra_plugins: tuple = (), load_entry_points: bool = True):
+        self._pm = pluggy.PluginManager(hookspecs.PROJECT)
+        self._pm.add_hookspecs(hookspecs)
+        if load_entry_points:
+            try:
+                self._pm.load_setuptools_entrypoints(ENTRY_POINT_GROUP)
+            except Exception as exc:  # an entry point whose module fails to import
+                raise PluginError(f"loading entry points of group '{ENTRY_POINT_GROUP}': {exc}") from exc
+        for plugin in extra_plugins:
+            self._pm.register(plugin)
+        self._pm.check_pending()
+        self._plugins: dict[str, dict[str, RegisteredPlugin]] = {key: {} for key in STAGES}
+        self._collect()
+
+    def _distributions(self) -> dict[int, str]:
+        return {
+            id(plugin): f"{dist.project_name} {dist.version}"
+            for plugin, dist in self._pm.list_plugin_distinfo()
+        }
+
+    def _collect(self) -> None:
+        dists = self._distributions()
+        for stage in STAGES.values():
+            hook = getattr(self._pm.hook, stage.hook)
+            for impl in hook.get_hookimpls():
+                specs = impl.function()
+                where = f"plugin '{impl.plugin_name}', hook {stage.hook}"
+                if not isinstance(specs, (list, tuple)):
+                    raise PluginError(f"{where}: must return a list of PluginSpec, got {type(specs).__name__}")
+                for spec in specs:
+                    self._add(stage, spec, impl.plugin_name, dists.get(id(impl.plugin), "(not installed)"), where)
+
+    def _add(self, stage: Stage, spec, plugin_name: str, dist: str, where: str) -> None:
+        if not isinstance(spec, PluginSpec):
+            raise PluginError(f"{where}: returned {spec!r}, expected a PluginSpec")
+        if not (isinstance(spec.factory, type) and issubclass(spec.factory, stage.interface)):
+            raise PluginError(
+                f"{where}: '{spec.name}' must be a subclass of {stage.interface.__name__}, got {spec.factory!r}"
+            )
+        if not dataclasses.is_dataclass(spec.config):
+            raise PluginError(f"{where}: '{spec.name}' config must be a dataclass, got {spec.config!r}")
+        if spec.name == DISABLED:
+            raise PluginError(f"{where}: '{DISABLED}' is reserved for switching a stage off")
+        existing = self._plugins[stage.key].get(spec.name)
+        if existing is not None:
+            raise PluginError(
+                f"{where}: {stage.key} plugin name '{spec.name}' is already registered by "
+                f"plugin '{existing.plugin_name}' ({existing.distribution})"
+            )
+        self._plugins[stage.key][spec.name] = RegisteredPlugin(stage.key, spec, plugin_name, dist)
+
+    # --- queries --------------------------------------------------------------------------
+    def available(self, stage: str) -> dict[str, RegisteredPlugin]:
+        return dict(self._plugins[stage])
+
+    def get(self, stage: str, name: str) -> RegisteredPlugin:
+        if stage not in STAGES:
+            raise PluginError(f"unknown stage '{stage}'; stages: {', '.join(STAGES)}")
+        found = self._plugins[stage].get(name)
+        if found is None:
+            names = sorted(self._plugins[stage]) + ([DISABLED] if STAGES[stage].optional else [])
+            raise PluginError(
+                f"{stage}: unknown plugin '{name}'. Available: {', '.join(names) or '(none installed)'}"
+            )
+        return found
+
+    # --- construction ---------------------------------------------------------------------
+    def parse_config(self, stage: str, section: DictConfig | dict | None) -> tuple[str, Any]:
+        """Split a stage section into (plugin name, validated config dataclass instance)."""
+        section = OmegaConf.create({} if section is None else section)
+        if "name" not in section:
+            raise ConfigError(f"{stage}: missing 'name' (the plugin to use)")
+        name = section.name
+        if name in (None, DISABLED):
+            if not STAGES[stage].optional:
+                raise ConfigError(f"{stage}: this stage is required and cannot be '{DISABLED}'")
+            return DISABLED, None
+        plugin = self.get(stage, str(name))
+        params = {k: v for k, v in OmegaConf.to_container(section, resolve=True).items() if k != "name"}
+        schema = OmegaConf.structured(plugin.spec.config)
+        fields = [f.name for f in dataclasses.fields(plugin.spec.config)]
+        for key in params:
+            if key not in fields:
+                raise ConfigError(
+                    f"{stage}.{key}: not a parameter of {stage} plugin '{name}'. "
+                    f"Its parameters: {', '.join(fields) or '(none)'}"
+                )
+        try:
+            merged = OmegaConf.merge(schema, params)
+            return str(name), OmegaConf.to_object(merged)
+        except OmegaConfBaseException as exc:
+            raise ConfigError(f"{stage} plugin '{name}': {exc.msg if hasattr(exc, 'msg') else exc}") from exc
+
+    def build(self, stage: str, section: DictConfig | dict | None, **kwargs) -> Any:
+        """Construct the stage from its config section; None for a switched-off optional stage."""
+        name, config = self.parse_config(stage, section)
+        if name == DISABLED:
+            return None
+        plugin = self.get(stage, name)
+        log.info("%s: %s (%s)", stage, name, plugin.distribution)
+        return plugin.spec.factory(config, **kwargs)

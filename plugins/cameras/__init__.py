@@ -1,0 +1,1 @@
+"""Camera models (CameraModel interface): image formation applied after rasterization."""

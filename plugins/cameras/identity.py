@@ -1,0 +1,32 @@
+"""``identity`` camera model: the sensor image is the raw render (Ĉ = C̄), no parameters."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from omnimap_core.hookspecs import hookimpl
+from omnimap_core.interfaces import CameraModel
+from omnimap_core.registry import PluginSpec
+
+
+@dataclass
+class IdentityCameraConfig:
+    pass
+
+
+class IdentityCamera(CameraModel):
+    def __init__(self, config: IdentityCameraConfig):
+        self.config = config
+
+    def apply(self, image: torch.Tensor, frame_index: int) -> torch.Tensor:
+        return image
+
+    def parameters(self, frame_index: int) -> list[torch.Tensor]:
+        return []
+
+
+@hookimpl
+def omnimap_camera_models():
+    return [PluginSpec("identity", IdentityCamera, IdentityCameraConfig, "raw render, no sensor model")]

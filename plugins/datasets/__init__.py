@@ -1,0 +1,1 @@
+"""Dataset sources: the built-in synthetic scene and readers for common RGB-D layouts."""

@@ -1,0 +1,163 @@
+"""``synthetic``: the built-in procedural room with full ground truth (the default dataset).
+
+A furnished room (walls, floor, ceiling, tables, chairs, cabinets, balls, lamps, boxes: several
+instances per class) is ray cast along a smooth trajectory that turns once around the room.
+Each frame carries RGB, depth, GT instance and class masks and its pose. Optional sensor effects,
+all deterministic by ``seed``: motion blur (the average of ``blur_samples`` renders along the
+motion during the shutter), per-frame exposure gain and depth noise. :meth:`ground_truth` gives
+surface points with class / instance labels, which of them the delivered frames saw, the exact
+GT mesh and clean novel views.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Iterator
+
+import numpy as np
+
+from omnimap_core.errors import DatasetError
+from omnimap_core.geometry import look_at
+from omnimap_core.hookspecs import hookimpl
+from omnimap_core.interfaces import DatasetSource, Frame, NovelView, SceneGroundTruth
+from omnimap_core.registry import PluginSpec
+
+from .._sequence import SequenceOptions, apply_resize_and_trunc, select_frames
+from .scene import CLASS_NAMES, SceneRenderer, build_room
+
+
+@dataclass
+class SyntheticConfig(SequenceOptions):
+    #: seeds textures, colours, exposure and noise
+    seed: int = 0
+    width: int = 320
+    height: int = 240
+    #: focal length in pixels (260 px at 320 wide = 63° horizontal field of view)
+    focal: float = 260.0
+    #: frames along one full turn of the trajectory
+    num_frames: int = 100
+    #: motion blur: average ``blur_samples`` renders over the last ``shutter`` of the frame interval
+    motion_blur: bool = False
+    blur_samples: int = 8
+    shutter: float = 0.8
+    #: std of the log exposure gain per frame (0 = constant exposure)
+    exposure_log_std: float = 0.0
+    #: depth noise std at 1 m, metres; grows with depth squared as in structured-light sensors
+    depth_noise: float = 0.0
+    #: clean views off the trajectory, for novel-view evaluation
+    novel_views: int = 8
+    #: GT surface samples per m² (1000 = one per 3.2 cm x 3.2 cm)
+    gt_point_density: float = 1000.0
+
+
+class SyntheticSource(DatasetSource):
+    def __init__(self, config: SyntheticConfig):
+        if config.num_frames < 1 or config.width < 8 or config.height < 8 or config.focal <= 0:
+            raise DatasetError(
+                "dataset 'synthetic': num_frames >= 1, width/height >= 8 and focal > 0 required, got "
+                f"num_frames={config.num_frames}, {config.width}x{config.height}, focal={config.focal}"
+            )
+        if config.motion_blur and config.blur_samples < 2:
+            raise DatasetError("dataset 'synthetic': blur_samples must be >= 2 with motion_blur")
+        self.config = config
+        self.renderer = SceneRenderer(build_room(config.seed))
+        self.frame_ids = list(select_frames(config.num_frames, config, "dataset 'synthetic'"))
+        if not self.frame_ids:
+            raise DatasetError("dataset 'synthetic': start/stride/max_frames select no frame")
+        self.K = np.array(
+            [[config.focal, 0, (config.width - 1) / 2], [0, config.focal, (config.height - 1) / 2], [0, 0, 1]],
+            dtype=np.float64,
+        )
+        rng = np.random.default_rng(config.seed + 1)
+        self.gains = np.exp(rng.normal(0.0, config.exposure_log_std, size=config.num_frames))
+
+    # --- trajectory -----------------------------------------------------------------------
+    def pose(self, s: float, height_offset: float = 0.0, pitch: float = 0.45) -> np.ndarray:
+        """Camera-to-world pose at continuous trajectory time ``s`` (frame units, one turn = num_frames)."""
+        theta = 2 * np.pi * s / self.config.num_frames
+        heading = np.array([np.cos(theta), np.sin(theta)])
+        eye = np.array([-0.8 * heading[0], -0.7 * heading[1], 1.45 + 0.08 * np.sin(2 * theta) + height_offset])
+        target = eye + np.array([heading[0], heading[1], -pitch])
+        return look_at(eye, target)
+
+    def __len__(self) -> int:
+        return len(self.frame_ids)
+
+    @property
+    def class_names(self) -> dict[int, str]:
+        return dict(CLASS_NAMES)
+
+    def __iter__(self) -> Iterator[Frame]:
+        c = self.config
+        for index, frame_id in enumerate(self.frame_ids):
+            T = self.pose(frame_id)
+            view = self.renderer.render(self.K, T, c.width, c.height)
+            rgb = view["rgb"]
+            if c.motion_blur:
+                times = np.linspace(frame_id - c.shutter, frame_id, c.blur_samples)
+                rgb = np.mean([self.renderer.render(self.K, self.pose(s), c.width, c.height)["rgb"] for s in times], axis=0)
+            rgb = np.clip(rgb * self.gains[frame_id], 0.0, 1.0).astype(np.float32)
+            depth = view["depth"]
+            if c.depth_noise > 0:
+                noise_rng = np.random.default_rng([c.seed, frame_id])
+                depth = np.where(depth > 0, depth + noise_rng.normal(0, c.depth_noise, depth.shape) * depth**2, 0)
+                depth = np.maximum(depth, 0).astype(np.float32)
+            rgb, depth, K, masks = apply_resize_and_trunc(rgb, depth, self.K, c, [view["instance"], view["class"]])
+            yield Frame(
+                index=index,
+                timestamp=float(frame_id),
+                rgb=rgb,
+                depth=depth,
+                K=K,
+                T_world_cam=T,
+                gt_instance_mask=masks[0],
+                gt_class_mask=masks[1],
+            )
+
+    # --- ground truth ---------------------------------------------------------------------
+    def ground_truth(self) -> SceneGroundTruth:
+        c = self.config
+        points, instance_ids = self.renderer.sample_surface(c.gt_point_density, seed=c.seed)
+        class_of_instance = {o.instance_id: o.class_id for o in self.renderer.objects}
+        class_ids = np.array([class_of_instance[i] for i in instance_ids], np.int32)
+        visible = np.zeros(len(points), bool)
+        for frame_id in self.frame_ids:
+            visible |= self._visible_from(points, self.pose(frame_id))
+        vertices, faces, _ = self.renderer.surface_mesh()
+        novel = []
+        for k in range(c.novel_views):
+            T = self.pose((k + 0.5) * c.num_frames / max(c.novel_views, 1), height_offset=-0.25, pitch=0.3)
+            view = self.renderer.render(self.K, T, c.width, c.height)
+            novel.append(NovelView(view["rgb"], view["depth"], self.K.copy(), T))
+        return SceneGroundTruth(
+            surface_points=points,
+            visible=visible,
+            point_class_ids=class_ids,
+            point_instance_ids=instance_ids.astype(np.int32),
+            class_names=dict(CLASS_NAMES),
+            surface_vertices=vertices,
+            surface_faces=faces,
+            novel_views=novel,
+        )
+
+    def _visible_from(self, points: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
+        """Points in the view of ``T_world_cam`` and not occluded (within 3 cm of the rendered depth)."""
+        c = self.config
+        depth = self.renderer.render(self.K, T_world_cam, c.width, c.height)["depth"]
+        if c.depth_trunc is not None:
+            depth = np.where(depth > c.depth_trunc, 0, depth)
+        cam = (points - T_world_cam[:3, 3]) @ T_world_cam[:3, :3]
+        z = cam[:, 2]
+        safe_z = np.where(z > 1e-6, z, 1.0)
+        u = np.floor(self.K[0, 0] * cam[:, 0] / safe_z + self.K[0, 2] + 0.5).astype(np.int64)
+        v = np.floor(self.K[1, 1] * cam[:, 1] / safe_z + self.K[1, 2] + 0.5).astype(np.int64)
+        inside = (z > 1e-6) & (u >= 0) & (u < c.width) & (v >= 0) & (v < c.height)
+        seen = np.zeros(len(points), bool)
+        d = depth[v[inside], u[inside]]
+        seen[inside] = (d > 0) & (np.abs(d - z[inside]) < 0.03)
+        return seen
+
+
+@hookimpl
+def omnimap_dataset_sources():
+    return [PluginSpec("synthetic", SyntheticSource, SyntheticConfig, "procedural furnished room with full ground truth")]

@@ -1,0 +1,1 @@
+"""Text encoders (TextEncoder interface). None is built in yet: see the semantics issue."""

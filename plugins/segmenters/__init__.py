@@ -1,0 +1,1 @@
+"""Segmenter-captioners (SegmenterCaptioner interface). None is built in yet: see the semantics issue."""

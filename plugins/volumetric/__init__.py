@@ -1,0 +1,1 @@
+"""TSDF voxel backends (VolumetricBackend interface)."""
