@@ -1,0 +1,61 @@
+"""Shared fixtures: the real composed config, tiny synthetic frames, shared real data."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hydra import compose, initialize_config_module
+from hydra.core.global_hydra import GlobalHydra
+
+from omnimap_core.config import register_configs
+from omnimap_core.registry import PluginRegistry
+
+REPO = Path(__file__).resolve().parents[1]
+#: real sensor data shipped beside the checkout (read-only); tests using it skip when absent
+SHARED_DATA = REPO.parent / "shared" / "data"
+
+
+@pytest.fixture(scope="session")
+def registry() -> PluginRegistry:
+    reg = PluginRegistry()
+    register_configs(reg)
+    return reg
+
+
+@pytest.fixture
+def compose_config(registry):
+    """compose_config(overrides) -> the real run config, as `omnimap run <overrides>` builds it."""
+
+    def _compose(overrides=()):
+        GlobalHydra.instance().clear()
+        with initialize_config_module(config_module="omnimap_configs", version_base="1.3"):
+            return compose(config_name="config", overrides=list(overrides))
+
+    yield _compose
+    GlobalHydra.instance().clear()
+
+
+@pytest.fixture(scope="session")
+def tiny_frames():
+    """Eight 160x120 frames of the synthetic room and their source."""
+    from omnimap_plugins.datasets.synthetic import SyntheticConfig, SyntheticSource
+
+    source = SyntheticSource(SyntheticConfig(width=160, height=120, focal=130.0, num_frames=40, max_frames=8, novel_views=2))
+    return source, list(source)
+
+
+def shared_data(name: str) -> Path:
+    path = SHARED_DATA / name
+    if not path.is_dir():
+        pytest.skip(f"shared real data {path} is not present (it lives in ../shared/data beside the checkout)")
+    return path
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    from omnimap_core.geometry import quaternion_to_matrix
+
+    return quaternion_to_matrix(*q)

@@ -1,0 +1,107 @@
+import numpy as np
+import pytest
+
+from omnimap_core.checks import check_array, rigid_transform_problem
+from omnimap_core.errors import StageInputError
+from omnimap_core.geometry import backproject_depth, look_at, quaternion_to_matrix, resize_intrinsics
+from omnimap_core.interfaces import Frame
+
+from .conftest import random_rotation
+
+
+class TestCheckArray:
+    def test_binds_symbolic_dims_across_calls(self):
+        dims = {}
+        check_array(np.zeros((4, 5, 3), np.float32), "s", "a", ("H", "W", 3), np.float32, dims)
+        with pytest.raises(StageInputError, match=r"\[s\] b: expected shape \(H, W\) with H=4, got \(5, 5\)"):
+            check_array(np.zeros((5, 5), np.float32), "s", "b", ("H", "W"), np.float32, dims)
+
+    def test_reports_dtype_and_ndim(self):
+        with pytest.raises(StageInputError, match="expected dtype float32, got float64"):
+            check_array(np.zeros((2, 3)), "s", "x", ("N", 3), np.float32)
+        with pytest.raises(StageInputError, match=r"expected shape \(N, 3\), got \(2,\)"):
+            check_array(np.zeros(2), "s", "x", ("N", 3))
+
+
+class TestRigidTransform:
+    def test_accepts_rotation_and_translation(self):
+        T = np.eye(4)
+        T[:3, :3] = random_rotation(np.random.default_rng(0))
+        T[:3, 3] = [1, 2, 3]
+        assert rigid_transform_problem(T) is None
+
+    @pytest.mark.parametrize(
+        "edit, message",
+        [
+            (lambda T: T.__setitem__((0, 0), 2.0), "not orthonormal"),
+            (lambda T: T.__setitem__((3, 0), 1.0), "last row"),
+            (lambda T: T.__setitem__((0, 3), np.inf), "non-finite"),
+            (lambda T: T.__setitem__((slice(0, 3), 0), [-1, 0, 0]), "reflection"),
+        ],
+    )
+    def test_rejects(self, edit, message):
+        T = np.eye(4)
+        edit(T)
+        assert message in rigid_transform_problem(T)
+
+
+def test_quaternion_to_matrix_matches_hand_computed_rotations():
+    # 90 degrees about z: x -> y
+    s = np.sqrt(0.5)
+    np.testing.assert_allclose(quaternion_to_matrix(0, 0, s, s), [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-12)
+    # 180 degrees about x
+    np.testing.assert_allclose(quaternion_to_matrix(1, 0, 0, 0), np.diag([1.0, -1, -1]), atol=1e-12)
+
+
+def test_backproject_depth_hand_computed_pixel():
+    K = np.array([[100.0, 0, 2.0], [0, 50.0, 1.0], [0, 0, 1]])
+    depth = np.zeros((3, 5), np.float32)
+    depth[2, 4] = 2.0  # u=4, v=2
+    T = np.eye(4)
+    T[:3, 3] = [10, 0, 0]
+    points = backproject_depth(depth, K, T)
+    # x = (4-2)/100*2 = 0.04, y = (2-1)/50*2 = 0.04, z = 2
+    np.testing.assert_allclose(points, [[10.04, 0.04, 2.0]])
+
+
+def test_resize_intrinsics_keeps_pixel_centre_convention():
+    # Replica: width 1200, cx 599.5 (image centre with integer pixel centres) -> 600 wide: 299.5
+    K = np.array([[600.0, 0, 599.5], [0, 600.0, 339.5], [0, 0, 1]])
+    K2 = resize_intrinsics(K, 0.5, 0.5)
+    np.testing.assert_allclose(K2, [[300, 0, 299.5], [0, 300, 169.5], [0, 0, 1]])
+
+
+def test_look_at_is_opencv_camera():
+    T = look_at(np.array([0.0, 0, 1]), np.array([2.0, 0, 1]))
+    np.testing.assert_allclose(T[:3, 2], [1, 0, 0], atol=1e-12)  # z forward
+    np.testing.assert_allclose(T[:3, 1], [0, 0, -1], atol=1e-12)  # y down
+    assert rigid_transform_problem(T) is None
+
+
+class TestFrameValidation:
+    def make(self, **changes):
+        fields = dict(
+            index=0, timestamp=0.0, rgb=np.zeros((4, 6, 3), np.float32), depth=np.ones((4, 6), np.float32),
+            K=np.array([[5.0, 0, 2.5], [0, 5.0, 1.5], [0, 0, 1]]), T_world_cam=np.eye(4),
+        )
+        fields.update(changes)
+        return Frame(**fields)
+
+    def test_valid_frame_passes(self):
+        self.make().validate("dataset:x")
+
+    @pytest.mark.parametrize(
+        "changes, message",
+        [
+            ({"rgb": np.zeros((4, 6), np.float32)}, r"\[dataset:x\] frame.rgb: expected shape \(H, W, 3\)"),
+            ({"depth": np.ones((4, 7), np.float32)}, r"frame.depth: expected shape \(H, W\) with W=6"),
+            ({"depth": np.ones((4, 6), np.float64)}, "frame.depth: expected dtype float32"),
+            ({"rgb": np.full((4, 6, 3), 2.0, np.float32)}, r"frame.rgb: values must lie in \[0.0, 1.0\]"),
+            ({"depth": np.full((4, 6), -1.0, np.float32)}, "negative depth"),
+            ({"T_world_cam": np.diag([2.0, 1, 1, 1])}, "frame.T_world_cam: rotation block is not orthonormal"),
+            ({"gt_instance_mask": np.zeros((4, 6), np.int64)}, "frame.gt_instance_mask: expected dtype int32"),
+        ],
+    )
+    def test_rejects_with_stage_and_field(self, changes, message):
+        with pytest.raises(StageInputError, match=message):
+            self.make(**changes).validate("dataset:x")

@@ -1,0 +1,185 @@
+"""Plugin discovery, selection by name, and config validation."""
+
+from dataclasses import dataclass
+
+import pytest
+from hydra.errors import ConfigCompositionException
+from omegaconf import OmegaConf
+
+from omnimap_core.config import validate
+from omnimap_core.errors import ConfigError, PluginError
+from omnimap_core.hookspecs import hookimpl
+from omnimap_core.interfaces import DatasetSource
+from omnimap_core.registry import STAGES, PluginRegistry, PluginSpec
+
+from .conftest import REPO
+
+BUILT_IN = {
+    "dataset": {"synthetic", "replica", "scannet", "tum", "sevenscenes"},
+    "volumetric": {"open3d_tsdf", "torch_tsdf"},
+    "camera": {"identity"},
+}
+
+
+def test_built_in_plugins_come_from_entry_points_of_the_omnimap_distribution(registry):
+    for stage, names in BUILT_IN.items():
+        found = registry.available(stage)
+        assert names <= set(found)
+        for name in names:
+            assert found[name].distribution.startswith("omnimap ")
+
+
+def test_unknown_plugin_lists_available_names(registry):
+    with pytest.raises(PluginError, match="volumetric: unknown plugin 'nope'. Available: open3d_tsdf, torch_tsdf"):
+        registry.build("volumetric", {"name": "nope"})
+
+
+def test_unknown_parameter_names_key_plugin_and_valid_keys(registry):
+    with pytest.raises(ConfigError, match=r"volumetric.voxelsize: not a parameter of volumetric plugin 'torch_tsdf'.*voxel_size"):
+        registry.build("volumetric", {"name": "torch_tsdf", "voxelsize": 0.05})
+
+
+def test_wrong_parameter_type_is_a_config_error(registry):
+    with pytest.raises(ConfigError, match="torch_tsdf.*'abc'"):
+        registry.build("volumetric", {"name": "torch_tsdf", "voxel_size": "abc"})
+
+
+def test_required_stage_cannot_be_switched_off(registry):
+    with pytest.raises(ConfigError, match="volumetric: this stage is required"):
+        registry.parse_config("volumetric", {"name": "none"})
+
+
+def test_parameters_reach_the_plugin(registry):
+    backend = registry.build("volumetric", {"name": "torch_tsdf", "voxel_size": 0.05})
+    assert backend.voxel_size == 0.05
+
+
+class NotADataset:
+    def __init__(self, config):
+        pass
+
+
+@dataclass
+class EmptyConfig:
+    pass
+
+
+class BadPlugin:
+    @hookimpl
+    def omnimap_dataset_sources(self):
+        return [PluginSpec("bad", NotADataset, EmptyConfig)]
+
+
+class DuplicatePlugin:
+    @hookimpl
+    def omnimap_dataset_sources(self):
+        class Dup(DatasetSource):
+            def __init__(self, config):
+                pass
+
+            def __len__(self):
+                return 0
+
+            def __iter__(self):
+                return iter(())
+
+        return [PluginSpec("synthetic", Dup, EmptyConfig)]
+
+
+def test_plugin_with_wrong_class_fails_naming_plugin_and_hook():
+    with pytest.raises(PluginError, match=r"plugin '.*', hook omnimap_dataset_sources: 'bad' must be a subclass of DatasetSource"):
+        PluginRegistry(extra_plugins=(BadPlugin(),))
+
+
+def test_duplicate_plugin_name_names_the_first_registrant():
+    with pytest.raises(PluginError, match=r"dataset plugin name 'synthetic' is already registered by plugin 'synthetic' \(omnimap "):
+        PluginRegistry(extra_plugins=(DuplicatePlugin(),))
+
+
+def test_hook_with_unknown_argument_is_rejected():
+    class Wrong:
+        @hookimpl
+        def omnimap_dataset_sources(self, unexpected):
+            return []
+
+    with pytest.raises(Exception, match="unexpected"):
+        PluginRegistry(extra_plugins=(Wrong(),), load_entry_points=False)
+
+
+# --- composed configuration ------------------------------------------------------------
+def test_default_config_validates_and_selects_paper_defaults(compose_config, registry):
+    cfg = compose_config()
+    parsed = validate(cfg, registry)
+    assert parsed["dataset"][0] == "synthetic"
+    name, volumetric = parsed["volumetric"]
+    assert name == "open3d_tsdf" and volumetric.voxel_size == 0.03 and volumetric.block_resolution == 8
+    for stage in ("detector", "segmenter", "encoder", "gaussians"):
+        assert parsed[stage] == ("none", None)
+
+
+def group_options():
+    for group in STAGES:
+        for path in sorted((REPO / "configs" / group).glob("*.yaml")):
+            yield group, path.stem
+
+
+@pytest.mark.parametrize("group, option", list(group_options()))
+def test_every_yaml_option_matches_its_plugin_schema(compose_config, registry, group, option):
+    cfg = compose_config([f"{group}={option}"])
+    section = OmegaConf.to_container(cfg[group])
+    # file datasets have a mandatory root; the yaml's keys must all be parameters of the plugin
+    if section.get("root") == "???":
+        section["root"] = "/nonexistent"
+    registry.parse_config(group, section)
+
+
+@pytest.mark.parametrize("preset", [p.stem for p in sorted((REPO / "configs" / "experiment").glob("*.yaml"))])
+def test_experiment_presets_compose_and_validate(compose_config, registry, preset):
+    validate(compose_config([f"experiment={preset}"]), registry)
+
+
+def test_unknown_top_level_key_fails_at_composition(compose_config):
+    with pytest.raises(ConfigCompositionException, match="foo"):
+        compose_config(["foo=1"])
+
+
+def test_unknown_stage_key_fails(compose_config, registry):
+    with pytest.raises(ConfigCompositionException):
+        compose_config(["volumetric.voxelsize=0.05"])  # struct mode: not a key of the yaml
+    cfg = compose_config(["+volumetric.voxelsize=0.05"])  # forced in: the plugin schema rejects it
+    with pytest.raises(ConfigError, match="volumetric.voxelsize: not a parameter"):
+        validate(cfg, registry)
+
+
+def test_target_keys_are_refused(compose_config, registry):
+    cfg = compose_config(["+dataset._target_=os.system"])
+    with pytest.raises(ConfigError, match=r"dataset._target_: omnimap does not instantiate"):
+        validate(cfg, registry)
+
+
+def test_optional_stages_switch_off(compose_config, registry):
+    parsed = validate(compose_config(["camera=none", "gaussians=none", "segmenter=none"]), registry)
+    assert parsed["camera"] == ("none", None)
+
+
+def test_stage_the_pipeline_cannot_consume_yet_is_refused(compose_config):
+    from omnimap_core.pipeline import MappingPipeline
+
+    class FakeDetectorPlugin:
+        @hookimpl
+        def omnimap_detectors(self):
+            from omnimap_core.interfaces import Detector
+
+            class Fake(Detector):
+                def __init__(self, config):
+                    pass
+
+                def detect(self, frame):
+                    return []
+
+            return [PluginSpec("fake_detector", Fake, EmptyConfig)]
+
+    reg = PluginRegistry(extra_plugins=(FakeDetectorPlugin(),))
+    cfg = compose_config(["experiment=tiny", "detector.name=fake_detector"])
+    with pytest.raises(ConfigError, match="detector: 'fake_detector' is configured, but this version"):
+        MappingPipeline(cfg, reg)
