@@ -30,7 +30,7 @@ class MappingConfig:
     num_threads: int = 2
     #: show a tqdm progress bar with frames/s
     progress_bar: bool = True
-    #: TSDF voxels need at least this integration weight to be meshed. 3.0 is Open3D
+    #: TSDF voxels need an integration weight above this to be meshed. 3.0 is Open3D
     #: VoxelBlockGrid.extract_triangle_mesh's default.
     mesh_weight_threshold: float = 3.0
 

@@ -60,7 +60,7 @@ class VolumetricBackend(ABC):
 
     @abstractmethod
     def extract_mesh(self, weight_threshold: float) -> trimesh.Trimesh:
-        """Zero level set of the TSDF over voxels with weight >= threshold, with vertex colours."""
+        """Zero level set of the TSDF over voxels with weight > threshold (strict, as Open3D), vertex colours in [0, 1]."""
 
     @abstractmethod
     def memory_stats(self) -> dict[str, float]:

@@ -5,6 +5,12 @@ live in hashed blocks of ``block_resolution``^3 voxels. Open3D samples voxel (i,
 lattice point (i, j, k) * voxel_size, which is the interface's key convention; a key's block is
 floor(key / 8) and its local index (x, y, z) = key - 8 * block, stored at [buf, z, y, x].
 
+Pixel convention: Open3D's integrate kernel reads the depth pixel floor(u) for a voxel projecting
+to u, i.e. it places pixel centres at +0.5. omnimap (and the datasets' intrinsics) place them at
+integers, so the intrinsics handed to ``integrate`` are shifted by +0.5 px: floor(u + 0.5) is then
+the nearest pixel under omnimap's convention. Measured: without the shift the fused SDF differs
+from the convention-exact ``torch_tsdf`` by 7 mm (median) on the synthetic room; with it, by 6e-8 m.
+
 The hashmap grows by itself and then reallocates its attribute buffers, so torch views of
 them (dlpack) are taken afresh inside every call and never kept.
 """
@@ -82,6 +88,9 @@ class Open3DTSDF(VolumetricBackend):
         depth = o3d.t.geometry.Image(self._tensor(frame.depth))
         color = o3d.t.geometry.Image(self._tensor(frame.rgb))
         K = self._tensor(frame.K)
+        K_integrate = frame.K.copy()
+        K_integrate[:2, 2] += 0.5  # Open3D reads pixel floor(u): see the module docstring
+        K_integrate = self._tensor(K_integrate)
         extrinsic = self._tensor(np.linalg.inv(frame.T_world_cam))  # world-to-camera
         args = dict(depth_scale=1.0, depth_max=self.config.depth_max, trunc_voxel_multiplier=self.config.trunc_voxel_multiplier)
         coords = self.grid.compute_unique_block_coordinates(depth, K, extrinsic, **args)
@@ -94,7 +103,7 @@ class Open3DTSDF(VolumetricBackend):
         for name in ATTRIBUTES:  # freshly activated blocks are not guaranteed to be zeroed
             self._view(name)[new_blocks] = 0
         weight_before = self._view("weight")[buf_t, ..., 0].clone()
-        self.grid.integrate(coords, depth, color, K, K, extrinsic, **args)
+        self.grid.integrate(coords, depth, color, K_integrate, K_integrate, extrinsic, **args)
         weight_after = self._view("weight")[buf_t, ..., 0]
         first_seen = (weight_before == 0) & (weight_after > 0)
         block_keys = from_dlpack(coords.to_dlpack())
@@ -114,7 +123,7 @@ class Open3DTSDF(VolumetricBackend):
             b, (x, y, z) = buf_t[found_t], local[found_t].T
             sdf[found_t] = self._view("tsdf")[b, z, y, x, 0] * self.truncation
             weight[found_t] = self._view("weight")[b, z, y, x, 0]
-            color[found_t] = self._view("color")[b, z, y, x]
+            color[found_t] = self._view("color")[b, z, y, x] / 255.0  # Open3D stores 0..255
         return VoxelValues(sdf.numpy(), weight.numpy(), color.numpy(), found_t.numpy())
 
     def _active(self) -> tuple[torch.Tensor, torch.Tensor]:

@@ -9,7 +9,7 @@ produce near-identical maps; one parametrised test suite checks both.
 Blocks are found through a sorted table of packed 21-bit-per-axis block keys
 (``torch.searchsorted``), i.e. O(log n) vectorised lookups, never a scan over blocks. Meshes are
 extracted chunk by chunk with scikit-image's marching cubes, keeping only triangles whose
-vertices lie on edges between two voxels of sufficient weight.
+vertices lie on edges between two voxels of weight > threshold (strict, as Open3D).
 """
 
 from __future__ import annotations
@@ -147,8 +147,8 @@ class TorchTSDF(VolumetricBackend):
         points_cam = (voxel_keys.float() * self.voxel_size - T[:3, 3]) @ T[:3, :3]
         z = points_cam[..., 2]
         safe_z = torch.where(z > 1e-6, z, torch.ones_like(z))
-        u = torch.floor(K[0, 0] * points_cam[..., 0] / safe_z + K[0, 2] + 0.5).long()
-        v = torch.floor(K[1, 1] * points_cam[..., 1] / safe_z + K[1, 2] + 0.5).long()
+        u = torch.floor(K[0, 0] * points_cam[..., 0] / safe_z + K[0, 2] + 0.5).long()  # nearest pixel, centres at integers
+        v = torch.floor(K[1, 1] * points_cam[..., 1] / safe_z + K[1, 2] + 0.5).long()  # nearest pixel, centres at integers
         height, width = depth.shape
         inside = (z > 1e-6) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
         u, v = u.clamp(0, width - 1), v.clamp(0, height - 1)
@@ -230,7 +230,7 @@ class TorchTSDF(VolumetricBackend):
         color = torch.zeros((size, size, size, 3))
         weight = self.weight[slots][inside]
         sdf[idx[:, 0], idx[:, 1], idx[:, 2]] = self.tsdf[slots][inside]
-        observed[idx[:, 0], idx[:, 1], idx[:, 2]] = weight >= weight_threshold
+        observed[idx[:, 0], idx[:, 1], idx[:, 2]] = weight > weight_threshold  # strict, as Open3D
         color[idx[:, 0], idx[:, 1], idx[:, 2]] = self.color[slots][inside]
         observed_np = observed.numpy()
         if observed_np.sum() < 8:
