@@ -170,6 +170,7 @@ class SceneGroundTruth:
 
     Attributes:
         surface_points: float64 [N, 3] points sampled on the GT surface, world frame.
+        surface_normals: optional float64 [N, 3] outward unit normals at those points.
         visible: bool [N]; True where a point was seen by at least one delivered frame.
         point_class_ids: int32 [N] class id of each point (keys of ``class_names``).
         point_instance_ids: int32 [N] instance id of each point; 0 = none.
@@ -184,6 +185,7 @@ class SceneGroundTruth:
     point_class_ids: np.ndarray
     point_instance_ids: np.ndarray
     class_names: dict[int, str]
+    surface_normals: np.ndarray | None = None
     surface_vertices: np.ndarray | None = None
     surface_faces: np.ndarray | None = None
     novel_views: list[NovelView] = field(default_factory=list)

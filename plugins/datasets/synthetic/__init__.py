@@ -117,12 +117,12 @@ class SyntheticSource(DatasetSource):
     # --- ground truth ---------------------------------------------------------------------
     def ground_truth(self) -> SceneGroundTruth:
         c = self.config
-        points, instance_ids = self.renderer.sample_surface(c.gt_point_density, seed=c.seed)
+        points, normals, instance_ids = self.renderer.sample_surface(c.gt_point_density, seed=c.seed)
         class_of_instance = {o.instance_id: o.class_id for o in self.renderer.objects}
         class_ids = np.array([class_of_instance[i] for i in instance_ids], np.int32)
         visible = np.zeros(len(points), bool)
         for frame_id in self.frame_ids:
-            visible |= self._visible_from(points, self.pose(frame_id))
+            visible |= self._visible_from(points, normals, self.pose(frame_id))
         vertices, faces, _ = self.renderer.surface_mesh()
         novel = []
         for k in range(c.novel_views):
@@ -131,6 +131,7 @@ class SyntheticSource(DatasetSource):
             novel.append(NovelView(view["rgb"], view["depth"], self.K.copy(), T))
         return SceneGroundTruth(
             surface_points=points,
+            surface_normals=normals,
             visible=visible,
             point_class_ids=class_ids,
             point_instance_ids=instance_ids.astype(np.int32),
@@ -140,8 +141,8 @@ class SyntheticSource(DatasetSource):
             novel_views=novel,
         )
 
-    def _visible_from(self, points: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
-        """Points in the view of ``T_world_cam`` and not occluded (within 3 cm of the rendered depth)."""
+    def _visible_from(self, points: np.ndarray, normals: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
+        """Points in the view of ``T_world_cam``, facing it, and not occluded (within 3 cm of the rendered depth)."""
         c = self.config
         depth = self.renderer.render(self.K, T_world_cam, c.width, c.height)["depth"]
         if c.depth_trunc is not None:
@@ -151,7 +152,8 @@ class SyntheticSource(DatasetSource):
         safe_z = np.where(z > 1e-6, z, 1.0)
         u = np.floor(self.K[0, 0] * cam[:, 0] / safe_z + self.K[0, 2] + 0.5).astype(np.int64)
         v = np.floor(self.K[1, 1] * cam[:, 1] / safe_z + self.K[1, 2] + 0.5).astype(np.int64)
-        inside = (z > 1e-6) & (u >= 0) & (u < c.width) & (v >= 0) & (v < c.height)
+        facing = np.einsum("ij,ij->i", normals, T_world_cam[:3, 3] - points) > 0  # back faces of thin slabs
+        inside = facing & (z > 1e-6) & (u >= 0) & (u < c.width) & (v >= 0) & (v < c.height)
         seen = np.zeros(len(points), bool)
         d = depth[v[inside], u[inside]]
         seen[inside] = (d > 0) & (np.abs(d - z[inside]) < 0.03)

@@ -220,10 +220,10 @@ class SceneRenderer:
             offset += len(obj.vertices)
         return np.concatenate(vertices), np.concatenate(faces), np.concatenate(face_instance)
 
-    def sample_surface(self, density: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
-        """Uniform area samples (``density`` per m²): points [N, 3] and their instance ids [N]."""
+    def sample_surface(self, density: float, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Uniform area samples (``density`` per m²): points [N, 3], outward normals [N, 3], instance ids [N]."""
         vertices, faces, face_instance = self.surface_mesh()
         mesh = trimesh.Trimesh(vertices, faces, process=False)
         count = int(mesh.area * density)
         points, face_index = trimesh.sample.sample_surface(mesh, count, seed=seed)
-        return np.asarray(points, np.float64), face_instance[face_index]
+        return np.asarray(points, np.float64), np.asarray(mesh.face_normals[face_index]), face_instance[face_index]
