@@ -81,18 +81,21 @@ def register_configs(registry: PluginRegistry) -> None:
                 cs.store(group=stage, name=name, node={"name": name, **defaults})
 
 
-def reject_targets(cfg: DictConfig | ListConfig, path: str = "") -> None:
+def reject_targets(cfg: DictConfig | ListConfig) -> None:
     """omnimap never instantiates ``_target_``: refuse configs that try to (see README)."""
-    items = cfg.items() if isinstance(cfg, DictConfig) else enumerate(cfg)
-    for key, value in items:
-        where = f"{path}.{key}" if path else str(key)
-        if key == "_target_":
-            raise ConfigError(
-                f"{where}: omnimap does not instantiate '_target_' classes from configs; "
-                "select a registered plugin by name instead (see `omnimap plugins`)"
-            )
-        if isinstance(value, (DictConfig, ListConfig)):
-            reject_targets(value, where)
+
+    def walk(node, path: str) -> None:
+        items = node.items() if isinstance(node, dict) else enumerate(node) if isinstance(node, list) else ()
+        for key, value in items:
+            where = f"{path}.{key}" if path else str(key)
+            if key == "_target_":
+                raise ConfigError(
+                    f"{where}: omnimap does not instantiate '_target_' classes from configs; "
+                    "select a registered plugin by name instead (see `omnimap plugins`)"
+                )
+            walk(value, where)
+
+    walk(OmegaConf.to_container(cfg, resolve=False, throw_on_missing=False), "")
 
 
 def validate(cfg: DictConfig, registry: PluginRegistry) -> dict[str, tuple[str, Any]]:

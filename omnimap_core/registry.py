@@ -166,6 +166,9 @@ class PluginRegistry:
                 raise ConfigError(f"{stage}: this stage is required and cannot be '{DISABLED}'")
             return DISABLED, None
         plugin = self.get(stage, str(name))
+        missing = sorted(OmegaConf.missing_keys(section))
+        if missing:
+            raise ConfigError(f"{stage}.{missing[0]}: required by {stage} plugin '{name}'; set it, e.g. {stage}.{missing[0]}=...")
         params = {k: v for k, v in OmegaConf.to_container(section, resolve=True).items() if k != "name"}
         schema = OmegaConf.structured(plugin.spec.config)
         fields = [f.name for f in dataclasses.fields(plugin.spec.config)]

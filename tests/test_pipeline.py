@@ -1,0 +1,75 @@
+"""End-to-end mapping runs: acceptance numbers against ground truth, outputs, real data."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import trimesh
+
+from omnimap_core.pipeline import MappingPipeline
+
+from .conftest import shared_data
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend", ["open3d_tsdf", "torch_tsdf"])
+def test_synthetic_geometry_meets_the_acceptance_targets(compose_config, registry, tmp_path, backend):
+    """Default synthetic scene (100 frames, 320x240), geometry only, 3 cm voxels."""
+    cfg = compose_config([f"volumetric={backend}", "mapping.progress_bar=false"])
+    assert cfg.volumetric.voxel_size == 0.03
+    result = MappingPipeline(cfg, registry).run(tmp_path)
+    mesh = result.metrics["mesh"]
+    assert mesh["f_score"] >= 0.90, mesh
+    assert mesh["accuracy_cm"] <= 2.5, mesh
+    assert mesh["threshold_cm"] == 5.0
+
+
+def test_output_directory_contract(compose_config, registry, tmp_path):
+    cfg = compose_config(["experiment=tiny"])
+    result = MappingPipeline(cfg, registry).run(tmp_path)
+    names = {p.name for p in tmp_path.iterdir()}
+    assert {"config.yaml", "mesh.ply", "timings.json", "metrics.json"} <= names
+    assert not any(n.startswith(".") for n in names)  # no temporary files left behind
+    mesh = trimesh.load(tmp_path / "mesh.ply")
+    assert len(mesh.faces) > 1000 and mesh.visual.vertex_colors.shape[1] == 4
+    timings = json.loads((tmp_path / "timings.json").read_text())
+    assert timings["frames"] == 30 and len(timings["per_frame"]["volumetric"]["per_frame_s"]) == 30
+    assert len(timings["per_frame"]["dataset"]["per_frame_s"]) == 30
+    assert timings["frames_per_second"] > 0 and "mesh_extraction" in timings["per_run_s"]
+    assert timings["memory"]["allocated_blocks"] > 0
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert set(metrics["mesh"]) >= {"accuracy_cm", "completion_cm", "completion_ratio", "precision", "f_score"}
+    assert metrics == json.loads(json.dumps(result.metrics))
+    assert "volumetric:" in (tmp_path / "config.yaml").read_text()
+
+
+def test_a_failing_write_leaves_the_previous_output_intact(tmp_path):
+    from omnimap_core.io import atomic_write, write_json
+
+    target = write_json(tmp_path / "metrics.json", {"old": 1})
+
+    def broken(tmp):
+        tmp.write_text("{ half")
+        raise OSError("disk full")
+
+    with pytest.raises(OSError, match="disk full"):
+        atomic_write(target, broken)
+    assert json.loads(target.read_text()) == {"old": 1}
+    assert [p.name for p in tmp_path.iterdir()] == ["metrics.json"]
+
+
+@pytest.mark.slow
+def test_real_sevenscenes_subset_maps_into_a_mesh(compose_config, registry, tmp_path):
+    root = shared_data("7scenes-redkitchen")
+    cfg = compose_config(["dataset=sevenscenes", f"dataset.root={root}", "mapping.progress_bar=false",
+                          "mapping.mesh_weight_threshold=1.0"])
+    result = MappingPipeline(cfg, registry).run(tmp_path)
+    mesh = trimesh.load(tmp_path / "mesh.ply")
+    assert len(mesh.faces) > 10_000
+    assert result.metrics["mesh"] is None  # 7-Scenes ships no GT mesh here
+    # the kitchen is a few metres across, in front of the first camera
+    extent = np.ptp(mesh.vertices, axis=0)
+    assert np.all(extent > 0.5) and np.all(extent < 10)
+    assert result.timings["frames"] == 40
