@@ -7,7 +7,7 @@ not a cell centre). The key of a world point p is therefore round(p / voxel_size
 The shared core (semantic fusion, Gaussian initialisation) addresses voxels by key only, so it
 works with any backend.
 
-Example with a tiny fake backend (the doctest runs under pytest --doctest-modules)::
+Example with a tiny fake backend (run as a doctest by tests/test_doctests.py)::
 
     >>> import numpy as np
     >>> class Fake(VolumetricBackend):
