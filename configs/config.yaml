@@ -17,10 +17,13 @@ defaults:
   - eval: default
   - experiment: null
 
-# null: Hydra's run directory (hydra.run.dir below; multirun: hydra.sweep.dir/<job number>)
+# null: Hydra's run directory (hydra.run.dir below; multirun: hydra.sweep.dir/<job number>).
+# `omnimap run output_dir=X` also moves Hydra's log and .hydra/ into X.
 output_dir: null
 
 hydra:
+  job:
+    name: omnimap           # log file: <output dir>/omnimap.log
   run:
     dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}
   sweep:

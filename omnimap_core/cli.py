@@ -17,7 +17,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 from .config import register_configs
-from .errors import OmniMapError
+from .errors import ConfigError, OmniMapError
 from .pipeline import MappingPipeline
 from .registry import DISABLED, STAGES, PluginRegistry
 
@@ -35,6 +35,18 @@ def run_app(cfg: DictConfig) -> None:
     except OmniMapError as exc:
         log.error("%s", exc)
         raise SystemExit(1) from None
+
+
+def route_output_dir(overrides: list[str]) -> list[str]:
+    """Send Hydra's own files (log, .hydra/) to ``output_dir`` too when the user names one."""
+    given = [o.split("=", 1)[1] for o in overrides if o.startswith("output_dir=")]
+    if not given or given[-1] in ("null", ""):
+        return overrides
+    if "-m" in overrides or "--multirun" in overrides:
+        raise ConfigError("output_dir: every job of a multirun needs its own directory; set hydra.sweep.dir instead")
+    if any(o.startswith("hydra.run.dir=") for o in overrides):
+        return overrides
+    return [*overrides, f"hydra.run.dir={given[-1]}"]
 
 
 def plugins_command(overrides: list[str]) -> int:
@@ -67,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
             return plugins_command(rest)
         if command == "run":
             register_configs(PluginRegistry())
-            sys.argv = ["omnimap run", *rest]
+            sys.argv = ["omnimap run", *route_output_dir(rest)]
             run_app()
             return 0
     except OmniMapError as exc:

@@ -33,7 +33,9 @@ def test_plugins_lists_stages_implementations_and_distributions(tmp_path):
 def test_run_writes_the_output_directory(tmp_path):
     out = omnimap("run", "experiment=tiny", f"output_dir={tmp_path / 'out'}", cwd=tmp_path)
     assert out.returncode == 0, out.stderr[-3000:]
-    assert {"mesh.ply", "config.yaml", "timings.json", "metrics.json"} <= {p.name for p in (tmp_path / "out").iterdir()}
+    written = {p.name for p in (tmp_path / "out").iterdir()}
+    assert {"mesh.ply", "config.yaml", "timings.json", "metrics.json", "omnimap.log", ".hydra"} <= written
+    assert not (tmp_path / "outputs").exists()  # Hydra's files follow output_dir
     assert json.loads((tmp_path / "out" / "metrics.json").read_text())["mesh"]["f_score"] > 0.8
 
 
