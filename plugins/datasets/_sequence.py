@@ -181,9 +181,9 @@ class FileSequenceSource(DatasetSource):
         """float64 [3, 3] intrinsics of the depth image (native resolution ``depth_shape``)."""
 
     @property
-    @abstractmethod
     def depth_scale(self) -> float:
-        """Raw 16-bit depth units per metre."""
+        """Raw 16-bit depth units per metre (every file source's config has ``depth_scale``)."""
+        return self.config.depth_scale
 
     def __len__(self) -> int:
         return len(self.records)

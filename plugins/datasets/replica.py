@@ -71,10 +71,6 @@ class ReplicaSource(FileSequenceSource):
         c = self.config
         return np.array([[c.fx, 0, c.cx], [0, c.fy, c.cy], [0, 0, 1]], dtype=np.float64)
 
-    @property
-    def depth_scale(self) -> float:
-        return self.config.depth_scale
-
 
 @hookimpl
 def omnimap_dataset_sources():

@@ -60,10 +60,6 @@ class SevenScenesSource(FileSequenceSource):
             raise DatasetError(f"{path}: not a pinhole intrinsic matrix: {K.tolist()}")
         return K
 
-    @property
-    def depth_scale(self) -> float:
-        return self.config.depth_scale
-
 
 @hookimpl
 def omnimap_dataset_sources():

@@ -138,10 +138,6 @@ class TUMSource(FileSequenceSource):
     def intrinsics(self, depth_shape):
         return self._K
 
-    @property
-    def depth_scale(self) -> float:
-        return self.config.depth_scale
-
 
 @hookimpl
 def omnimap_dataset_sources():
