@@ -6,8 +6,8 @@ work with it as with ``open3d_tsdf``. It follows the same conventions (voxel (i,
 truncation distance, running-average weights and colours, nearest-pixel lookup), so both backends
 produce near-identical maps; one parametrised test suite checks both.
 
-Blocks are found through a sorted table of packed 21-bit-per-axis block keys
-(``torch.searchsorted``), i.e. O(log n) vectorised lookups, never a scan over blocks. Meshes are
+Blocks are found through :class:`omnimap_core.keytable.KeyTable` (sorted packed keys,
+``torch.searchsorted``): O(log n) vectorised lookups, never a scan over blocks. Meshes are
 extracted chunk by chunk with scikit-image's marching cubes, keeping only triangles whose
 vertices lie on edges between two voxels of weight > threshold (strict, as Open3D).
 """
@@ -23,10 +23,8 @@ from skimage.measure import marching_cubes
 
 from omnimap_core.hookspecs import hookimpl
 from omnimap_core.interfaces import Frame, VolumetricBackend, VoxelUpdate, VoxelValues
+from omnimap_core.keytable import KeyTable, unique_keys
 from omnimap_core.registry import PluginSpec
-
-_BITS = 21
-_OFFSET = 1 << (_BITS - 1)
 
 
 @dataclass
@@ -45,59 +43,13 @@ class TorchTSDFConfig:
     mesh_chunk_blocks: int = 16
 
 
-def pack_keys(keys: torch.Tensor) -> torch.Tensor:
-    """int64 [N, 3] block keys in [-2^20, 2^20) -> int64 [N] unique codes."""
-    k = keys.long() + _OFFSET
-    return (k[:, 0] << (2 * _BITS)) | (k[:, 1] << _BITS) | k[:, 2]
-
-
-def unpack_keys(codes: torch.Tensor) -> torch.Tensor:
-    """Inverse of :func:`pack_keys`."""
-    mask = (1 << _BITS) - 1
-    return torch.stack([(codes >> (2 * _BITS)) & mask, (codes >> _BITS) & mask, codes & mask], dim=1) - _OFFSET
-
-
-class BlockTable:
-    """Sparse map from block key to a dense slot index."""
-
-    def __init__(self):
-        self.keys = torch.zeros((0, 3), dtype=torch.long)  # slot -> block key
-        self._sorted_codes = torch.zeros(0, dtype=torch.long)
-        self._sorted_slots = torch.zeros(0, dtype=torch.long)
-
-    def __len__(self) -> int:
-        return len(self.keys)
-
-    def find(self, keys: torch.Tensor) -> torch.Tensor:
-        """Slot of each block key [N, 3]; -1 where absent."""
-        if len(self.keys) == 0 or len(keys) == 0:
-            return torch.full((len(keys),), -1, dtype=torch.long)
-        codes = pack_keys(keys)
-        pos = torch.searchsorted(self._sorted_codes, codes).clamp(max=len(self._sorted_codes) - 1)
-        hit = self._sorted_codes[pos] == codes
-        return torch.where(hit, self._sorted_slots[pos], torch.full_like(pos, -1))
-
-    def insert(self, keys: torch.Tensor) -> tuple[torch.Tensor, int]:
-        """Slots of unique block keys [N, 3], allocating absent ones; returns (slots, number new)."""
-        slots = self.find(keys)
-        missing = slots < 0
-        n_new = int(missing.sum())
-        if n_new:
-            first_new = len(self.keys)
-            slots[missing] = torch.arange(first_new, first_new + n_new)
-            self.keys = torch.cat([self.keys, keys[missing].long()])
-            codes = pack_keys(self.keys)
-            self._sorted_codes, self._sorted_slots = torch.sort(codes)
-        return slots, n_new
-
-
 class TorchTSDF(VolumetricBackend):
     def __init__(self, config: TorchTSDFConfig):
         self.config = config
         self.voxel_size = float(config.voxel_size)
         self.block_resolution = int(config.block_resolution)
         self.truncation = config.trunc_voxel_multiplier * self.voxel_size
-        self.blocks = BlockTable()
+        self.blocks = KeyTable()
         n = self.block_resolution**3
         capacity = max(int(config.initial_blocks), 1)
         self.tsdf = torch.zeros((capacity, n))
@@ -131,7 +83,7 @@ class TorchTSDF(VolumetricBackend):
         points = points_cam.reshape(-1, 3) @ T[:3, :3].T + T[:3, 3]
         voxel = torch.floor(points / self.voxel_size + 0.5).long()
         blocks = torch.div(voxel, self.block_resolution, rounding_mode="floor")
-        return unpack_keys(torch.unique(pack_keys(blocks)))  # 1-D unique: ~100x faster than dim=0
+        return unique_keys(blocks)
 
     def integrate(self, frame: Frame) -> VoxelUpdate:
         frame.validate("volumetric:torch_tsdf")
@@ -197,7 +149,7 @@ class TorchTSDF(VolumetricBackend):
         n = len(self.blocks)
         parts = []
         if n:
-            chunks = unpack_keys(torch.unique(pack_keys(torch.div(self.blocks.keys, C, rounding_mode="floor"))))
+            chunks = unique_keys(torch.div(self.blocks.keys, C, rounding_mode="floor"))
             for chunk in chunks:
                 part = self._mesh_chunk(chunk, C, R, weight_threshold)
                 if part is not None:

@@ -1,0 +1,61 @@
+"""A sparse table from integer 3-D keys (voxel or block coordinates) to dense row indices.
+
+Keys are packed into one int64 (21 bits per axis, range [-2^20, 2^20)) and kept sorted, so a
+lookup is a vectorised binary search (``torch.searchsorted``), never a scan. Rows are assigned in
+insertion order and never move, so per-row attribute tensors can simply be appended to.
+"""
+
+from __future__ import annotations
+
+import torch
+
+BITS = 21
+OFFSET = 1 << (BITS - 1)
+
+
+def pack_keys(keys: torch.Tensor) -> torch.Tensor:
+    """int64 [N, 3] keys in [-2^20, 2^20) -> int64 [N] unique codes."""
+    k = keys.long() + OFFSET
+    return (k[:, 0] << (2 * BITS)) | (k[:, 1] << BITS) | k[:, 2]
+
+
+def unpack_keys(codes: torch.Tensor) -> torch.Tensor:
+    """Inverse of :func:`pack_keys`."""
+    mask = (1 << BITS) - 1
+    return torch.stack([(codes >> (2 * BITS)) & mask, (codes >> BITS) & mask, codes & mask], dim=1) - OFFSET
+
+
+def unique_keys(keys: torch.Tensor) -> torch.Tensor:
+    """Unique rows of int64 [N, 3] keys (through packed codes: ~100x faster than unique(dim=0))."""
+    return unpack_keys(torch.unique(pack_keys(keys)))
+
+
+class KeyTable:
+    def __init__(self):
+        self.keys = torch.zeros((0, 3), dtype=torch.long)  # row -> key
+        self._sorted_codes = torch.zeros(0, dtype=torch.long)
+        self._sorted_rows = torch.zeros(0, dtype=torch.long)
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def find(self, keys: torch.Tensor) -> torch.Tensor:
+        """Row of each key [N, 3]; -1 where absent."""
+        if len(self.keys) == 0 or len(keys) == 0:
+            return torch.full((len(keys),), -1, dtype=torch.long)
+        codes = pack_keys(keys)
+        pos = torch.searchsorted(self._sorted_codes, codes).clamp(max=len(self._sorted_codes) - 1)
+        hit = self._sorted_codes[pos] == codes
+        return torch.where(hit, self._sorted_rows[pos], torch.full_like(pos, -1))
+
+    def insert(self, keys: torch.Tensor) -> tuple[torch.Tensor, int]:
+        """Rows of *unique* keys [N, 3], appending absent ones; returns (rows, number new)."""
+        rows = self.find(keys)
+        missing = rows < 0
+        n_new = int(missing.sum())
+        if n_new:
+            first_new = len(self.keys)
+            rows[missing] = torch.arange(first_new, first_new + n_new)
+            self.keys = torch.cat([self.keys, keys[missing].long()])
+            self._sorted_codes, self._sorted_rows = torch.sort(pack_keys(self.keys))
+        return rows, n_new
