@@ -1,0 +1,57 @@
+"""The embedding codebook B: one fused caption embedding per instance (Algorithm 2)."""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+
+import numpy as np
+import torch
+
+from .equations import codebook_update, embedding_similarity
+
+
+class Codebook:
+    """Instance ids are 1, 2, 3, ... in creation order; row γ-1 holds instance γ."""
+
+    #: weight W of a new instance's first feature (it is the only evidence: A = R = 1)
+    INITIAL_WEIGHT = 1.0
+
+    def __init__(self, dim: int):
+        self.dim = dim
+        self.embeddings = torch.zeros((0, dim), dtype=torch.float64)
+        self.weights: list[float] = []
+        self.captions: list[Counter] = []
+        self.observations: list[int] = []
+
+    def __len__(self) -> int:
+        return len(self.weights)
+
+    def add(self, embedding: torch.Tensor, caption: str) -> int:
+        """Create an instance initialised with f^k (Algorithm 1's new-instance branch); return its id."""
+        self.embeddings = torch.cat([self.embeddings, embedding.double()[None]])
+        self.weights.append(self.INITIAL_WEIGHT)
+        self.captions.append(Counter([caption]))
+        self.observations.append(1)
+        return len(self.weights)
+
+    def update(self, instance_id: int, embedding: torch.Tensor, credibility_w: float, caption: str) -> None:
+        i = instance_id - 1
+        self.embeddings[i], self.weights[i] = codebook_update(self.embeddings[i], self.weights[i], embedding.double(), credibility_w)
+        self.captions[i][caption] += 1
+        self.observations[i] += 1
+
+    def similarity(self, embedding: torch.Tensor) -> torch.Tensor:
+        """S_emb for every instance, float64 [G + 1] indexed by id (index 0 unused, 0)."""
+        return torch.cat([torch.zeros(1, dtype=torch.float64), embedding_similarity(self.embeddings, embedding)])
+
+    def state(self) -> dict[str, np.ndarray]:
+        """Arrays for ``codebook.npz``."""
+        return {
+            "instance_ids": np.arange(1, len(self) + 1, dtype=np.int64),
+            "embeddings": self.embeddings.float().numpy(),
+            "weights": np.asarray(self.weights, np.float64),
+            "observations": np.asarray(self.observations, np.int64),
+            # JSON object per instance: caption -> times seen, most frequent first
+            "captions": np.array([json.dumps(dict(caps.most_common())) for caps in self.captions], dtype=str),
+        }

@@ -1,0 +1,149 @@
+"""The fusion equations and the counting sensor model against hand-computed cases."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from omnimap_core.interfaces import InstanceMask
+from omnimap_core.semantics.codebook import Codebook
+from omnimap_core.semantics.equations import (
+    association_score,
+    codebook_update,
+    credibility,
+    embedding_similarity,
+    geometric_similarity,
+    visibility_ratio,
+)
+from omnimap_core.semantics.fusion import FusionConfig, InstanceFusion
+from omnimap_core.semantics.instance_voxels import InstanceVoxelMap
+
+from .test_volumetric_backends import plane_frame
+
+
+def test_geometric_similarity_is_the_mean_theta_over_the_region():
+    ids = torch.tensor([[1, 2, -1], [2, -1, -1], [-1, -1, -1]])  # third voxel: never labelled
+    theta = torch.tensor([[0.75, 0.25, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]], dtype=torch.float64)
+    s = geometric_similarity(ids, theta, num_instances=3)
+    np.testing.assert_allclose(s.numpy(), [0.0, 0.25, 1.25 / 3, 0.0])
+
+
+def test_embedding_similarity_and_score():
+    book = torch.tensor([[1.0, 0.0], [0.0, 2.0], [1.0, 1.0]])
+    np.testing.assert_allclose(embedding_similarity(book, torch.tensor([3.0, 0.0])).numpy(), [1.0, 0.0, np.sqrt(0.5)])
+    assert association_score(torch.tensor(0.5), torch.tensor(0.9), 0.8, 0.2).item() == pytest.approx(0.58)
+
+
+def test_visibility_ratio_and_credibility():
+    assert visibility_ratio(30, 120) == 0.25
+    assert visibility_ratio(200, 100) == 1.0  # clipped
+    assert visibility_ratio(10, 0) == 1.0  # an instance without voxels yet
+    assert credibility(0.58, 0.25) == pytest.approx(0.145)
+
+
+def test_codebook_update_is_a_credibility_weighted_mean():
+    f, W = codebook_update(torch.tensor([1.0, 0.0]), 2.0, torch.tensor([0.0, 1.0]), 0.5)
+    np.testing.assert_allclose(f.numpy(), [0.8, 0.2])
+    assert W == 2.5
+    book = Codebook(dim=2)
+    gid = book.add(torch.tensor([1.0, 0.0]), "a chair")
+    book.update(gid, torch.tensor([0.0, 1.0]), 1.0, "a red chair")
+    np.testing.assert_allclose(book.embeddings[0].numpy(), [0.5, 0.5])
+    assert book.weights == [2.0] and book.observations == [2]
+    assert set(book.captions[0]) == {"a chair", "a red chair"}
+
+
+def keys(*rows):
+    return torch.tensor(rows, dtype=torch.long)
+
+
+class TestCountingSensorModel:
+    def test_counts_and_theta(self):
+        m = InstanceVoxelMap(slots=3)
+        k = keys([1, 2, 3])
+        for instance_id in (1, 1, 2, 1, 2, 1, 1):
+            m.observe(k, instance_id)
+        ids, theta = m.theta(k)
+        assert ids[0].tolist() == [1, 2, -1]
+        np.testing.assert_allclose(theta[0].numpy(), [5 / 7, 2 / 7, 0])
+        _, label, confidence = m.labels()
+        assert label.tolist() == [1] and confidence.item() == pytest.approx(5 / 7)
+
+    def test_overflow_slot_policy(self):
+        m = InstanceVoxelMap(slots=2)
+        k = keys([0, 0, 0])
+        for instance_id in (1, 1, 1, 2):
+            m.observe(k, instance_id)
+        m.observe(k, 3)  # slots full; id 2 has a single count: replaced, its count goes to overflow
+        ids, theta = m.theta(k)
+        assert ids[0].tolist() == [1, 3] and m.overflow.tolist() == [1]
+        np.testing.assert_allclose(theta[0].numpy(), [3 / 5, 1 / 5])
+        m.observe(k, 3)  # now both slots hold > 1 ...
+        m.observe(k, 4)  # ... so a new id only adds to overflow
+        ids, theta = m.theta(k)
+        assert ids[0].tolist() == [1, 3] and m.overflow.tolist() == [2]
+        np.testing.assert_allclose(theta[0].numpy(), [3 / 7, 2 / 7])
+        assert int(m.counts.sum() + m.overflow.sum()) == 7  # Σα = number of observations
+
+    def test_counts_do_not_saturate(self):
+        m = InstanceVoxelMap()
+        k = keys([5, 5, 5], [6, 6, 6])
+        for _ in range(300):
+            m.observe(k, 1)
+        m.observe(k[:1], 2)
+        assert m.counts[:, 0].tolist() == [300, 300]
+        _, theta = m.theta(k)
+        assert theta[0, 0].item() == pytest.approx(300 / 301)
+
+    def test_unknown_voxels_have_no_instance(self):
+        ids, theta = InstanceVoxelMap().theta(keys([9, 9, 9]))
+        assert (ids == -1).all() and (theta == 0).all()
+
+    def test_voxels_per_instance(self):
+        m = InstanceVoxelMap()
+        m.observe(keys([0, 0, 0], [1, 0, 0], [2, 0, 0]), 1)
+        m.observe(keys([2, 0, 0]), 2)
+        m.observe(keys([2, 0, 0]), 2)
+        assert m.voxels_per_instance(2).tolist() == [0, 2, 1]
+
+
+def unit(v):
+    v = np.asarray(v, np.float32)
+    return v / np.linalg.norm(v)
+
+
+@pytest.mark.parametrize("strategy", ["probabilistic", "iou"])
+def test_fusion_associates_repeated_observations_and_separates_new_ones(registry, strategy):
+    volume = registry.build("volumetric", {"name": "open3d_tsdf"})
+    frame = plane_frame()
+    volume.integrate(frame)
+    left = np.zeros((60, 80), bool)
+    left[:, :40] = True
+    chair, table = unit([1, 0, 0]), unit([0, 1, 0])
+    fusion = InstanceFusion(FusionConfig(strategy=strategy), embedding_dim=3)
+    first = fusion.integrate(frame, [InstanceMask(left, "chair", embedding=chair), InstanceMask(~left, "table", embedding=table)], volume)
+    assert [a.instance_id for a in first] == [1, 2] and all(a.is_new for a in first)
+    again = fusion.integrate(frame, [InstanceMask(~left, "a table", embedding=table), InstanceMask(left, "chair", embedding=chair)], volume)
+    assert [a.instance_id for a in again] == [2, 1] and not any(a.is_new for a in again)
+    # S_geo = 1 for the probabilistic map (every voxel only ever saw id 2), IoU = 1 for the baseline
+    assert again[0].score == pytest.approx(0.8 * 1.0 + 0.2 * 1.0)
+    assert len(fusion.codebook) == 2 and fusion.codebook.observations == [2, 2]
+
+
+def test_probabilistic_association_survives_a_one_off_mislabel(registry):
+    """A mask merging both halves once (under-segmentation) does not erase the two instances."""
+    volume = registry.build("volumetric", {"name": "open3d_tsdf"})
+    frame = plane_frame()
+    volume.integrate(frame)
+    left = np.zeros((60, 80), bool)
+    left[:, :40] = True
+    a, b = unit([1, 0, 0]), unit([0, 1, 0])
+    fusion = InstanceFusion(FusionConfig(), embedding_dim=3)
+    for _ in range(3):
+        fusion.integrate(frame, [InstanceMask(left, "a", embedding=a), InstanceMask(~left, "b", embedding=b)], volume)
+    merged = fusion.integrate(frame, [InstanceMask(np.ones_like(left), "a", embedding=a)], volume)
+    assert merged[0].instance_id == 1 and not merged[0].is_new  # S_geo ≈ 0.5 · 0.8 + 0.2 > 0.4
+    keys_, labels, _ = fusion.voxels.labels()
+    x = keys_[:, 0].numpy() * 0.03
+    assert set(labels[x > 0.3].tolist()) == {2}  # right half keeps id 2: counts 3 vs 1
