@@ -13,6 +13,7 @@ defaults:
   - volumetric: open3d_tsdf
   - gaussians: none
   - camera: identity
+  - fusion: probabilistic
   - mapping: default
   - eval: default
   - experiment: null

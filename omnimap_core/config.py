@@ -13,13 +13,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from importlib import resources
-from typing import Any, Optional
+from typing import Any, List, Optional
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from .errors import ConfigError
 from .registry import DISABLED, STAGES, PluginRegistry
+from .semantics.fusion import FusionConfig
 
 
 @dataclass
@@ -36,6 +37,23 @@ class MappingConfig:
 
 
 @dataclass
+class FusionSettings(FusionConfig):
+    """Instance fusion (the paper's probabilistic voxel reconstructor) and its cadence."""
+
+    #: run the 2-D front end and the fusion every N-th frame. The official implementation uses
+    #: 20 on Replica's 2000-frame sequences; 5 gives every object of the 100-frame synthetic turn
+    #: several looks.
+    instance_skip: int = 5
+    #: instances kept at export: at least this many observations (official 3) ...
+    min_observations: int = 3
+    #: ... and at least this many voxels (official 15)
+    min_voxels: int = 15
+    #: edge erosion of masks (official: 5x5 kernel) and the smallest mask kept, pixels
+    mask_erosion_px: int = 5
+    min_mask_area: int = 100
+
+
+@dataclass
 class EvalConfig:
     """Evaluation done at the end of ``omnimap run`` when the dataset has ground truth."""
 
@@ -46,6 +64,11 @@ class EvalConfig:
     #: points sampled on the predicted mesh for accuracy and precision
     mesh_samples: int = 200_000
     seed: int = 0
+    #: GT classes left out of the semantic metrics (the front end targets foreground objects);
+    #: they remain candidate labels for map points
+    semantic_exclude: List[str] = field(default_factory=lambda: ["unlabeled", "wall", "floor", "ceiling"])
+    #: GT points take the label of their k nearest map points (1: ConceptGraphs; 5: HOV-SG's vote)
+    label_transfer_k: int = 1
 
 
 @dataclass
@@ -58,6 +81,7 @@ class OmniMapConfig:
     gaussians: Any = None
     camera: Any = None
     mapping: MappingConfig = field(default_factory=MappingConfig)
+    fusion: FusionSettings = field(default_factory=FusionSettings)
     eval: EvalConfig = field(default_factory=EvalConfig)
     #: where outputs go; null = Hydra's run directory (outputs/<date>/<time>)
     output_dir: Optional[str] = None

@@ -8,6 +8,8 @@ import tempfile
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
+
 
 def atomic_write(path: Path, write: Callable[[Path], None]) -> Path:
     """Call ``write(tmp_path)`` for a temporary file next to ``path``, then rename it into place.
@@ -40,3 +42,39 @@ def write_json(path: Path, data) -> Path:
 
 def write_text(path: Path, text: str) -> Path:
     return atomic_write(path, lambda tmp: tmp.write_text(text))
+
+
+_PLY_TYPES = {np.dtype(np.float32): "float", np.dtype(np.float64): "double", np.dtype(np.int32): "int",
+              np.dtype(np.uint8): "uchar", np.dtype(np.int64): None}
+
+
+def write_ply_vertices(path: Path, properties: dict[str, np.ndarray]) -> Path:
+    """A binary little-endian PLY with one ``vertex`` element and the given per-vertex properties.
+
+    Property order is the dict's order; arrays are [N] of float32 / float64 / int32 / uint8.
+    """
+    columns = list(properties.items())
+    n = len(columns[0][1]) if columns else 0
+    dtype = []
+    for name, values in columns:
+        kind = _PLY_TYPES.get(np.asarray(values).dtype)
+        if kind is None or len(values) != n:
+            raise ValueError(f"PLY property {name}: need [N={n}] float32/float64/int32/uint8, got {np.asarray(values).dtype} {np.shape(values)}")
+        dtype.append((name, np.asarray(values).dtype.newbyteorder("<")))
+    table = np.empty(n, dtype=dtype)
+    for name, values in columns:
+        table[name] = values
+    header = "ply\nformat binary_little_endian 1.0\n" + f"element vertex {n}\n"
+    header += "".join(f"property {_PLY_TYPES[np.asarray(v).dtype]} {name}\n" for name, v in columns) + "end_header\n"
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as f:
+            f.write(header.encode("ascii"))
+            f.write(table.tobytes())
+
+    return atomic_write(path, write)
+
+
+def write_npz(path: Path, arrays: dict[str, np.ndarray]) -> Path:
+    """Uncompressed .npz (no pickled objects: readers use ``np.load(..., allow_pickle=False)``)."""
+    return atomic_write(path, lambda tmp: np.savez(tmp, **arrays))

@@ -8,7 +8,9 @@ Output directory (a public contract; see README "Outputs"):
     mesh.ply       TSDF mesh with vertex colours
     timings.json   per-stage seconds per frame, frames/s, per-run steps
     metrics.json   mesh accuracy / completion (cm), completion ratio, precision and F-score
-                   against the GT surface seen by the cameras (null without GT)
+                   against the GT surface seen by the cameras (null without GT); with a semantic
+                   front end also zero-shot segmentation mIoU / fIoU / mAcc / fAcc
+    instances.ply, instances.npz, codebook.npz   the instance map (with a semantic front end)
 """
 
 from __future__ import annotations
@@ -18,29 +20,35 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from .config import validate
 from .errors import ConfigError
-from .interfaces import DatasetSource, VolumetricBackend
+from .interfaces import DatasetSource, SceneGroundTruth, VolumetricBackend
 from .io import atomic_write, write_json, write_text
 from .metrics import mesh_metrics
 from .registry import DISABLED, PluginRegistry
+from .semantics.evaluation import classify_instances, confusion_matrix, segmentation_metrics, transfer_labels
+from .semantics.export import exported_instances, labelled_voxels, write_instance_map
+from .semantics.fusion import InstanceFusion
+from .semantics.masks import postprocess_masks
 from .timing import StageTimer
 
 log = logging.getLogger(__name__)
 
-#: stages whose fusion into the map lands with later issues (semantics, Gaussians)
-NOT_YET_CONSUMED = ("detector", "segmenter", "encoder", "gaussians")
+#: stages whose fusion into the map lands with a later issue (the Gaussian field)
+NOT_YET_CONSUMED = ("gaussians",)
 
 
 @dataclass
 class SceneMap:
-    """The map state, addressable by component; grows with the semantics and Gaussian stages."""
+    """The map state, addressable by component; grows with the Gaussian stage."""
 
     volume: VolumetricBackend
+    instances: InstanceFusion | None = None  # voxel instance tuples + codebook
     frames_integrated: int = 0
     new_voxels_per_frame: list[int] = field(default_factory=list)
 
@@ -69,12 +77,26 @@ class MappingPipeline:
         self.dataset: DatasetSource = self.registry.build("dataset", cfg.dataset)
         self.volume: VolumetricBackend = self.registry.build("volumetric", cfg.volumetric)
         self.camera = self.registry.build("camera", cfg.camera)
+        self.detector = self.registry.build("detector", cfg.detector)
+        self.segmenter = self.registry.build("segmenter", cfg.segmenter)
+        self.encoder = self.registry.build("encoder", cfg.encoder)
+        if self.segmenter is not None:
+            if self.encoder is None:
+                raise ConfigError("encoder: the segmenter's captions need a text encoder; set encoder=sbert")
+            if self.segmenter.needs_detections and self.detector is None:
+                raise ConfigError(f"detector: segmenter '{cfg.segmenter.name}' is prompted by boxes; choose a detector")
+            self.segmenter.bind_dataset(self.dataset.class_names)
+        elif self.detector is not None:
+            raise ConfigError("segmenter: a detector alone does not reach the map; choose a segmenter or set detector=none")
 
     def run(self, output_dir: str | Path) -> RunResult:
         output_dir = Path(output_dir)
         output_dir.mkdir(parents=True, exist_ok=True)
         write_text(output_dir / "config.yaml", OmegaConf.to_yaml(self.cfg, resolve=True))
-        scene = SceneMap(volume=self.volume)
+        fusion = None
+        if self.segmenter is not None:
+            fusion = InstanceFusion(self.cfg.fusion, self.encoder.dim)
+        scene = SceneMap(volume=self.volume, instances=fusion)
         timer = StageTimer()
         dataset_stage = f"dataset:{self.plugins['dataset'][0]}"
         start = time.perf_counter()
@@ -91,6 +113,8 @@ class MappingPipeline:
                     update = self.volume.integrate(frame)
                 scene.frames_integrated += 1
                 scene.new_voxels_per_frame.append(len(update.new_voxel_keys))
+                if fusion is not None and frame.index % self.cfg.fusion.instance_skip == 0:
+                    self.fuse_semantics(frame, fusion, timer)
                 bar.update(1)
         mapping_seconds = time.perf_counter() - start
         log.info("mapped %d frames in %.1f s (%.2f frames/s)", scene.frames_integrated, mapping_seconds,
@@ -101,18 +125,63 @@ class MappingPipeline:
         atomic_write(output_dir / "mesh.ply", lambda tmp: mesh.export(tmp, file_type="ply"))
         log.info("mesh: %d vertices, %d triangles -> %s", len(mesh.vertices), len(mesh.faces), output_dir / "mesh.ply")
 
+        keep = None
+        if fusion is not None:
+            keep = exported_instances(fusion, self.cfg.fusion.min_observations, self.cfg.fusion.min_voxels)
+            write_instance_map(output_dir, fusion, self.volume.voxel_size, keep)
+            log.info("instances: %d fused, %d exported", len(fusion.codebook), len(keep))
+
         metrics = {"dataset": self.plugins["dataset"][0], "frames": scene.frames_integrated, "mesh": None}
         if self.cfg.eval.enabled:
             with timer.run_once("evaluation"):
-                metrics.update(self.evaluate(mesh))
+                gt = self.dataset.ground_truth()
+                metrics.update(self.evaluate(mesh, gt))
+                if fusion is not None:
+                    metrics["semantics"] = self.evaluate_semantics(fusion, keep, gt)
         timings = timer.summary(scene.frames_integrated, mapping_seconds)
         timings["memory"] = self.volume.memory_stats()
         write_json(output_dir / "timings.json", timings)
         write_json(output_dir / "metrics.json", metrics)
         return RunResult(output_dir, scene, timings, metrics)
 
-    def evaluate(self, mesh) -> dict:
-        gt = self.dataset.ground_truth()
+    def fuse_semantics(self, frame, fusion: InstanceFusion, timer: StageTimer) -> None:
+        stage = f"segmenter:{self.plugins['segmenter'][0]}"
+        with timer.frame("segmenter"):
+            detections = [d.validate(f"detector:{self.plugins['detector'][0]}") for d in self.detector.detect(frame)] if self.detector else []
+            masks = [m.validate(stage, frame.height, frame.width) for m in self.segmenter.segment(frame, detections)]
+            masks = postprocess_masks(masks, self.cfg.fusion.mask_erosion_px, self.cfg.fusion.min_mask_area)
+        with timer.frame("encoder"):
+            embeddings = self.encoder.encode([m.caption for m in masks])
+            for mask, embedding in zip(masks, embeddings):
+                mask.embedding = embedding
+        with timer.frame("fusion"):
+            fusion.integrate(frame, masks, self.volume)
+
+    def evaluate_semantics(self, fusion: InstanceFusion, keep: np.ndarray, gt: SceneGroundTruth | None) -> dict | None:
+        if gt is None or not gt.class_names:
+            return None
+        candidates = {cid: name for cid, name in sorted(gt.class_names.items()) if name != "unlabeled"}
+        names = list(candidates.values())
+        column = {cid: i for i, cid in enumerate(candidates)}
+        evaluated = [cid for cid, name in candidates.items() if name not in self.cfg.eval.semantic_exclude]
+        centres, ids, _ = labelled_voxels(fusion, self.volume.voxel_size, keep)
+        instance_class = np.full(len(fusion.codebook) + 1, -1, np.int64)
+        if len(keep):
+            instance_class[keep] = classify_instances(fusion.codebook.embeddings[keep - 1].numpy(), self.encoder.encode(names))
+        points = gt.visible & np.isin(gt.point_class_ids, evaluated)
+        predicted = transfer_labels(centres, instance_class[ids], gt.surface_points[points], self.cfg.eval.label_transfer_k)
+        truth = np.array([column[c] for c in gt.point_class_ids[points]], np.int64)
+        confusion = confusion_matrix(truth, predicted, len(names))
+        result = segmentation_metrics(confusion, np.bincount(truth, minlength=len(names)))
+        tp, support, pred = np.diag(confusion), np.bincount(truth, minlength=len(names)), confusion.sum(axis=0)
+        result["per_class_iou"] = {names[column[c]]: float(tp[column[c]] / max(support[column[c]] + pred[column[c]] - tp[column[c]], 1))
+                                   for c in evaluated if support[column[c]] > 0}
+        result["instances_exported"] = int(len(keep))
+        log.info("semantics (%s): mIoU %.1f %%, fIoU %.1f %%, mAcc %.1f %%, fAcc %.1f %%", ", ".join(
+            candidates[c] for c in evaluated), 100 * result["mIoU"], 100 * result["fIoU"], 100 * result["mAcc"], 100 * result["fAcc"])
+        return result
+
+    def evaluate(self, mesh, gt: SceneGroundTruth | None) -> dict:
         if gt is None:
             return {"mesh": None, "mesh_reason": "the dataset provides no ground truth"}
         visible = gt.surface_points[gt.visible]

@@ -162,24 +162,51 @@ def test_optional_stages_switch_off(compose_config, registry):
     assert parsed["camera"] == ("none", None)
 
 
-def test_stage_the_pipeline_cannot_consume_yet_is_refused(compose_config):
+class FakeFrontEndPlugin:
+    """A detector and a Gaussian optimiser that do nothing, to test how the pipeline wires stages."""
+
+    @hookimpl
+    def omnimap_detectors(self):
+        from omnimap_core.interfaces import Detector
+
+        class Fake(Detector):
+            def __init__(self, config):
+                pass
+
+            def detect(self, frame):
+                return []
+
+        return [PluginSpec("fake_detector", Fake, EmptyConfig)]
+
+    @hookimpl
+    def omnimap_gaussian_optimizers(self):
+        from omnimap_core.interfaces import GaussianOptimizer
+
+        class Fake(GaussianOptimizer):
+            def __init__(self, config):
+                pass
+
+            def step(self, frame, volume, camera):
+                pass
+
+            def save(self, output_dir):
+                return []
+
+        return [PluginSpec("fake_gaussians", Fake, EmptyConfig)]
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (["gaussians.name=fake_gaussians"], "gaussians: 'fake_gaussians' is configured, but this version"),
+        (["detector.name=fake_detector"], "segmenter: a detector alone does not reach the map"),
+        (["segmenter=dataset_masks"], "encoder: the segmenter's captions need a text encoder"),
+    ],
+)
+def test_pipeline_refuses_stage_combinations_it_cannot_wire(compose_config, overrides, message):
     from omnimap_core.pipeline import MappingPipeline
 
-    class FakeDetectorPlugin:
-        @hookimpl
-        def omnimap_detectors(self):
-            from omnimap_core.interfaces import Detector
-
-            class Fake(Detector):
-                def __init__(self, config):
-                    pass
-
-                def detect(self, frame):
-                    return []
-
-            return [PluginSpec("fake_detector", Fake, EmptyConfig)]
-
-    reg = PluginRegistry(extra_plugins=(FakeDetectorPlugin(),))
-    cfg = compose_config(["experiment=tiny", "detector.name=fake_detector"])
-    with pytest.raises(ConfigError, match="detector: 'fake_detector' is configured, but this version"):
+    reg = PluginRegistry(extra_plugins=(FakeFrontEndPlugin(),))
+    cfg = compose_config(["experiment=tiny", *overrides])
+    with pytest.raises(ConfigError, match=message):
         MappingPipeline(cfg, reg)

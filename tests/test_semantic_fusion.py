@@ -147,3 +147,28 @@ def test_probabilistic_association_survives_a_one_off_mislabel(registry):
     keys_, labels, _ = fusion.voxels.labels()
     x = keys_[:, 0].numpy() * 0.03
     assert set(labels[x > 0.3].tolist()) == {2}  # right half keeps id 2: counts 3 vs 1
+
+
+def test_segmentation_metrics_of_a_known_confusion_matrix():
+    from omnimap_core.semantics.evaluation import confusion_matrix, segmentation_metrics
+
+    gt = np.array([0, 0, 0, 0, 1, 1, 2, 2, 2, 2])
+    pred = np.array([0, 0, 0, 1, 1, 1, 2, 2, 0, -1])  # one unassigned point of class 2
+    matrix = confusion_matrix(gt, pred, 3)
+    assert matrix.tolist() == [[3, 1, 0], [0, 2, 0], [1, 0, 2]]
+    m = segmentation_metrics(matrix, gt_counts=np.bincount(gt))
+    iou = [3 / (4 + 4 - 3), 2 / (2 + 3 - 2), 2 / (4 + 2 - 2)]
+    acc = [3 / 4, 2 / 2, 2 / 4]
+    freq = [0.4, 0.2, 0.4]
+    assert m["mIoU"] == pytest.approx(np.mean(iou)) and m["fIoU"] == pytest.approx(np.dot(freq, iou))
+    assert m["mAcc"] == pytest.approx(np.mean(acc)) and m["fAcc"] == pytest.approx(np.dot(freq, acc))
+
+
+def test_label_transfer_nearest_and_vote():
+    from omnimap_core.semantics.evaluation import transfer_labels
+
+    map_points = np.array([[0.0, 0, 0], [1.0, 0, 0], [1.1, 0, 0], [1.2, 0, 0]])
+    labels = np.array([5, 7, 8, 8])
+    gt = np.array([[0.1, 0, 0], [1.05, 0, 0]])
+    assert transfer_labels(map_points, labels, gt).tolist() == [5, 7]
+    assert transfer_labels(map_points, labels, gt, k=3)[1] == 8

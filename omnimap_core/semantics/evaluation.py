@@ -1,0 +1,56 @@
+"""Zero-shot semantic segmentation metrics (ConceptGraphs' protocol).
+
+Each map point (labelled voxel centre) takes the class whose text embedding is most similar to its
+instance's codebook embedding; GT points take the prediction of their nearest map point (or a
+``k``-NN majority vote, HOV-SG's variant); the confusion matrix over the evaluated classes gives
+mIoU, fIoU (IoU weighted by GT frequency), mAcc (mean per-class recall) and fAcc (recall
+weighted by frequency, i.e. overall accuracy).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+
+def classify_instances(instance_embeddings: np.ndarray, class_embeddings: np.ndarray) -> np.ndarray:
+    """Index of the most similar class for each instance: cosine of [G, D] vs [C, D] -> [G]."""
+    a = instance_embeddings / np.linalg.norm(instance_embeddings, axis=1, keepdims=True).clip(min=1e-12)
+    b = class_embeddings / np.linalg.norm(class_embeddings, axis=1, keepdims=True).clip(min=1e-12)
+    return np.argmax(a @ b.T, axis=1)
+
+
+def transfer_labels(map_points: np.ndarray, map_labels: np.ndarray, gt_points: np.ndarray, k: int = 1) -> np.ndarray:
+    """Label of each GT point from its nearest map point (k = 1) or the majority of its k nearest."""
+    if len(map_points) == 0:
+        return np.full(len(gt_points), -1, np.int64)
+    _, index = cKDTree(map_points).query(gt_points, k=k)
+    if k == 1:
+        return map_labels[index]
+    votes = map_labels[index]  # [N, k]
+    return np.array([np.bincount(v[v >= 0]).argmax() if (v >= 0).any() else -1 for v in votes])
+
+
+def confusion_matrix(gt: np.ndarray, predicted: np.ndarray, num_classes: int) -> np.ndarray:
+    """[C, C] counts, rows = GT class, columns = predicted class; predictions outside 0..C-1 count in no column."""
+    valid = (predicted >= 0) & (predicted < num_classes)
+    matrix = np.zeros((num_classes, num_classes), np.int64)
+    np.add.at(matrix, (gt[valid], predicted[valid]), 1)
+    return matrix
+
+
+def segmentation_metrics(confusion: np.ndarray, gt_counts: np.ndarray | None = None) -> dict[str, float]:
+    """mIoU, fIoU, mAcc, fAcc over the classes present in the GT (rows with points).
+
+    ``gt_counts`` [C]: GT points per class including those with no valid prediction (which count as
+    false negatives); defaults to the row sums.
+    """
+    tp = np.diag(confusion).astype(np.float64)
+    support = confusion.sum(axis=1).astype(np.float64) if gt_counts is None else gt_counts.astype(np.float64)
+    predicted = confusion.sum(axis=0).astype(np.float64)
+    present = support > 0
+    iou = tp[present] / (support[present] + predicted[present] - tp[present])
+    acc = tp[present] / support[present]
+    freq = support[present] / support[present].sum()
+    return {"mIoU": float(iou.mean()), "fIoU": float((freq * iou).sum()),
+            "mAcc": float(acc.mean()), "fAcc": float((freq * acc).sum()), "classes": int(present.sum())}

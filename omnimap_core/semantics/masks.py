@@ -1,0 +1,31 @@
+"""Mask post-processing of the 2-D front end (paper, "Open-set Instance Detection and Segmentation").
+
+Overlaps are resolved with smaller masks taking priority over larger ones (a cup on a table keeps
+its pixels), edges are eroded (the official implementation uses a 5x5 kernel) so that mixed
+boundary pixels do not reach the map, and masks left with fewer than ``min_area`` pixels are dropped.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from ..interfaces import InstanceMask
+
+
+def postprocess_masks(masks: list[InstanceMask], erosion_px: int = 5, min_area: int = 100) -> list[InstanceMask]:
+    if not masks:
+        return []
+    order = np.argsort([int(m.mask.sum()) for m in masks], kind="stable")
+    taken = np.zeros_like(masks[0].mask, dtype=bool)
+    kernel = np.ones((erosion_px, erosion_px), np.uint8) if erosion_px > 1 else None
+    kept: list[tuple[int, InstanceMask]] = []
+    for i in order:
+        m = masks[i]
+        own = m.mask & ~taken
+        taken |= m.mask
+        if kernel is not None:
+            own = cv2.erode(own.astype(np.uint8), kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
+        if own.sum() >= min_area:
+            kept.append((int(i), InstanceMask(own, m.caption, m.score, m.embedding)))
+    return [m for _, m in sorted(kept, key=lambda t: t[0])]  # back in the front end's order
