@@ -73,3 +73,37 @@ def test_real_sevenscenes_subset_maps_into_a_mesh(compose_config, registry, tmp_
     extent = np.ptp(mesh.vertices, axis=0)
     assert np.all(extent > 0.5) and np.all(extent < 10)
     assert result.timings["frames"] == 40
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("preset, target", [("clean_masks", 0.70), ("semantic", 0.55)])
+def test_semantic_mapping_meets_the_acceptance_targets(compose_config, registry, tmp_path, preset, target):
+    """Foreground zero-shot segmentation on the synthetic scene with GT masks, clean and noisy."""
+    cfg = compose_config([f"experiment={preset}", "mapping.progress_bar=false"])
+    result = MappingPipeline(cfg, registry).run(tmp_path)
+    semantics = result.metrics["semantics"]
+    assert semantics["mIoU"] >= target, semantics
+    assert semantics["classes"] == 6  # table, chair, cabinet, ball, lamp, box
+    assert result.metrics["mesh"]["f_score"] >= 0.9
+
+
+def test_instance_map_files(compose_config, registry, tmp_path):
+    cfg = compose_config(["experiment=tiny", "segmenter=dataset_masks", "encoder=sbert", "fusion.instance_skip=3"])
+    result = MappingPipeline(cfg, registry).run(tmp_path)
+    fusion = result.map.instances
+    cloud = trimesh.load(tmp_path / "instances.ply")
+    vertex = cloud.metadata["_ply_raw"]["vertex"]["data"]
+    assert [n for n in vertex.dtype.names] == ["x", "y", "z", "red", "green", "blue", "instance", "confidence"]
+    assert vertex["instance"].dtype == np.int32 and vertex["confidence"].dtype == np.float32
+    exported = set(np.unique(vertex["instance"]).tolist())
+    state = np.load(tmp_path / "instances.npz", allow_pickle=False)
+    assert exported == set(state["exported_instance_ids"].tolist()) and len(exported) >= 5
+    assert state["slot_ids"].shape == state["slot_counts"].shape == (len(state["voxel_keys"]), 3)
+    np.testing.assert_allclose(state["voxel_centers"], state["voxel_keys"] * 0.03)
+    assert ((0 < vertex["confidence"]) & (vertex["confidence"] <= 1)).all()
+    book = np.load(tmp_path / "codebook.npz", allow_pickle=False)
+    assert book["embeddings"].shape == (len(fusion.codebook), 384)
+    assert list(book["instance_ids"]) == list(range(1, len(fusion.codebook) + 1))
+    captions = [json.loads(c) for c in book["captions"]]
+    assert all(sum(c.values()) == n for c, n in zip(captions, book["observations"]))
+    assert "semantics" in result.metrics and "segmenter" in result.timings["per_frame"]

@@ -1,0 +1,117 @@
+"""The dataset-mask front end, mask post-processing and the SBERT encoder."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from omnimap_core.errors import PluginError, StageInputError
+from omnimap_core.interfaces import InstanceMask
+from omnimap_core.semantics.masks import postprocess_masks
+from omnimap_plugins.segmenters.dataset_masks import DatasetMasks, DatasetMasksConfig, color_word
+
+
+def segmenter(source, **noise):
+    s = DatasetMasks(DatasetMasksConfig(**noise))
+    s.bind_dataset(source.class_names)
+    return s
+
+
+def test_clean_masks_are_the_gt_instances_without_ids(tiny_frames):
+    source, frames = tiny_frames
+    frame = frames[0]
+    masks = segmenter(source).segment(frame, [])
+    ids = [i for i in np.unique(frame.gt_instance_mask) if i != 0]
+    assert len(masks) == len(ids)
+    objects = {o.instance_id: o for o in source.renderer.objects}
+    union = np.zeros_like(masks[0].mask)
+    for m in masks:
+        instance = np.unique(frame.gt_instance_mask[m.mask])
+        assert len(instance) == 1  # each mask is exactly one GT instance ...
+        assert m.caption == source.class_names[objects[int(instance[0])].class_id]  # ... captioned by its class
+        union |= m.mask
+    assert union.all()
+    assert all(not hasattr(m, "instance_id") for m in masks)
+
+
+def test_noise_model_is_seeded_and_produces_each_failure(tiny_frames):
+    source, frames = tiny_frames
+    clean = sum(len(segmenter(source).segment(f, [])) for f in frames)
+    missed = sum(len(segmenter(source, miss_prob=0.5).segment(f, [])) for f in frames)
+    split = sum(len(segmenter(source, split_prob=1.0).segment(f, [])) for f in frames)
+    merged = sum(len(segmenter(source, merge_prob=1.0).segment(f, [])) for f in frames)
+    assert missed < 0.75 * clean and split == 2 * clean and merged < clean
+    a = segmenter(source, miss_prob=0.3, wrong_caption_prob=0.5, seed=4).segment(frames[1], [])
+    b = segmenter(source, miss_prob=0.3, wrong_caption_prob=0.5, seed=4).segment(frames[1], [])
+    assert [m.caption for m in a] == [m.caption for m in b] and all((x.mask == y.mask).all() for x, y in zip(a, b))
+    wrong = segmenter(source, wrong_caption_prob=1.0).segment(frames[1], [])
+    right = segmenter(source).segment(frames[1], [])
+    assert all(w.caption != r.caption for w, r in zip(wrong, right))
+    jittered = segmenter(source, boundary_jitter_px=3).segment(frames[1], [])
+    assert any((j.mask != r.mask).any() for j, r in zip(jittered, right))
+
+
+def test_split_halves_cover_the_mask(tiny_frames):
+    source, frames = tiny_frames
+    clean = segmenter(source).segment(frames[0], [])
+    halves = segmenter(source, split_prob=1.0).segment(frames[0], [])
+    for i, whole in enumerate(clean):
+        a, b = halves[2 * i].mask, halves[2 * i + 1].mask
+        assert not (a & b).any() and ((a | b) == whole.mask).all()
+
+
+def test_dataset_masks_need_gt_masks(tiny_frames):
+    source, frames = tiny_frames
+    frame = frames[0]
+    bare = type(frame)(frame.index, frame.timestamp, frame.rgb, frame.depth, frame.K, frame.T_world_cam)
+    with pytest.raises(StageInputError, match="segmenter:dataset_masks.*no GT instance/class masks"):
+        segmenter(source).segment(bare, [])
+
+
+def test_colour_words():
+    assert color_word(np.array([[0.9, 0.1, 0.1]])) == "red"
+    assert color_word(np.array([[0.1, 0.2, 0.9]])) == "blue"
+    assert color_word(np.array([[0.5, 0.5, 0.5]])) == "gray"
+    assert color_word(np.array([[0.05, 0.05, 0.05]])) == "black"
+
+
+def test_postprocessing_small_masks_first_erosion_and_min_area():
+    big = np.zeros((40, 40), bool)
+    big[5:35, 5:35] = True
+    small = np.zeros((40, 40), bool)
+    small[10:20, 10:20] = True
+    tiny = np.zeros((40, 40), bool)
+    tiny[30:33, 30:33] = True
+    out = postprocess_masks([InstanceMask(big, "table"), InstanceMask(small, "cup"), InstanceMask(tiny, "speck")],
+                            erosion_px=3, min_area=4)
+    assert [m.caption for m in out] == ["table", "cup"]  # the speck erodes away
+    table, cup = out[0].mask, out[1].mask
+    assert not (table & cup).any()
+    assert cup.sum() == 8 * 8  # 10x10 eroded by a 3x3 kernel
+    assert not table[10:20, 10:20].any()  # the smaller mask keeps its pixels
+    assert table[6:34, 6:9].all() and not table[5].any()  # the big one is eroded at its edge
+
+
+@pytest.fixture(scope="module")
+def sbert():
+    from omnimap_plugins.encoders.sbert import SBERTConfig, SBERTEncoder
+
+    return SBERTEncoder(SBERTConfig())
+
+
+def test_sbert_embeddings_are_normalised_and_semantic(sbert):
+    v = sbert.encode(["a wooden chair", "chair", "sofa", "lamp"])
+    assert v.shape == (4, 384) and v.dtype == np.float32
+    np.testing.assert_allclose(np.linalg.norm(v, axis=1), 1.0, atol=1e-5)
+    cos = v[1] @ v.T
+    assert cos[0] == pytest.approx(0.81, abs=0.03)  # the value measured with the reference model
+    assert cos[0] > cos[2] > cos[3]
+    np.testing.assert_array_equal(sbert.encode(["chair"])[0], v[1])  # cached, identical
+    assert sbert.encode([]).shape == (0, 384)
+
+
+def test_sbert_rejects_a_folder_that_is_not_a_model(tmp_path):
+    from omnimap_plugins.encoders.sbert import SBERTConfig, SBERTEncoder
+
+    with pytest.raises(PluginError, match="is not a local sentence-transformers model folder"):
+        SBERTEncoder(SBERTConfig(model_path=str(tmp_path)))
