@@ -4,17 +4,22 @@ Commands:
     run       map a dataset (Hydra app: overrides, ``-m`` multirun, ``--cfg job``, ``--help``)
     plugins   list every stage's implementations and the distribution each comes from; with
               overrides, mark the ones the composed config selects
+    query     query a map directory:
+                omnimap query map=DIR text="red chair" [top_k=5]     -> JSON, best match first
+                omnimap query map=DIR labels=[chair,table] out=FILE.ply
+                    -> every map point labelled with its best-matching label (-1: none)
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import sys
 
 import hydra
 from hydra import compose, initialize_config_module
 from hydra.core.hydra_config import HydraConfig
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from .config import register_configs
 from .errors import ConfigError, OmniMapError
@@ -68,6 +73,34 @@ def plugins_command(overrides: list[str]) -> int:
     return 0
 
 
+def query_command(args: list[str]) -> int:
+    from .query import build_encoder, label_points, load_instance_map, rank_by_text, write_labelled_points
+
+    try:
+        options = OmegaConf.from_dotlist(args)
+    except Exception as exc:
+        raise ConfigError(f"query: cannot parse {args} as key=value ({exc})") from exc
+    unknown = set(options) - {"map", "text", "top_k", "labels", "out"}
+    if unknown:
+        raise ConfigError(f"query: unknown option(s) {sorted(unknown)}; options: map, text, top_k, labels, out")
+    if "map" not in options or ("text" in options) == ("labels" in options):
+        raise ConfigError("query: give map=DIR and either text=\"...\" or labels=[a,b,...] out=FILE.ply")
+    instances = load_instance_map(str(options.map))
+    encoder = build_encoder(instances)
+    if "text" in options:
+        ranked = rank_by_text(instances, encoder.encode([str(options.text)])[0], options.get("top_k"))
+        print(json.dumps({"query": str(options.text), "instances": ranked}, indent=2))
+        return 0
+    labels = [str(label) for label in options.labels]
+    if "out" not in options:
+        raise ConfigError("query: labels=[...] needs out=FILE.ply")
+    point_labels = label_points(instances, encoder.encode(labels))
+    path = write_labelled_points(options.out, instances, point_labels)
+    counts = {label: int((point_labels == i).sum()) for i, label in enumerate(labels)}
+    print(json.dumps({"out": str(path), "points": int(len(point_labels)), "labels": counts}, indent=2))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help", "help"):
@@ -77,6 +110,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if command == "plugins":
             return plugins_command(rest)
+        if command == "query":
+            return query_command(rest)
         if command == "run":
             register_configs(PluginRegistry())
             sys.argv = ["omnimap run", *route_output_dir(rest)]
@@ -85,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
     except OmniMapError as exc:
         print(f"omnimap {command}: {exc}", file=sys.stderr)
         return 1
-    print(f"omnimap: unknown command '{command}'. Commands: run, plugins", file=sys.stderr)
+    print(f"omnimap: unknown command '{command}'. Commands: run, plugins, query", file=sys.stderr)
     return 2
 
 
