@@ -94,6 +94,7 @@ class MappingPipeline:
         output_dir.mkdir(parents=True, exist_ok=True)
         write_text(output_dir / "config.yaml", OmegaConf.to_yaml(self.cfg, resolve=True))
         fusion = None
+        self.masks_per_semantic_frame: list[int] = []
         if self.segmenter is not None:
             fusion = InstanceFusion(self.cfg.fusion, self.encoder.dim)
         scene = SceneMap(volume=self.volume, instances=fusion)
@@ -140,6 +141,10 @@ class MappingPipeline:
                     metrics["semantics"] = self.evaluate_semantics(fusion, keep, gt)
         timings = timer.summary(scene.frames_integrated, mapping_seconds)
         timings["memory"] = self.volume.memory_stats()
+        if fusion is not None:
+            counts = self.masks_per_semantic_frame
+            timings["semantic_frames"] = {"frames": len(counts), "masks_mean": float(np.mean(counts)) if counts else 0.0,
+                                          "instances": len(fusion.codebook)}
         write_json(output_dir / "timings.json", timings)
         write_json(output_dir / "metrics.json", metrics)
         return RunResult(output_dir, scene, timings, metrics)
@@ -156,6 +161,7 @@ class MappingPipeline:
                 mask.embedding = embedding
         with timer.frame("fusion"):
             fusion.integrate(frame, masks, self.volume)
+        self.masks_per_semantic_frame.append(len(masks))
 
     def evaluate_semantics(self, fusion: InstanceFusion, keep: np.ndarray, gt: SceneGroundTruth | None) -> dict | None:
         if gt is None or not gt.class_names:
