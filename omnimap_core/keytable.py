@@ -55,7 +55,23 @@ class KeyTable:
         n_new = int(missing.sum())
         if n_new:
             first_new = len(self.keys)
-            rows[missing] = torch.arange(first_new, first_new + n_new)
-            self.keys = torch.cat([self.keys, keys[missing].long()])
-            self._sorted_codes, self._sorted_rows = torch.sort(pack_keys(self.keys))
+            new_rows = torch.arange(first_new, first_new + n_new)
+            rows[missing] = new_rows
+            new_keys = keys[missing].long()
+            self.keys = torch.cat([self.keys, new_keys])
+            self._merge(pack_keys(new_keys), new_rows)
         return rows, n_new
+
+    def _merge(self, new_codes: torch.Tensor, new_rows: torch.Tensor) -> None:
+        """Merge sorted new codes into the sorted index in O(N + n log n) (no full re-sort)."""
+        new_codes, order = torch.sort(new_codes)
+        new_rows = new_rows[order]
+        n_old, n_new = len(self._sorted_codes), len(new_codes)
+        positions = torch.searchsorted(self._sorted_codes, new_codes) + torch.arange(n_new)
+        old_slot = torch.ones(n_old + n_new, dtype=torch.bool)
+        old_slot[positions] = False
+        codes = torch.empty(n_old + n_new, dtype=torch.long)
+        rows = torch.empty(n_old + n_new, dtype=torch.long)
+        codes[positions], rows[positions] = new_codes, new_rows
+        codes[old_slot], rows[old_slot] = self._sorted_codes, self._sorted_rows
+        self._sorted_codes, self._sorted_rows = codes, rows

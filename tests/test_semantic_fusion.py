@@ -172,3 +172,13 @@ def test_label_transfer_nearest_and_vote():
     gt = np.array([[0.1, 0, 0], [1.05, 0, 0]])
     assert transfer_labels(map_points, labels, gt).tolist() == [5, 7]
     assert transfer_labels(map_points, labels, gt, k=3)[1] == 8
+
+
+def test_incremental_instance_sizes_match_a_full_recount():
+    g = torch.Generator().manual_seed(1)
+    m = InstanceVoxelMap(slots=2)
+    for _ in range(60):
+        region = torch.unique(torch.randint(0, 6, (20, 3), generator=g), dim=0)
+        m.observe(region, int(torch.randint(1, 5, (1,), generator=g)))
+    _, labels, _ = m.labels()
+    assert m.voxels_per_instance(4).tolist() == torch.bincount(labels[labels >= 0], minlength=5).tolist()

@@ -9,28 +9,41 @@ from __future__ import annotations
 import torch
 
 
-def geometric_similarity(slot_ids: torch.Tensor, slot_theta: torch.Tensor, num_instances: int) -> torch.Tensor:
+def geometric_similarity(
+    slot_ids: torch.Tensor,
+    slot_theta: torch.Tensor,
+    num_instances: int,
+    region: torch.Tensor | None = None,
+    num_regions: int = 1,
+) -> torch.Tensor:
     """Eq. (geo_sim): S_geo[γ] = mean over j in V_m of θ^j[γ].
 
     slot_ids: int64 [N, S] instance ids (-1 = empty slot); slot_theta: float [N, S] θ of those ids.
-    Voxels of V_m without any count contribute θ = 0 to the mean. Returns float64 [G + 1] indexed
-    by instance id (ids run 1..G; index 0 is unused).
+    Voxels of V_m without any count contribute θ = 0 to the mean. With ``region`` (int64 [N], the
+    mask each voxel belongs to) the similarities of ``num_regions`` masks are computed at once.
+    Returns float64 [G + 1] (or [num_regions, G + 1]) indexed by instance id (ids run 1..G;
+    index 0 is unused).
     """
-    n = slot_ids.shape[0]
-    if n == 0:
-        return torch.zeros(num_instances + 1, dtype=torch.float64)
+    width = num_instances + 1
+    owner = torch.zeros(len(slot_ids), dtype=torch.long) if region is None else region
     valid = slot_ids >= 0
-    sums = torch.bincount(slot_ids[valid], weights=slot_theta[valid].double(), minlength=num_instances + 1)
-    return sums / n
+    flat = (owner[:, None] * width + slot_ids)[valid]
+    sums = torch.bincount(flat, weights=slot_theta[valid].double(), minlength=num_regions * width)
+    voxels = torch.bincount(owner, minlength=num_regions).double().clamp(min=1)
+    result = sums.reshape(num_regions, width) / voxels[:, None]
+    return result[0] if region is None else result
 
 
 def embedding_similarity(codebook: torch.Tensor, embedding: torch.Tensor) -> torch.Tensor:
-    """Eq. (fea_sim): S_emb[γ] = cos(f^γ, f^k). codebook float [G, D], embedding float [D] -> [G]."""
-    if len(codebook) == 0:
-        return torch.zeros(0, dtype=torch.float64)
+    """Eq. (fea_sim): S_emb[γ] = cos(f^γ, f^k). codebook float [G, D], embedding float [D] -> [G]
+    (or embeddings [K, D] -> [K, G])."""
     c = codebook.double()
     e = embedding.double()
-    return (c @ e) / (c.norm(dim=1) * e.norm()).clamp(min=1e-12)
+    if len(c) == 0:
+        return torch.zeros(e.shape[:-1] + (0,), dtype=torch.float64)
+    c = c / c.norm(dim=1, keepdim=True).clamp(min=1e-12)
+    e = e / e.norm(dim=-1, keepdim=True).clamp(min=1e-12)
+    return e @ c.T
 
 
 def association_score(s_geo: torch.Tensor, s_emb: torch.Tensor, w_geo: float, w_emb: float) -> torch.Tensor:

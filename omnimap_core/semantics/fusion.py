@@ -21,9 +21,9 @@ import torch
 
 from ..geometry import backproject_depth
 from ..interfaces import Frame, InstanceMask, VolumetricBackend
-from ..keytable import KeyTable, unique_keys
+from ..keytable import KeyTable, pack_keys, unique_keys, unpack_keys
 from .codebook import Codebook
-from .equations import association_score, credibility, geometric_similarity, visibility_ratio
+from .equations import association_score, credibility, embedding_similarity, visibility_ratio
 from .instance_voxels import InstanceVoxelMap
 
 
@@ -65,23 +65,34 @@ class HardLabelVoxelMap:
     def __len__(self) -> int:
         return len(self.table)
 
-    def observe(self, keys: torch.Tensor, instance_id: int) -> None:
-        rows, _ = self.table.insert(keys)
+    def reserve(self, keys: torch.Tensor) -> None:
+        self.table.insert(keys)
         if len(self.table) > len(self.ids):
             self.ids = torch.cat([self.ids, torch.full((len(self.table) - len(self.ids),), -1, dtype=torch.long)])
-        self.ids[rows] = instance_id
 
-    def region_ids(self, keys: torch.Tensor) -> torch.Tensor:
-        rows = self.table.find(keys)
-        if len(self.ids) == 0:
-            return rows  # all -1
-        return torch.where(rows >= 0, self.ids[rows.clamp(min=0)], torch.full_like(rows, -1))
+    def observe_rows(self, rows: torch.Tensor, ids: torch.Tensor) -> None:
+        """Label rows with ids; where a row appears several times the last assignment wins."""
+        reversed_rows = rows.flip(0).numpy()
+        _, last = np.unique(reversed_rows, return_index=True)
+        keep = torch.from_numpy(len(rows) - 1 - last)
+        self.ids[rows[keep]] = ids[keep]
+
+    def region_scores(self, rows: torch.Tensor, owner: torch.Tensor, num_regions: int, num_instances: int,
+                      sizes: torch.Tensor) -> torch.Tensor:
+        """IoU of each region with the voxels labelled γ: |V_m ∩ V_γ| / |V_m ∪ V_γ|, [K, G + 1]."""
+        width = num_instances + 1
+        ids = torch.where(rows >= 0, self.ids[rows.clamp(min=0)] if len(self.ids) else rows, torch.full_like(rows, -1))
+        valid = ids >= 0
+        inter = torch.bincount((owner * width + ids)[valid], minlength=num_regions * width).reshape(num_regions, width).double()
+        region_voxels = torch.bincount(owner, minlength=num_regions).double()
+        union = region_voxels[:, None] + sizes.double()[None, :] - inter
+        return torch.where(union > 0, inter / union.clamp(min=1), torch.zeros_like(inter))
 
     def labels(self):
         return self.table.keys, self.ids, (self.ids >= 0).double()
 
     def voxels_per_instance(self, num_instances: int) -> torch.Tensor:
-        return torch.bincount(self.ids[self.ids >= 0], minlength=num_instances + 1)
+        return torch.bincount(self.ids[self.ids >= 0], minlength=num_instances + 1)[: num_instances + 1]
 
     def state(self) -> dict[str, np.ndarray]:
         return {"voxel_keys": self.table.keys.numpy(), "slot_ids": self.ids[:, None].numpy(),
@@ -97,59 +108,71 @@ class InstanceFusion:
         self.voxels = InstanceVoxelMap(config.slots) if config.strategy == "probabilistic" else HardLabelVoxelMap()
 
     # --- Eq. (pixel2voxel) ----------------------------------------------------------------
-    def region(self, frame: Frame, mask: np.ndarray, volume: VolumetricBackend) -> torch.Tensor:
-        """Unique voxel keys int64 [N, 3] of the mask's valid-depth pixels, depth outliers removed."""
+    @staticmethod
+    def pixel_voxel_codes(frame: Frame, volume: VolumetricBackend) -> np.ndarray:
+        """int64 [H, W] packed voxel key of every pixel's back-projected depth point; -1 where depth is 0.
+
+        Computed once per frame; every mask's region is then a lookup into it.
+        """
+        valid = frame.depth > 0
+        codes = np.full(frame.depth.shape, -1, dtype=np.int64)
+        points = backproject_depth(frame.depth, frame.K, frame.T_world_cam)  # row-major order of valid pixels
+        codes[valid] = pack_keys(torch.from_numpy(volume.point_keys(points))).numpy()
+        return codes
+
+    def region(self, frame: Frame, mask: np.ndarray, pixel_codes: np.ndarray) -> np.ndarray:
+        """V_m as sorted unique packed voxel keys int64 [N] of the mask's valid-depth pixels, depth outliers removed."""
         valid = mask & (frame.depth > 0)
         if not valid.any():
-            return torch.zeros((0, 3), dtype=torch.long)
+            return np.zeros(0, np.int64)
         depth = frame.depth[valid]
         median = np.median(depth)
         spread = max(self.config.outlier_sigmas * 1.4826 * np.median(np.abs(depth - median)), self.config.outlier_min_m)
-        inliers = valid.copy()
-        inliers[valid] = np.abs(depth - median) <= spread
-        points = backproject_depth(frame.depth, frame.K, frame.T_world_cam, inliers)
-        return unique_keys(torch.from_numpy(volume.point_keys(points)))
+        return np.unique(pixel_codes[valid][np.abs(depth - median) <= spread])
 
     # --- Algorithm 1 + Algorithm 2 --------------------------------------------------------
     def integrate(self, frame: Frame, masks: list[InstanceMask], volume: VolumetricBackend) -> list[Association]:
-        regions = [self.region(frame, m.mask, volume) for m in masks]
-        n_instances = len(self.codebook)
-        sizes = self.voxels.voxels_per_instance(n_instances)  # of M_{t-1}, for R
-        decisions = []
-        for mask, keys in zip(masks, regions):  # association against M_{t-1}
-            if len(keys) < self.config.min_region_voxels:
-                decisions.append(None)
-                continue
-            s_geo = self._geometric_similarity(keys, n_instances, sizes)
-            if n_instances == 0 or s_geo.max() <= 0:  # no prior instance in V_m
-                decisions.append((None, 1.0))
-                continue
-            score = association_score(s_geo, self.codebook.similarity(torch.from_numpy(mask.embedding)), self.config.w_geo, self.config.w_emb)
-            score[0] = -np.inf
-            best = int(torch.argmax(score))
-            decisions.append((best, float(score[best])) if score[best] > self.config.threshold else (None, 1.0))
-        associations = []
-        for mask, keys, decision in zip(masks, regions, decisions):  # live map evolution
-            if decision is None:
-                continue
-            instance_id, score = decision
-            embedding = torch.from_numpy(mask.embedding)
-            if instance_id is None:
-                instance_id = self.codebook.add(embedding, mask.caption)
-                is_new = True
-            else:
-                ratio = visibility_ratio(len(keys), int(sizes[instance_id]))
-                self.codebook.update(instance_id, embedding, credibility(score, ratio), mask.caption)
-                is_new = False
-            self.voxels.observe(keys, instance_id)
-            associations.append(Association(instance_id, score, is_new, len(keys)))
-        return associations
+        """Associate all masks against M_{t-1} (batched over masks), then evolve the map."""
+        # Many small tensor ops: measured on 2 cores, 15 masks per frame take 21 ms on one torch
+        # thread and 33-60 ms on two (thread hand-off costs more than it saves at these sizes).
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            return self._integrate(frame, masks, volume)
+        finally:
+            torch.set_num_threads(threads)
 
-    def _geometric_similarity(self, keys: torch.Tensor, n_instances: int, sizes: torch.Tensor) -> torch.Tensor:
-        if isinstance(self.voxels, InstanceVoxelMap):
-            ids, theta = self.voxels.theta(keys)
-            return geometric_similarity(ids, theta, n_instances)
-        ids = self.voxels.region_ids(keys)  # iou: |V_m ∩ V_γ| / |V_m ∪ V_γ|
-        inter = torch.bincount(ids[ids >= 0], minlength=n_instances + 1).double()
-        union = len(keys) + sizes.double() - inter
-        return torch.where(union > 0, inter / union.clamp(min=1), torch.zeros_like(inter))
+    def _integrate(self, frame: Frame, masks: list[InstanceMask], volume: VolumetricBackend) -> list[Association]:
+        pixel_codes = self.pixel_voxel_codes(frame, volume)
+        regions = [self.region(frame, m.mask, pixel_codes) for m in masks]
+        used = [k for k, r in enumerate(regions) if len(r) >= self.config.min_region_voxels]
+        if not used:
+            return []
+        n_instances = len(self.codebook)
+        sizes = self.voxels.voxels_per_instance(n_instances)  # of M_{t-1}, for R and IoU
+        codes = torch.from_numpy(np.concatenate([regions[k] for k in used]))
+        owner = torch.repeat_interleave(torch.arange(len(used)), torch.tensor([len(regions[k]) for k in used]))
+        keys = unpack_keys(codes)
+        s_geo = self.voxels.region_scores(self.voxels.table.find(keys), owner, len(used), n_instances, sizes)
+        embeddings = torch.from_numpy(np.stack([masks[k].embedding for k in used]))
+        s_emb = torch.zeros_like(s_geo)
+        s_emb[:, 1:] = embedding_similarity(self.codebook.embeddings, embeddings)
+        scores = association_score(s_geo, s_emb, self.config.w_geo, self.config.w_emb)
+        scores[:, 0] = -np.inf
+        best_score, best = scores.max(dim=1)
+        associations, assigned = [], []
+        for i, k in enumerate(used):  # live map evolution, mask by mask in the front end's order
+            mask, region_voxels = masks[k], len(regions[k])
+            known = n_instances > 0 and bool(s_geo[i].max() > 0) and float(best_score[i]) > self.config.threshold
+            if known:
+                instance_id, score = int(best[i]), float(best_score[i])
+                ratio = visibility_ratio(region_voxels, int(sizes[instance_id]))
+                self.codebook.update(instance_id, embeddings[i], credibility(score, ratio), mask.caption)
+            else:
+                instance_id, score = self.codebook.add(embeddings[i], mask.caption), 1.0
+            assigned.append(instance_id)
+            associations.append(Association(instance_id, score, not known, region_voxels))
+        self.voxels.reserve(unique_keys(keys))  # one index update per frame
+        rows = self.voxels.table.find(keys)
+        self.voxels.observe_rows(rows, torch.tensor(assigned)[owner])
+        return associations

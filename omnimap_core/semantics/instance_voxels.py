@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from ..keytable import KeyTable
+from .equations import geometric_similarity
 
 
 class InstanceVoxelMap:
@@ -29,6 +30,8 @@ class InstanceVoxelMap:
         self.ids = torch.full((0, slots), -1, dtype=torch.long)
         self.counts = torch.zeros((0, slots), dtype=torch.long)
         self.overflow = torch.zeros(0, dtype=torch.long)
+        #: |{j : argmax θ^j = γ}| by instance id, kept up to date by :meth:`observe`
+        self.sizes = torch.zeros(1, dtype=torch.long)
 
     def __len__(self) -> int:
         return len(self.table)
@@ -40,21 +43,48 @@ class InstanceVoxelMap:
             self.counts = torch.cat([self.counts, torch.zeros((extra, self.slots), dtype=torch.long)])
             self.overflow = torch.cat([self.overflow, torch.zeros(extra, dtype=torch.long)])
 
+    def reserve(self, keys: torch.Tensor) -> None:
+        """Allocate rows for unique voxel keys [N, 3] ahead of several :meth:`observe` calls."""
+        self.table.insert(keys)
+        self._grow()
+
     def observe(self, keys: torch.Tensor, instance_id: int) -> None:
         """α^j[instance_id] += 1 for each of the *unique* voxel keys [N, 3] (Eq. count)."""
         if len(keys) == 0:
             return
         rows, _ = self.table.insert(keys)
         self._grow()
+        self.observe_rows(rows, torch.full_like(rows, instance_id))
+
+    def observe_rows(self, rows: torch.Tensor, ids: torch.Tensor) -> None:
+        """One observation per (row, id) pair; a row may appear several times (several masks).
+
+        Pairs are applied in rounds in which every row appears at most once, so the result equals
+        observing them one after another.
+        """
+        if len(rows) == 0:
+            return
+        order = torch.argsort(rows, stable=True)
+        rows, ids = rows[order], ids[order]
+        starts = torch.ones(len(rows), dtype=torch.bool)
+        starts[1:] = rows[1:] != rows[:-1]
+        first = torch.cummax(torch.where(starts, torch.arange(len(rows)), torch.zeros_like(rows)), dim=0).values
+        rank = torch.arange(len(rows)) - first
+        for r in range(int(rank.max()) + 1):
+            sel = rank == r
+            self._observe_unique(rows[sel], ids[sel])
+
+    def _observe_unique(self, rows: torch.Tensor, instance_ids: torch.Tensor) -> None:
+        before = self._argmax_rows(rows)
         ids, counts = self.ids[rows], self.counts[rows]
-        match = ids == instance_id
+        match = ids == instance_ids[:, None]
         has = match.any(dim=1)
         counts[match] += 1
         empty = ids < 0
         to_empty = ~has & empty.any(dim=1)
         first_empty = torch.argmax(empty.long(), dim=1)
         r = torch.nonzero(to_empty).squeeze(1)
-        ids[r, first_empty[r]] = instance_id
+        ids[r, first_empty[r]] = instance_ids[r]
         counts[r, first_empty[r]] = 1
         full = ~has & ~to_empty
         weakest_count, weakest = counts.min(dim=1)
@@ -62,22 +92,48 @@ class InstanceVoxelMap:
         r = torch.nonzero(replace).squeeze(1)
         overflow = self.overflow[rows]
         overflow[r] += counts[r, weakest[r]]
-        ids[r, weakest[r]] = instance_id
+        ids[r, weakest[r]] = instance_ids[r]
         counts[r, weakest[r]] = 1
         overflow[full & ~replace] += 1
         self.ids[rows], self.counts[rows], self.overflow[rows] = ids, counts, overflow
+        self._update_sizes(before, self._argmax_rows(rows), int(instance_ids.max()))
+
+    def _argmax_rows(self, rows: torch.Tensor) -> torch.Tensor:
+        """argmax_γ α^j of the given rows (-1 where the voxel has no slot count)."""
+        counts = self.counts[rows]
+        best_count, slot = counts.max(dim=1)
+        ids = self.ids[rows].gather(1, slot[:, None]).squeeze(1)
+        return torch.where(best_count > 0, ids, torch.full_like(ids, -1))
+
+    def _update_sizes(self, before: torch.Tensor, after: torch.Tensor, instance_id: int) -> None:
+        top = int(max(instance_id, int(after.max()) if len(after) else 0))
+        if len(self.sizes) <= top:
+            self.sizes = torch.cat([self.sizes, torch.zeros(top + 1 - len(self.sizes), dtype=torch.long)])
+        n = len(self.sizes)
+        self.sizes -= torch.bincount(before[before >= 0], minlength=n)
+        self.sizes += torch.bincount(after[after >= 0], minlength=n)
 
     def theta(self, keys: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Slot ids int64 [N, S] (-1 empty) and θ float64 [N, S] of voxel keys (unknown voxels: empty)."""
-        rows = self.table.find(keys)
+        return self.theta_rows(self.table.find(keys))
+
+    def theta_rows(self, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """As :meth:`theta`, for table rows (-1 = unknown voxel)."""
         known = rows >= 0
-        ids = torch.full((len(keys), self.slots), -1, dtype=torch.long)
-        theta = torch.zeros((len(keys), self.slots), dtype=torch.float64)
+        ids = torch.full((len(rows), self.slots), -1, dtype=torch.long)
+        theta = torch.zeros((len(rows), self.slots), dtype=torch.float64)
         if known.any():
             r = rows[known]
             ids[known] = self.ids[r]
             theta[known] = self._theta_rows(r)
         return ids, theta
+
+    def region_scores(self, rows: torch.Tensor, owner: torch.Tensor, num_regions: int, num_instances: int,
+                      sizes: torch.Tensor) -> torch.Tensor:
+        """S_geo (Eq. geo_sim) of ``num_regions`` masks at once: [K, G + 1]. ``rows`` [N] of the regions'
+        voxels (-1 = not in the map), ``owner`` [N] the mask of each; ``sizes`` is unused (IoU needs it)."""
+        ids, theta = self.theta_rows(rows)
+        return geometric_similarity(ids, theta, num_instances, owner, num_regions)
 
     def _theta_rows(self, rows: torch.Tensor) -> torch.Tensor:
         counts = self.counts[rows].double()
@@ -96,8 +152,10 @@ class InstanceVoxelMap:
 
     def voxels_per_instance(self, num_instances: int) -> torch.Tensor:
         """|{j : argmax θ^j = γ}| for γ = 0..G (index 0 unused), int64 [G + 1]."""
-        _, ids, _ = self.labels()
-        return torch.bincount(ids[ids >= 0], minlength=num_instances + 1)
+        sizes = torch.zeros(num_instances + 1, dtype=torch.long)
+        n = min(len(self.sizes), num_instances + 1)
+        sizes[:n] = self.sizes[:n]
+        return sizes
 
     def state(self) -> dict[str, np.ndarray]:
         """Arrays for ``instances.npz``: voxel keys, id slots, slot counts, overflow counts."""
