@@ -127,9 +127,8 @@ def group_options():
 def test_every_yaml_option_matches_its_plugin_schema(compose_config, registry, group, option):
     cfg = compose_config([f"{group}={option}"])
     section = OmegaConf.to_container(cfg[group])
-    # file datasets have a mandatory root; the yaml's keys must all be parameters of the plugin
-    if section.get("root") == "???":
-        section["root"] = "/nonexistent"
+    # mandatory paths (dataset roots, model files) are filled in; every yaml key must be a parameter
+    section = {k: "/nonexistent" if v == "???" else v for k, v in section.items()}
     registry.parse_config(group, section)
 
 
