@@ -4,6 +4,8 @@ Commands:
     run       map a dataset (Hydra app: overrides, ``-m`` multirun, ``--cfg job``, ``--help``)
     plugins   list every stage's implementations and the distribution each comes from; with
               overrides, mark the ones the composed config selects
+    eval      evaluate a saved map against its dataset's GT: omnimap eval map=DIR [key=value ...]
+              (mesh accuracy / completion / F-score; zero-shot segmentation) -> DIR/metrics.json
     query     query a map directory:
                 omnimap query map=DIR text="red chair" [top_k=5]     -> JSON, best match first
                 omnimap query map=DIR labels=[chair,table] out=FILE.ply
@@ -73,6 +75,17 @@ def plugins_command(overrides: list[str]) -> int:
     return 0
 
 
+def eval_command(args: list[str]) -> int:
+    from .evaluate_map import evaluate_map, format_table
+
+    maps = [a.split("=", 1)[1] for a in args if a.startswith("map=")]
+    if len(maps) != 1:
+        raise ConfigError("eval: give exactly one map=DIR (an `omnimap run` output directory)")
+    metrics = evaluate_map(maps[0], [a for a in args if not a.startswith("map=")])
+    print(format_table(metrics))
+    return 0
+
+
 def query_command(args: list[str]) -> int:
     from .query import build_encoder, label_points, load_instance_map, rank_by_text, write_labelled_points
 
@@ -112,6 +125,8 @@ def main(argv: list[str] | None = None) -> int:
             return plugins_command(rest)
         if command == "query":
             return query_command(rest)
+        if command == "eval":
+            return eval_command(rest)
         if command == "run":
             register_configs(PluginRegistry())
             sys.argv = ["omnimap run", *route_output_dir(rest)]
@@ -120,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
     except OmniMapError as exc:
         print(f"omnimap {command}: {exc}", file=sys.stderr)
         return 1
-    print(f"omnimap: unknown command '{command}'. Commands: run, plugins, query", file=sys.stderr)
+    print(f"omnimap: unknown command '{command}'. Commands: run, plugins, eval, query", file=sys.stderr)
     return 2
 
 

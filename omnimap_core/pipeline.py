@@ -31,7 +31,7 @@ from .interfaces import DatasetSource, SceneGroundTruth, VolumetricBackend
 from .io import atomic_write, write_json, write_text
 from .metrics import mesh_metrics
 from .registry import DISABLED, PluginRegistry
-from .semantics.evaluation import classify_instances, confusion_matrix, segmentation_metrics, transfer_labels
+from .semantics.evaluation import semantic_metrics
 from .semantics.export import exported_instances, labelled_voxels, write_instance_map
 from .semantics.fusion import InstanceFusion
 from .semantics.masks import postprocess_masks
@@ -164,27 +164,13 @@ class MappingPipeline:
         self.masks_per_semantic_frame.append(len(masks))
 
     def evaluate_semantics(self, fusion: InstanceFusion, keep: np.ndarray, gt: SceneGroundTruth | None) -> dict | None:
-        if gt is None or not gt.class_names:
-            return None
-        candidates = {cid: name for cid, name in sorted(gt.class_names.items()) if name != "unlabeled"}
-        names = list(candidates.values())
-        column = {cid: i for i, cid in enumerate(candidates)}
-        evaluated = [cid for cid, name in candidates.items() if name not in self.cfg.eval.semantic_exclude]
         centres, ids, _ = labelled_voxels(fusion, self.volume.voxel_size, keep)
-        instance_class = np.full(len(fusion.codebook) + 1, -1, np.int64)
-        if len(keep):
-            instance_class[keep] = classify_instances(fusion.codebook.embeddings[keep - 1].numpy(), self.encoder.encode(names))
-        points = gt.visible & np.isin(gt.point_class_ids, evaluated)
-        predicted = transfer_labels(centres, instance_class[ids], gt.surface_points[points], self.cfg.eval.label_transfer_k)
-        truth = np.array([column[c] for c in gt.point_class_ids[points]], np.int64)
-        confusion = confusion_matrix(truth, predicted, len(names))
-        result = segmentation_metrics(confusion, np.bincount(truth, minlength=len(names)))
-        tp, support, pred = np.diag(confusion), np.bincount(truth, minlength=len(names)), confusion.sum(axis=0)
-        result["per_class_iou"] = {names[column[c]]: float(tp[column[c]] / max(support[column[c]] + pred[column[c]] - tp[column[c]], 1))
-                                   for c in evaluated if support[column[c]] > 0}
-        result["instances_exported"] = int(len(keep))
-        log.info("semantics (%s): mIoU %.1f %%, fIoU %.1f %%, mAcc %.1f %%, fAcc %.1f %%", ", ".join(
-            candidates[c] for c in evaluated), 100 * result["mIoU"], 100 * result["fIoU"], 100 * result["mAcc"], 100 * result["fAcc"])
+        result = semantic_metrics(centres, ids, keep, fusion.codebook.embeddings[keep - 1].numpy() if len(keep) else
+                                  np.zeros((0, fusion.codebook.dim)), gt, self.encoder.encode,
+                                  list(self.cfg.eval.semantic_exclude), self.cfg.eval.label_transfer_k)
+        if result is not None:
+            log.info("semantics (%s): mIoU %.1f %%, fIoU %.1f %%, mAcc %.1f %%, fAcc %.1f %%", ", ".join(result["evaluated_classes"]),
+                     100 * result["mIoU"], 100 * result["fIoU"], 100 * result["mAcc"], 100 * result["fAcc"])
         return result
 
     def evaluate(self, mesh, gt: SceneGroundTruth | None) -> dict:

@@ -54,3 +54,44 @@ def segmentation_metrics(confusion: np.ndarray, gt_counts: np.ndarray | None = N
     freq = support[present] / support[present].sum()
     return {"mIoU": float(iou.mean()), "fIoU": float((freq * iou).sum()),
             "mAcc": float(acc.mean()), "fAcc": float((freq * acc).sum()), "classes": int(present.sum())}
+
+
+def semantic_metrics(
+    map_points: np.ndarray,
+    point_instances: np.ndarray,
+    instance_ids: np.ndarray,
+    instance_embeddings: np.ndarray,
+    gt,
+    encode,
+    exclude: list[str],
+    k: int = 1,
+) -> dict | None:
+    """Foreground zero-shot segmentation of a map against a dataset's GT points.
+
+    map_points [M, 3] with their instance ids [M] (only ``instance_ids`` count); instance
+    embeddings [G, D] row-aligned with ``instance_ids``; ``gt`` a SceneGroundTruth; ``encode`` maps
+    class names to embeddings. Every GT class except "unlabeled" is a candidate label; metrics
+    cover the visible GT points of the classes not in ``exclude``.
+    """
+    if gt is None or not gt.class_names:
+        return None
+    candidates = {cid: name for cid, name in sorted(gt.class_names.items()) if name != "unlabeled"}
+    names = list(candidates.values())
+    column = {cid: i for i, cid in enumerate(candidates)}
+    evaluated = [cid for cid, name in candidates.items() if name not in exclude]
+    label_of = np.full(int(max(instance_ids.max(initial=0), point_instances.max(initial=0))) + 2, -1, np.int64)
+    if len(instance_ids):
+        label_of[instance_ids] = classify_instances(np.asarray(instance_embeddings, np.float64), encode(names))
+    keep = point_instances >= 0
+    points = gt.visible & np.isin(gt.point_class_ids, evaluated)
+    predicted = transfer_labels(map_points[keep], label_of[point_instances[keep]], gt.surface_points[points], k)
+    truth = np.array([column[c] for c in gt.point_class_ids[points]], np.int64)
+    support = np.bincount(truth, minlength=len(names))
+    confusion = confusion_matrix(truth, predicted, len(names))
+    result = segmentation_metrics(confusion, support)
+    tp, pred = np.diag(confusion), confusion.sum(axis=0)
+    result["per_class_iou"] = {names[column[c]]: float(tp[column[c]] / max(support[column[c]] + pred[column[c]] - tp[column[c]], 1))
+                               for c in evaluated if support[column[c]] > 0}
+    result["evaluated_classes"] = [candidates[c] for c in evaluated]
+    result["instances_exported"] = int(len(instance_ids))
+    return result
