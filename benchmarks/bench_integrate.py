@@ -11,10 +11,7 @@ per frame. ``--write`` replaces this benchmark's section of benchmarks/RESULTS.m
 from __future__ import annotations
 
 import argparse
-import platform
-import re
 import statistics
-import subprocess
 import time
 from pathlib import Path
 
@@ -23,6 +20,7 @@ import torch
 from omnimap_core.registry import PluginRegistry
 from omnimap_plugins.datasets.sevenscenes import SevenScenesConfig, SevenScenesSource
 from omnimap_plugins.datasets.synthetic import SyntheticConfig, SyntheticSource
+from results import commit, machine, write_section
 
 HERE = Path(__file__).resolve().parent
 BACKENDS = ("open3d_tsdf", "torch_tsdf")
@@ -41,19 +39,6 @@ def time_backend(registry, name, frames):
     start = time.perf_counter()
     mesh = backend.extract_mesh(3.0)
     return seconds[WARMUP:], time.perf_counter() - start, len(mesh.faces)
-
-
-def machine() -> str:
-    cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                if line.startswith("model name")), platform.processor())
-    return f"{cpu}, {torch.get_num_threads()} torch threads, Python {platform.python_version()}, torch {torch.__version__}"
-
-
-def commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=HERE, capture_output=True, text=True).stdout.strip()
-    except OSError:
-        return "unknown"
 
 
 def main() -> None:
@@ -87,12 +72,7 @@ def main() -> None:
                          f"first {WARMUP} not timed.", "", *lines])
     print(section)
     if args.write:
-        results = HERE / "RESULTS.md"
-        text = results.read_text() if results.exists() else "# Benchmark results\n"
-        block = f"<!-- bench_integrate:begin -->\n{section}\n<!-- bench_integrate:end -->"
-        pattern = re.compile(r"<!-- bench_integrate:begin -->.*<!-- bench_integrate:end -->", re.S)
-        text = pattern.sub(lambda _: block, text) if pattern.search(text) else text + "\n## Volumetric integrate\n\n" + block + "\n"
-        results.write_text(text)
+        write_section("bench_integrate", "Volumetric integrate", section)
 
 
 if __name__ == "__main__":

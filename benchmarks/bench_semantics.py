@@ -12,21 +12,16 @@ to the backend's integrate. ``--write`` replaces this benchmark's section of RES
 from __future__ import annotations
 
 import argparse
-import re
 import statistics
 import tempfile
-from pathlib import Path
 
 from hydra import compose, initialize_config_module
 from hydra.core.global_hydra import GlobalHydra
 
-from bench_integrate import commit, machine
+from results import commit, machine, write_section
 from omnimap_core.config import register_configs
 from omnimap_core.pipeline import MappingPipeline
 from omnimap_core.registry import PluginRegistry
-
-HERE = Path(__file__).resolve().parent
-
 
 def run(registry, overrides):
     GlobalHydra.instance().clear()
@@ -69,12 +64,7 @@ def main() -> None:
                          "foreground classes table, chair, cabinet, ball, lamp, box; means over seeds.", "", *lines])
     print(section)
     if args.write:
-        results = HERE / "RESULTS.md"
-        text = results.read_text()
-        block = f"<!-- bench_semantics:begin -->\n{section}\n<!-- bench_semantics:end -->"
-        pattern = re.compile(r"<!-- bench_semantics:begin -->.*<!-- bench_semantics:end -->", re.S)
-        text = pattern.sub(lambda _: block, text) if pattern.search(text) else text + "\n## Zero-shot segmentation and fusion cost\n\n`benchmarks/bench_semantics.py --write`.\n\n" + block + "\n"
-        results.write_text(text)
+        write_section("bench_semantics", "Zero-shot segmentation and fusion cost", section)
 
 
 if __name__ == "__main__":
