@@ -120,15 +120,19 @@ class InstanceFusion:
         codes[valid] = pack_keys(torch.from_numpy(volume.point_keys(points))).numpy()
         return codes
 
-    def region(self, frame: Frame, mask: np.ndarray, pixel_codes: np.ndarray) -> np.ndarray:
-        """V_m as sorted unique packed voxel keys int64 [N] of the mask's valid-depth pixels, depth outliers removed."""
-        valid = mask & (frame.depth > 0)
-        if not valid.any():
+    def region(self, mask: np.ndarray, depth: np.ndarray, pixel_codes: np.ndarray) -> np.ndarray:
+        """V_m as sorted unique packed voxel keys int64 [N] of the mask's valid-depth pixels, depth outliers removed.
+
+        ``depth`` and ``pixel_codes`` are the frame's, flattened; pixels without depth have code -1.
+        """
+        pixels = np.flatnonzero(mask.ravel())
+        pixels = pixels[pixel_codes[pixels] >= 0]
+        if len(pixels) == 0:
             return np.zeros(0, np.int64)
-        depth = frame.depth[valid]
-        median = np.median(depth)
-        spread = max(self.config.outlier_sigmas * 1.4826 * np.median(np.abs(depth - median)), self.config.outlier_min_m)
-        return np.unique(pixel_codes[valid][np.abs(depth - median) <= spread])
+        d = depth[pixels]
+        median = np.median(d)
+        spread = max(self.config.outlier_sigmas * 1.4826 * np.median(np.abs(d - median)), self.config.outlier_min_m)
+        return np.unique(pixel_codes[pixels[np.abs(d - median) <= spread]])
 
     # --- Algorithm 1 + Algorithm 2 --------------------------------------------------------
     def integrate(self, frame: Frame, masks: list[InstanceMask], volume: VolumetricBackend) -> list[Association]:
@@ -143,8 +147,9 @@ class InstanceFusion:
             torch.set_num_threads(threads)
 
     def _integrate(self, frame: Frame, masks: list[InstanceMask], volume: VolumetricBackend) -> list[Association]:
-        pixel_codes = self.pixel_voxel_codes(frame, volume)
-        regions = [self.region(frame, m.mask, pixel_codes) for m in masks]
+        pixel_codes = self.pixel_voxel_codes(frame, volume).ravel()
+        depth = frame.depth.ravel()
+        regions = [self.region(m.mask, depth, pixel_codes) for m in masks]
         used = [k for k, r in enumerate(regions) if len(r) >= self.config.min_region_voxels]
         if not used:
             return []
