@@ -51,6 +51,7 @@ class SceneMap:
     instances: InstanceFusion | None = None  # voxel instance tuples + codebook
     frames_integrated: int = 0
     new_voxels_per_frame: list[int] = field(default_factory=list)
+    masks_per_semantic_frame: list[int] = field(default_factory=list)
 
 
 @dataclass
@@ -94,7 +95,6 @@ class MappingPipeline:
         output_dir.mkdir(parents=True, exist_ok=True)
         write_text(output_dir / "config.yaml", OmegaConf.to_yaml(self.cfg, resolve=True))
         fusion = None
-        self.masks_per_semantic_frame: list[int] = []
         if self.segmenter is not None:
             fusion = InstanceFusion(self.cfg.fusion, self.encoder.dim)
         scene = SceneMap(volume=self.volume, instances=fusion)
@@ -115,7 +115,7 @@ class MappingPipeline:
                 scene.frames_integrated += 1
                 scene.new_voxels_per_frame.append(len(update.new_voxel_keys))
                 if fusion is not None and frame.index % self.cfg.fusion.instance_skip == 0:
-                    self.fuse_semantics(frame, fusion, timer)
+                    scene.masks_per_semantic_frame.append(self.fuse_semantics(frame, fusion, timer))
                 bar.update(1)
         mapping_seconds = time.perf_counter() - start
         log.info("mapped %d frames in %.1f s (%.2f frames/s)", scene.frames_integrated, mapping_seconds,
@@ -142,14 +142,15 @@ class MappingPipeline:
         timings = timer.summary(scene.frames_integrated, mapping_seconds)
         timings["memory"] = self.volume.memory_stats()
         if fusion is not None:
-            counts = self.masks_per_semantic_frame
+            counts = scene.masks_per_semantic_frame
             timings["semantic_frames"] = {"frames": len(counts), "masks_mean": float(np.mean(counts)) if counts else 0.0,
                                           "instances": len(fusion.codebook)}
         write_json(output_dir / "timings.json", timings)
         write_json(output_dir / "metrics.json", metrics)
         return RunResult(output_dir, scene, timings, metrics)
 
-    def fuse_semantics(self, frame, fusion: InstanceFusion, timer: StageTimer) -> None:
+    def fuse_semantics(self, frame, fusion: InstanceFusion, timer: StageTimer) -> int:
+        """Front end, encoder and fusion for one frame; returns the number of masks fused."""
         stage = f"segmenter:{self.plugins['segmenter'][0]}"
         with timer.frame("segmenter"):
             detections = [d.validate(f"detector:{self.plugins['detector'][0]}") for d in self.detector.detect(frame)] if self.detector else []
@@ -161,7 +162,7 @@ class MappingPipeline:
                 mask.embedding = embedding
         with timer.frame("fusion"):
             fusion.integrate(frame, masks, self.volume)
-        self.masks_per_semantic_frame.append(len(masks))
+        return len(masks)
 
     def evaluate_semantics(self, fusion: InstanceFusion, keep: np.ndarray, gt: SceneGroundTruth | None) -> dict | None:
         centres, ids, _ = labelled_voxels(fusion, self.volume.voxel_size, keep)
