@@ -19,9 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..geometry import backproject_depth
 from ..interfaces import Frame, InstanceMask, VolumetricBackend
-from ..keytable import KeyTable, pack_keys, unique_keys, unpack_keys
+from ..keytable import KeyTable, pack_keys, unpack_keys
 from .codebook import Codebook
 from .equations import association_score, credibility, embedding_similarity, visibility_ratio
 from .instance_voxels import InstanceVoxelMap
@@ -65,10 +64,12 @@ class HardLabelVoxelMap:
     def __len__(self) -> int:
         return len(self.table)
 
-    def reserve(self, keys: torch.Tensor) -> None:
-        self.table.insert(keys)
+    def reserve(self, keys: torch.Tensor) -> torch.Tensor:
+        """Rows of unique voxel keys [N, 3], allocating absent ones."""
+        rows, _ = self.table.insert(keys)
         if len(self.table) > len(self.ids):
             self.ids = torch.cat([self.ids, torch.full((len(self.table) - len(self.ids),), -1, dtype=torch.long)])
+        return rows
 
     def observe_rows(self, rows: torch.Tensor, ids: torch.Tensor) -> None:
         """Label rows with ids; where a row appears several times the last assignment wins."""
@@ -106,19 +107,27 @@ class InstanceFusion:
         self.config = config
         self.codebook = Codebook(embedding_dim)
         self.voxels = InstanceVoxelMap(config.slots) if config.strategy == "probabilistic" else HardLabelVoxelMap()
+        self._rays_key, self._rays = None, None
 
     # --- Eq. (pixel2voxel) ----------------------------------------------------------------
-    @staticmethod
-    def pixel_voxel_codes(frame: Frame, volume: VolumetricBackend) -> np.ndarray:
-        """int64 [H, W] packed voxel key of every pixel's back-projected depth point; -1 where depth is 0.
+    def pixel_voxel_codes(self, frame: Frame, volume: VolumetricBackend) -> np.ndarray:
+        """int64 [H * W] packed voxel key of every pixel's back-projected depth point; -1 where depth is 0.
 
-        Computed once per frame; every mask's region is then a lookup into it.
+        Computed once per frame (float32, with the camera rays cached per intrinsics); every mask's
+        region is then a lookup into it.
         """
-        valid = frame.depth > 0
-        codes = np.full(frame.depth.shape, -1, dtype=np.int64)
-        points = backproject_depth(frame.depth, frame.K, frame.T_world_cam)  # row-major order of valid pixels
-        codes[valid] = pack_keys(torch.from_numpy(volume.point_keys(points))).numpy()
-        return codes
+        height, width = frame.depth.shape
+        cache_key = (height, width, frame.K.tobytes())
+        if self._rays_key != cache_key:
+            v, u = np.mgrid[0:height, 0:width].astype(np.float32)
+            K = frame.K
+            self._rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1).reshape(-1, 3).astype(np.float32)
+            self._rays_key = cache_key
+        depth = frame.depth.ravel()
+        T = frame.T_world_cam.astype(np.float32)
+        points = (self._rays * depth[:, None]) @ T[:3, :3].T + T[:3, 3]  # all pixels: cheaper than gathering
+        codes = pack_keys(torch.from_numpy(volume.point_keys(points))).numpy()
+        return np.where(depth > 0, codes, -1)
 
     def region(self, mask: np.ndarray, depth: np.ndarray, pixel_codes: np.ndarray) -> np.ndarray:
         """V_m as sorted unique packed voxel keys int64 [N] of the mask's valid-depth pixels, depth outliers removed.
@@ -147,7 +156,7 @@ class InstanceFusion:
             torch.set_num_threads(threads)
 
     def _integrate(self, frame: Frame, masks: list[InstanceMask], volume: VolumetricBackend) -> list[Association]:
-        pixel_codes = self.pixel_voxel_codes(frame, volume).ravel()
+        pixel_codes = self.pixel_voxel_codes(frame, volume)
         depth = frame.depth.ravel()
         regions = [self.region(m.mask, depth, pixel_codes) for m in masks]
         used = [k for k, r in enumerate(regions) if len(r) >= self.config.min_region_voxels]
@@ -157,8 +166,8 @@ class InstanceFusion:
         sizes = self.voxels.voxels_per_instance(n_instances)  # of M_{t-1}, for R and IoU
         codes = torch.from_numpy(np.concatenate([regions[k] for k in used]))
         owner = torch.repeat_interleave(torch.arange(len(used)), torch.tensor([len(regions[k]) for k in used]))
-        keys = unpack_keys(codes)
-        s_geo = self.voxels.region_scores(self.voxels.table.find(keys), owner, len(used), n_instances, sizes)
+        rows = self.voxels.table.find(unpack_keys(codes))  # rows in M_{t-1}; -1 = voxel not yet in the map
+        s_geo = self.voxels.region_scores(rows, owner, len(used), n_instances, sizes)
         embeddings = torch.from_numpy(np.stack([masks[k].embedding for k in used]))
         s_emb = torch.zeros_like(s_geo)
         s_emb[:, 1:] = embedding_similarity(self.codebook.embeddings, embeddings)
@@ -177,7 +186,10 @@ class InstanceFusion:
                 instance_id, score = self.codebook.add(embeddings[i], mask.caption), 1.0
             assigned.append(instance_id)
             associations.append(Association(instance_id, score, not known, region_voxels))
-        self.voxels.reserve(unique_keys(keys))  # one index update per frame
-        rows = self.voxels.table.find(keys)
+        missing = rows < 0
+        if missing.any():  # one index update per frame, for the voxels the map does not have yet
+            new_codes = torch.unique(codes[missing])
+            new_rows = self.voxels.reserve(unpack_keys(new_codes))
+            rows[missing] = new_rows[torch.searchsorted(new_codes, codes[missing])]
         self.voxels.observe_rows(rows, torch.tensor(assigned)[owner])
         return associations

@@ -43,10 +43,11 @@ class InstanceVoxelMap:
             self.counts = torch.cat([self.counts, torch.zeros((extra, self.slots), dtype=torch.long)])
             self.overflow = torch.cat([self.overflow, torch.zeros(extra, dtype=torch.long)])
 
-    def reserve(self, keys: torch.Tensor) -> None:
-        """Allocate rows for unique voxel keys [N, 3] ahead of several :meth:`observe` calls."""
-        self.table.insert(keys)
+    def reserve(self, keys: torch.Tensor) -> torch.Tensor:
+        """Rows of unique voxel keys [N, 3], allocating absent ones (for :meth:`observe_rows`)."""
+        rows, _ = self.table.insert(keys)
         self._grow()
+        return rows
 
     def observe(self, keys: torch.Tensor, instance_id: int) -> None:
         """α^j[instance_id] += 1 for each of the *unique* voxel keys [N, 3] (Eq. count)."""
