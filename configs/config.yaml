@@ -1,15 +1,15 @@
 # omnimap run configuration: one group per stage, each selecting a registered plugin by name.
-#   omnimap run                                   # synthetic room, Open3D TSDF, geometry only
+#   omnimap run                                   # synthetic room: Open3D TSDF + instance map
 #   omnimap run volumetric=torch_tsdf dataset.num_frames=50
 #   omnimap run -m volumetric.voxel_size=0.03,0.05     # Hydra multirun (sweep)
 #   omnimap run experiment=sensor_effects        # presets in experiment/ override everything
 defaults:
   - omnimap_schema          # structured schema (omnimap_core/config.py): unknown keys fail
   - _self_
-  - dataset: synthetic
   - detector: none
-  - segmenter: none
+  - segmenter: none          # datasets with GT instance masks override these two (dataset/synthetic.yaml)
   - encoder: none
+  - dataset: synthetic
   - volumetric: open3d_tsdf
   - gaussians: none
   - camera: identity

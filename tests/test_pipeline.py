@@ -17,7 +17,7 @@ from .conftest import shared_data
 @pytest.mark.parametrize("backend", ["open3d_tsdf", "torch_tsdf"])
 def test_synthetic_geometry_meets_the_acceptance_targets(compose_config, registry, tmp_path, backend):
     """Default synthetic scene (100 frames, 320x240), geometry only, 3 cm voxels."""
-    cfg = compose_config([f"volumetric={backend}", "mapping.progress_bar=false"])
+    cfg = compose_config([f"volumetric={backend}", "segmenter=none", "encoder=none", "mapping.progress_bar=false"])
     assert cfg.volumetric.voxel_size == 0.03
     result = MappingPipeline(cfg, registry).run(tmp_path)
     mesh = result.metrics["mesh"]

@@ -113,8 +113,12 @@ def test_default_config_validates_and_selects_paper_defaults(compose_config, reg
     assert parsed["dataset"][0] == "synthetic"
     name, volumetric = parsed["volumetric"]
     assert name == "open3d_tsdf" and volumetric.voxel_size == 0.03 and volumetric.block_resolution == 8
-    for stage in ("detector", "segmenter", "encoder", "gaussians"):
+    # the synthetic room carries GT masks: its default front end is dataset_masks + sbert
+    assert parsed["segmenter"][0] == "dataset_masks" and parsed["encoder"][0] == "sbert"
+    for stage in ("detector", "gaussians"):
         assert parsed[stage] == ("none", None)
+    other = validate(compose_config(["dataset=sevenscenes", "dataset.root=/data"]), registry)
+    assert other["segmenter"] == ("none", None) and other["encoder"] == ("none", None)
 
 
 def group_options():

@@ -1,5 +1,10 @@
 # Built-in procedural room with full ground truth (plugins/datasets/synthetic).
 # A small default keeps the main job quick on 2 CPU cores.
+defaults:
+  # the room carries GT instance masks: map instances with them unless the command line says otherwise
+  - override /segmenter@_global_.segmenter: dataset_masks
+  - override /encoder@_global_.encoder: sbert
+
 name: synthetic
 seed: 0
 width: 320

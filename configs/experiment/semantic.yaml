@@ -1,5 +1,6 @@
 # @package _global_
-# Semantic mapping with the default (noisy) dataset-mask front end: omnimap run experiment=semantic
+# Semantic mapping with the dataset-mask front end and its default failure model (the default on
+# the synthetic room; for other datasets with GT instance masks: dataset=scannet experiment=semantic)
 defaults:
   - override /segmenter: dataset_masks
   - override /encoder: sbert

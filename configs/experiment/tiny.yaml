@@ -1,7 +1,9 @@
 # @package _global_
-# A seconds-long run for smoke tests and demos: omnimap run experiment=tiny
+# A seconds-long geometry-only run for smoke tests and demos: omnimap run experiment=tiny
 defaults:
   - override /dataset: synthetic
+  - override /segmenter: none
+  - override /encoder: none
 
 dataset:
   width: 160
