@@ -11,7 +11,6 @@
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
 
 from omegaconf import MISSING
@@ -45,15 +44,14 @@ class SevenScenesSource(FileSequenceSource):
             pose_path = self.root / f"{stem}.pose.txt"
             T = check_pose(read_matrix(pose_path, 4, 4), str(pose_path))
             records.append(FrameRecord(rgb_path, depth_path, T, timestamp=float(int(stem.split("-")[1]))))
-        if records:
-            self._K  # fail before mapping when the intrinsics file is missing or malformed
+        if records:  # fail before mapping when the intrinsics file is missing or malformed
+            self._K = self._read_intrinsics()
         return records
 
     def intrinsics(self, depth_shape):
         return self._K
 
-    @functools.cached_property
-    def _K(self):
+    def _read_intrinsics(self):
         path = self.root / "camera-intrinsics.txt"
         K = read_matrix(path, 3, 3)
         if K[2, 2] != 1 or K[0, 0] <= 0 or K[1, 1] <= 0:
