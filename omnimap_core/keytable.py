@@ -41,9 +41,12 @@ class KeyTable:
 
     def find(self, keys: torch.Tensor) -> torch.Tensor:
         """Row of each key [N, 3]; -1 where absent."""
-        if len(self.keys) == 0 or len(keys) == 0:
-            return torch.full((len(keys),), -1, dtype=torch.long)
-        codes = pack_keys(keys)
+        return self.find_codes(pack_keys(keys)) if len(keys) else torch.zeros(0, dtype=torch.long)
+
+    def find_codes(self, codes: torch.Tensor) -> torch.Tensor:
+        """Row of each packed key code [N] (see :func:`pack_keys`); -1 where absent."""
+        if len(self.keys) == 0 or len(codes) == 0:
+            return torch.full((len(codes),), -1, dtype=torch.long)
         pos = torch.searchsorted(self._sorted_codes, codes).clamp(max=len(self._sorted_codes) - 1)
         hit = self._sorted_codes[pos] == codes
         return torch.where(hit, self._sorted_rows[pos], torch.full_like(pos, -1))

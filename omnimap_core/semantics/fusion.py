@@ -166,7 +166,7 @@ class InstanceFusion:
         sizes = self.voxels.voxels_per_instance(n_instances)  # of M_{t-1}, for R and IoU
         codes = torch.from_numpy(np.concatenate([regions[k] for k in used]))
         owner = torch.repeat_interleave(torch.arange(len(used)), torch.tensor([len(regions[k]) for k in used]))
-        rows = self.voxels.table.find(unpack_keys(codes))  # rows in M_{t-1}; -1 = voxel not yet in the map
+        rows = self.voxels.table.find_codes(codes)  # rows in M_{t-1}; -1 = voxel not yet in the map
         s_geo = self.voxels.region_scores(rows, owner, len(used), n_instances, sizes)
         embeddings = torch.from_numpy(np.stack([masks[k].embedding for k in used]))
         s_emb = torch.zeros_like(s_geo)

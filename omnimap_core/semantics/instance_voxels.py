@@ -76,8 +76,8 @@ class InstanceVoxelMap:
             self._observe_unique(rows[sel], ids[sel])
 
     def _observe_unique(self, rows: torch.Tensor, instance_ids: torch.Tensor) -> None:
-        before = self._argmax_rows(rows)
         ids, counts = self.ids[rows], self.counts[rows]
+        before = self._argmax(ids, counts)
         match = ids == instance_ids[:, None]
         has = match.any(dim=1)
         counts[match] += 1
@@ -97,14 +97,14 @@ class InstanceVoxelMap:
         counts[r, weakest[r]] = 1
         overflow[full & ~replace] += 1
         self.ids[rows], self.counts[rows], self.overflow[rows] = ids, counts, overflow
-        self._update_sizes(before, self._argmax_rows(rows), int(instance_ids.max()))
+        self._update_sizes(before, self._argmax(ids, counts), int(instance_ids.max()))
 
-    def _argmax_rows(self, rows: torch.Tensor) -> torch.Tensor:
-        """argmax_γ α^j of the given rows (-1 where the voxel has no slot count)."""
-        counts = self.counts[rows]
+    @staticmethod
+    def _argmax(ids: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
+        """argmax_γ α^j of voxels' slots [N, S] (-1 where the voxel has no slot count)."""
         best_count, slot = counts.max(dim=1)
-        ids = self.ids[rows].gather(1, slot[:, None]).squeeze(1)
-        return torch.where(best_count > 0, ids, torch.full_like(ids, -1))
+        best = ids.gather(1, slot[:, None]).squeeze(1)
+        return torch.where(best_count > 0, best, torch.full_like(best, -1))
 
     def _update_sizes(self, before: torch.Tensor, after: torch.Tensor, instance_id: int) -> None:
         top = int(max(instance_id, int(after.max()) if len(after) else 0))
