@@ -86,6 +86,8 @@ class MappingPipeline:
                 raise ConfigError("encoder: the segmenter's captions need a text encoder; set encoder=sbert")
             if self.segmenter.needs_detections and self.detector is None:
                 raise ConfigError(f"detector: segmenter '{cfg.segmenter.name}' is prompted by boxes; choose a detector")
+            if cfg.fusion.instance_skip < 1:
+                raise ConfigError(f"fusion.instance_skip: must be >= 1, got {cfg.fusion.instance_skip}")
             self.segmenter.bind_dataset(self.dataset.class_names)
         elif self.detector is not None:
             raise ConfigError("segmenter: a detector alone does not reach the map; choose a segmenter or set detector=none")

@@ -182,3 +182,12 @@ def test_incremental_instance_sizes_match_a_full_recount():
         m.observe(region, int(torch.randint(1, 5, (1,), generator=g)))
     _, labels, _ = m.labels()
     assert m.voxels_per_instance(4).tolist() == torch.bincount(labels[labels >= 0], minlength=5).tolist()
+
+
+def test_bad_fusion_settings_name_their_key():
+    from omnimap_core.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="fusion.strategy: must be 'probabilistic' or 'iou', got 'vote'"):
+        InstanceFusion(FusionConfig(strategy="vote"), embedding_dim=3)
+    with pytest.raises(ConfigError, match="fusion.slots: must be >= 1"):
+        InstanceFusion(FusionConfig(slots=0), embedding_dim=3)

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ..errors import ConfigError
 from ..interfaces import Frame, InstanceMask, VolumetricBackend
 from ..keytable import KeyTable, pack_keys, unpack_keys
 from .codebook import Codebook
@@ -103,7 +104,9 @@ class HardLabelVoxelMap:
 class InstanceFusion:
     def __init__(self, config: FusionConfig, embedding_dim: int):
         if config.strategy not in ("probabilistic", "iou"):
-            raise ValueError(f"semantics.strategy must be 'probabilistic' or 'iou', got '{config.strategy}'")
+            raise ConfigError(f"fusion.strategy: must be 'probabilistic' or 'iou', got '{config.strategy}'")
+        if config.slots < 1:
+            raise ConfigError(f"fusion.slots: must be >= 1, got {config.slots}")
         self.config = config
         self.codebook = Codebook(embedding_dim)
         self.voxels = InstanceVoxelMap(config.slots) if config.strategy == "probabilistic" else HardLabelVoxelMap()
