@@ -11,26 +11,13 @@ time per frame of the mapping loop. 7-Scenes redkitchen subset (../shared/data, 
 from __future__ import annotations
 
 import argparse
-import tempfile
 from pathlib import Path
 
-from hydra import compose, initialize_config_module
-from hydra.core.global_hydra import GlobalHydra
-
 from omnimap_core.config import register_configs
-from omnimap_core.pipeline import MappingPipeline
 from omnimap_core.registry import PluginRegistry
-from results import commit, machine, write_section
+from results import commit, machine, run_pipeline, write_section
 
 SEVEN_SCENES = Path(__file__).resolve().parents[2] / "shared" / "data" / "7scenes-redkitchen"
-
-
-def run(registry, overrides):
-    GlobalHydra.instance().clear()
-    with initialize_config_module(config_module="omnimap_configs", version_base="1.3"):
-        cfg = compose(config_name="config", overrides=[*overrides, "mapping.progress_bar=false"])
-    with tempfile.TemporaryDirectory() as out:
-        return MappingPipeline(cfg, registry).run(out)
 
 
 def main() -> None:
@@ -42,13 +29,13 @@ def main() -> None:
     lines = ["| backend | data | accuracy (cm) | completion (cm) | completion ratio (%) | F-score @ 5 cm (%) | ms / frame (dataset: render or load, + integrate) |",
              "|---|---|---|---|---|---|---|"]
     for backend in ("open3d_tsdf", "torch_tsdf"):
-        result = run(registry, [f"volumetric={backend}", "segmenter=none", "encoder=none"])
+        result = run_pipeline(registry, [f"volumetric={backend}", "segmenter=none", "encoder=none"])
         m, t = result.metrics["mesh"], result.timings
         lines.append(f"| {backend} | synthetic, 100 frames 320x240 | {m['accuracy_cm']:.2f} | {m['completion_cm']:.2f} | "
                      f"{100 * m['completion_ratio']:.1f} | {100 * m['f_score']:.1f} | {1e3 * t['wall_s'] / t['frames']:.1f} |")
     if SEVEN_SCENES.is_dir():
         for backend in ("open3d_tsdf", "torch_tsdf"):
-            result = run(registry, ["dataset=sevenscenes", f"dataset.root={SEVEN_SCENES}", f"volumetric={backend}"])
+            result = run_pipeline(registry, ["dataset=sevenscenes", f"dataset.root={SEVEN_SCENES}", f"volumetric={backend}"])
             t = result.timings
             lines.append(f"| {backend} | 7-Scenes redkitchen, {t['frames']} frames 640x480 (no GT mesh) | | | | | "
                          f"{1e3 * t['wall_s'] / t['frames']:.1f} |")

@@ -13,23 +13,10 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import tempfile
 
-from hydra import compose, initialize_config_module
-from hydra.core.global_hydra import GlobalHydra
-
-from results import commit, machine, write_section
 from omnimap_core.config import register_configs
-from omnimap_core.pipeline import MappingPipeline
 from omnimap_core.registry import PluginRegistry
-
-def run(registry, overrides):
-    GlobalHydra.instance().clear()
-    with initialize_config_module(config_module="omnimap_configs", version_base="1.3"):
-        cfg = compose(config_name="config", overrides=[*overrides, "mapping.progress_bar=false"])
-    with tempfile.TemporaryDirectory() as out:
-        return MappingPipeline(cfg, registry).run(out)
-
+from results import commit, machine, run_pipeline, write_section
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -42,7 +29,7 @@ def main() -> None:
     for front_end in ("clean_masks", "semantic"):
         for strategy in ("probabilistic", "iou"):
             for seed in args.seeds:
-                result = run(registry, [f"experiment={front_end}", f"fusion={strategy}", f"segmenter.seed={seed}"])
+                result = run_pipeline(registry, [f"experiment={front_end}", f"fusion={strategy}", f"segmenter.seed={seed}"])
                 rows.setdefault((front_end, strategy), []).append(result.metrics["semantics"])
                 t = result.timings["per_frame"]
                 sample = {k: statistics.mean(t[k]["per_frame_s"]) for k in ("volumetric", "segmenter", "encoder", "fusion")}
@@ -50,7 +37,7 @@ def main() -> None:
                 cost.setdefault(strategy, []).append(sample)
                 print(front_end, strategy, seed, {k: round(result.metrics["semantics"][k], 3) for k in ("mIoU", "fIoU", "mAcc", "fAcc")})
     for seed in args.seeds:  # fusion cost with many masks: every mask split in two (~15 per frame)
-        result = run(registry, ["experiment=clean_masks", "segmenter.split_prob=1.0", f"segmenter.seed={seed}", "eval.enabled=false"])
+        result = run_pipeline(registry, ["experiment=clean_masks", "segmenter.split_prob=1.0", f"segmenter.seed={seed}", "eval.enabled=false"])
         t = result.timings["per_frame"]
         sample = {k: statistics.mean(t[k]["per_frame_s"]) for k in ("volumetric", "segmenter", "encoder", "fusion")}
         sample["masks"] = result.timings["semantic_frames"]["masks_mean"]

@@ -25,6 +25,22 @@ def commit() -> str:
         return "unknown"
 
 
+def run_pipeline(registry, overrides: list[str]):
+    """Compose the real run config with ``overrides`` and map it into a temporary directory."""
+    import tempfile
+
+    from hydra import compose, initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+
+    from omnimap_core.pipeline import MappingPipeline
+
+    GlobalHydra.instance().clear()
+    with initialize_config_module(config_module="omnimap_configs", version_base="1.3"):
+        cfg = compose(config_name="config", overrides=[*overrides, "mapping.progress_bar=false"])
+    with tempfile.TemporaryDirectory() as out:
+        return MappingPipeline(cfg, registry).run(out)
+
+
 def write_section(name: str, title: str, body: str) -> None:
     """Replace the ``<!-- name:begin -->`` ... ``<!-- name:end -->`` block of RESULTS.md (append it if absent)."""
     results = HERE / "RESULTS.md"
