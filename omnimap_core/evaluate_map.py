@@ -17,7 +17,7 @@ from omegaconf import OmegaConf
 from .config import validate
 from .errors import ConfigError, OmniMapError
 from .io import write_json
-from .metrics import mesh_metrics
+from .metrics import evaluate_mesh
 from .query import build_encoder, load_instance_map
 from .registry import PluginRegistry
 from .semantics.evaluation import semantic_metrics
@@ -45,9 +45,7 @@ def evaluate_map(directory: str | Path, overrides: list[str] = (), registry: Plu
     if not mesh_file.is_file():
         raise OmniMapError(f"eval: {mesh_file} is missing")
     mesh = trimesh.load(mesh_file, process=False, force="mesh")
-    metrics["mesh"] = mesh_metrics(mesh, gt.surface_points[gt.visible], threshold=cfg.eval.f_score_threshold,
-                                   gt_vertices=gt.surface_vertices, gt_faces=gt.surface_faces,
-                                   samples=cfg.eval.mesh_samples, seed=cfg.eval.seed)
+    metrics["mesh"] = evaluate_mesh(mesh, gt, cfg.eval)
     if (directory / "instances.npz").is_file():
         instances = load_instance_map(directory)
         metrics["semantics"] = semantic_metrics(

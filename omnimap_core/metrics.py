@@ -20,6 +20,14 @@ import open3d as o3d
 import trimesh
 
 
+def evaluate_mesh(mesh: trimesh.Trimesh, gt, eval_config) -> dict:
+    """:func:`mesh_metrics` of ``mesh`` against a SceneGroundTruth's visible points, with the run's
+    ``eval`` settings (threshold, samples, seed); the GT mesh is used for accuracy where it exists."""
+    return mesh_metrics(mesh, gt.surface_points[gt.visible], threshold=eval_config.f_score_threshold,
+                        gt_vertices=gt.surface_vertices, gt_faces=gt.surface_faces,
+                        samples=eval_config.mesh_samples, seed=eval_config.seed)
+
+
 def distances_to_surface(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """float64 [N] exact distance from each point to the triangle mesh (vertices, faces)."""
     scene = o3d.t.geometry.RaycastingScene()

@@ -29,7 +29,7 @@ from .config import validate
 from .errors import ConfigError
 from .interfaces import DatasetSource, SceneGroundTruth, VolumetricBackend
 from .io import atomic_write, write_json, write_text
-from .metrics import mesh_metrics
+from .metrics import evaluate_mesh
 from .registry import DISABLED, PluginRegistry
 from .semantics.evaluation import semantic_metrics
 from .semantics.export import exported_instances, labelled_voxels, write_instance_map
@@ -179,16 +179,7 @@ class MappingPipeline:
     def evaluate(self, mesh, gt: SceneGroundTruth | None) -> dict:
         if gt is None:
             return {"mesh": None, "mesh_reason": "the dataset provides no ground truth"}
-        visible = gt.surface_points[gt.visible]
-        result = mesh_metrics(
-            mesh,
-            visible,
-            threshold=self.cfg.eval.f_score_threshold,
-            gt_vertices=gt.surface_vertices,
-            gt_faces=gt.surface_faces,
-            samples=self.cfg.eval.mesh_samples,
-            seed=self.cfg.eval.seed,
-        )
+        result = evaluate_mesh(mesh, gt, self.cfg.eval)
         log.info(
             "mesh vs visible GT: accuracy %.2f cm, completion %.2f cm, completion ratio %.1f %%, F-score %.1f %% @ %.0f cm",
             result["accuracy_cm"], result["completion_cm"], 100 * result["completion_ratio"],

@@ -184,11 +184,11 @@ class PluginRegistry:
         except OmegaConfBaseException as exc:
             raise ConfigError(f"{stage} plugin '{name}': {exc.msg if hasattr(exc, 'msg') else exc}") from exc
 
-    def build(self, stage: str, section: DictConfig | dict | None, **kwargs) -> Any:
+    def build(self, stage: str, section: DictConfig | dict | None) -> Any:
         """Construct the stage from its config section; None for a switched-off optional stage."""
         name, config = self.parse_config(stage, section)
         if name == DISABLED:
             return None
         plugin = self.get(stage, name)
         log.info("%s: %s (%s)", stage, name, plugin.distribution)
-        return plugin.spec.factory(config, **kwargs)
+        return plugin.spec.factory(config)

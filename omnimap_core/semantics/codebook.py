@@ -8,7 +8,7 @@ from collections import Counter
 import numpy as np
 import torch
 
-from .equations import codebook_update, embedding_similarity
+from .equations import codebook_update
 
 
 class Codebook:
@@ -40,10 +40,6 @@ class Codebook:
         self.embeddings[i], self.weights[i] = codebook_update(self.embeddings[i], self.weights[i], embedding.double(), credibility_w)
         self.captions[i][caption] += 1
         self.observations[i] += 1
-
-    def similarity(self, embedding: torch.Tensor) -> torch.Tensor:
-        """S_emb for every instance, float64 [G + 1] indexed by id (index 0 unused, 0)."""
-        return torch.cat([torch.zeros(1, dtype=torch.float64), embedding_similarity(self.embeddings, embedding)])
 
     def state(self) -> dict[str, np.ndarray]:
         """Arrays for ``codebook.npz``."""
