@@ -10,6 +10,10 @@ Commands:
                 omnimap query map=DIR text="red chair" [top_k=5]     -> JSON, best match first
                 omnimap query map=DIR labels=[chair,table] out=FILE.ply
                     -> every map point labelled with its best-matching label (-1: none)
+    render    render a saved Gaussian map from poses (ScanNet pose/ dir, NICE-SLAM traj.txt or TUM file):
+                omnimap render map=DIR poses=P out=OUT [depth=true] [normal=true] [instance=true]
+                    [video=true] [fps=10] [width=W height=H] [fx= fy= cx= cy=] [rasterizer=auto]
+                    -> OUT/rgb/<name>.png (+ depth/ mm, normal/, instance/ PNGs, video.mp4); JSON summary
 """
 
 from __future__ import annotations
@@ -63,11 +67,11 @@ def plugins_command(overrides: list[str]) -> int:
     if overrides:
         with initialize_config_module(config_module=CONFIG_MODULE, version_base="1.3"):
             cfg = compose(config_name="config", overrides=overrides)
-        selected = {stage: (cfg.get(stage) or {}).get("name") for stage in STAGES}
+        selected = {stage: OmegaConf.select(cfg, info.selected_by or f"{stage}.name") for stage, info in STAGES.items()}
     for stage, info in STAGES.items():
         print(f"{stage} ({info.interface.__name__}{', optional' if info.optional else ''}):")
         rows = sorted(registry.available(stage).items())
-        if info.optional:
+        if info.optional and info.top_level:
             print(f"  {'*' if selected.get(stage) == DISABLED else ' '} {DISABLED:<14} stage switched off")
         for name, plugin in rows:
             mark = "*" if selected.get(stage) == name else " "
@@ -114,6 +118,34 @@ def query_command(args: list[str]) -> int:
     return 0
 
 
+def render_command(args: list[str]) -> int:
+    from .render import INTRINSIC_KEYS, MODALITIES, read_poses, render_views
+
+    try:
+        options = OmegaConf.from_dotlist(args)
+    except Exception as exc:
+        raise ConfigError(f"render: cannot parse {args} as key=value ({exc})") from exc
+    known = ["map", "poses", "out", *MODALITIES, "video", "fps", "rasterizer", *INTRINSIC_KEYS]
+    unknown = set(options) - set(known)
+    if unknown:
+        raise ConfigError(f"render: unknown option(s) {sorted(unknown)}; options: {', '.join(known)}")
+    missing = [key for key in ("map", "poses", "out") if options.get(key) in (None, "")]
+    if missing:
+        raise ConfigError(f"render: give map=DIR poses=FILE_OR_DIR out=DIR (missing: {', '.join(missing)})")
+    for flag in (*MODALITIES, "video"):
+        if not isinstance(options.get(flag, False), bool):
+            raise ConfigError(f"render: {flag} must be true or false, got {options.get(flag)!r}")
+    summary = render_views(
+        str(options.map), read_poses(str(options.poses)), str(options.out),
+        modalities=[m for m in MODALITIES if options.get(m, False)],
+        intrinsics={key: options.get(key) for key in INTRINSIC_KEYS},
+        rasterizer=str(options.get("rasterizer", "auto")),
+        video=options.get("video", False), fps=options.get("fps", 10),
+    )
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help", "help"):
@@ -127,6 +159,8 @@ def main(argv: list[str] | None = None) -> int:
             return query_command(rest)
         if command == "eval":
             return eval_command(rest)
+        if command == "render":
+            return render_command(rest)
         if command == "run":
             register_configs(PluginRegistry())
             sys.argv = ["omnimap run", *route_output_dir(rest)]
@@ -135,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
     except OmniMapError as exc:
         print(f"omnimap {command}: {exc}", file=sys.stderr)
         return 1
-    print(f"omnimap: unknown command '{command}'. Commands: run, plugins, eval, query", file=sys.stderr)
+    print(f"omnimap: unknown command '{command}'. Commands: run, plugins, eval, query, render", file=sys.stderr)
     return 2
 
 

@@ -34,6 +34,9 @@ class MappingConfig:
     #: TSDF voxels need an integration weight above this to be meshed. 3.0 is Open3D
     #: VoxelBlockGrid.extract_triangle_mesh's default.
     mesh_weight_threshold: float = 3.0
+    #: with the Gaussian stage, mesh.ply fuses the keyframes' rendered depth into a TSDF of this
+    #: voxel size (m): the paper's mesh protocol uses 1 cm
+    render_mesh_voxel_size: float = 0.01
 
 
 @dataclass
@@ -98,7 +101,7 @@ def register_configs(registry: PluginRegistry) -> None:
     """Store the schema and every YAML-less plugin's defaults in Hydra's ConfigStore."""
     cs = ConfigStore.instance()
     cs.store(name=SCHEMA_NAME, node=OmniMapConfig)
-    for stage in STAGES:
+    for stage in (s.key for s in STAGES.values() if s.top_level):
         for name, plugin in registry.available(stage).items():
             if not _has_yaml(stage, name):
                 defaults = OmegaConf.to_container(OmegaConf.structured(plugin.spec.config))
@@ -126,7 +129,7 @@ def validate(cfg: DictConfig, registry: PluginRegistry) -> dict[str, tuple[str, 
     """Validate every stage section; return stage -> (plugin name, config dataclass or None)."""
     reject_targets(cfg)
     parsed = {}
-    for stage in STAGES:
+    for stage in (s.key for s in STAGES.values() if s.top_level):
         section = cfg.get(stage)
         if section is None:
             if not STAGES[stage].optional:

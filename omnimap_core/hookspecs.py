@@ -54,5 +54,11 @@ def omnimap_gaussian_optimizers() -> list:
 
 
 @hookspec
+def omnimap_rasterizers() -> list:
+    """Gaussian rasterizers (:class:`~omnimap_core.interfaces.Rasterizer`), selected by the
+    Gaussian optimiser's ``rasterizer`` parameter rather than by a config group of their own."""
+
+
+@hookspec
 def omnimap_camera_models() -> list:
     """Image-formation models (:class:`~omnimap_core.interfaces.CameraModel`)."""

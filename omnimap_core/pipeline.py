@@ -5,11 +5,19 @@ save. Each frame is delivered once, in order, and validated at the dataset bound
 
 Output directory (a public contract; see README "Outputs"):
     config.yaml    the resolved run configuration
-    mesh.ply       TSDF mesh with vertex colours
+    mesh.ply       mesh with vertex colours: the TSDF mesh, or with the Gaussian stage the paper's
+                   protocol (rendered keyframe depth fused at ``mapping.render_mesh_voxel_size``)
+    mesh_tsdf.ply  with the Gaussian stage: the TSDF-only mesh
+    gaussians.ply  with the Gaussian stage: the splat field, standard 3DGS layout + ``instance``
+    cameras.json   with the Gaussian stage: image size, intrinsics K of the first frame, every
+                   frame's camera-to-world pose and the keyframe indices (``omnimap render`` reads it)
+    camera_model.json  with a parametric camera model: its per-frame parameters
     timings.json   per-stage seconds per frame, frames/s, per-run steps
     metrics.json   mesh accuracy / completion (cm), completion ratio, precision and F-score
                    against the GT surface seen by the cameras (null without GT); with a semantic
-                   front end also zero-shot segmentation mIoU / fIoU / mAcc / fAcc
+                   front end also zero-shot segmentation mIoU / fIoU / mAcc / fAcc; with the
+                   Gaussian stage rendering PSNR / SSIM / depth L1 on training views (every 5th
+                   frame) and novel views, the Gaussian count and the model size
     instances.ply, instances.npz, codebook.npz   the instance map (with a semantic front end)
 """
 
@@ -27,10 +35,15 @@ from tqdm import tqdm
 
 from .config import validate
 from .errors import ConfigError
-from .interfaces import DatasetSource, SceneGroundTruth, VolumetricBackend
+from .gaussians.evaluation import ReferenceView, render_quality
+from .gaussians.labels import gaussian_instance_labels
+from .gaussians.mesh import rendered_depth_mesh
+from .gaussians.ply import write_gaussians_ply
+from .gaussians.rasterizers import build_rasterizer
+from .interfaces import DatasetSource, GaussianOptimizer, RenderCamera, SceneGroundTruth, VolumetricBackend
 from .io import atomic_write, write_json, write_text
 from .metrics import evaluate_mesh
-from .registry import DISABLED, PluginRegistry
+from .registry import PluginRegistry
 from .semantics.evaluation import semantic_metrics
 from .semantics.export import exported_instances, labelled_voxels, write_instance_map
 from .semantics.fusion import InstanceFusion
@@ -39,8 +52,8 @@ from .timing import StageTimer
 
 log = logging.getLogger(__name__)
 
-#: stages whose fusion into the map lands with a later issue (the Gaussian field)
-NOT_YET_CONSUMED = ("gaussians",)
+#: training views are evaluated on every N-th frame, as the peers (SplaTAM, MonoGS) do
+TRAIN_VIEW_STRIDE = 5
 
 
 @dataclass
@@ -49,6 +62,8 @@ class SceneMap:
 
     volume: VolumetricBackend
     instances: InstanceFusion | None = None  # voxel instance tuples + codebook
+    gaussians: GaussianOptimizer | None = None  # the 3DGS field and its keyframes
+    cameras: dict[int, RenderCamera] = field(default_factory=dict)  # frame index -> pose and intrinsics
     frames_integrated: int = 0
     new_voxels_per_frame: list[int] = field(default_factory=list)
     masks_per_semantic_frame: list[int] = field(default_factory=list)
@@ -62,18 +77,25 @@ class RunResult:
     metrics: dict
 
 
+def write_mesh(path: Path, mesh) -> None:
+    atomic_write(path, lambda tmp: mesh.export(tmp, file_type="ply"))
+    log.info("mesh: %d vertices, %d triangles -> %s", len(mesh.vertices), len(mesh.faces), path)
+
+
+def write_cameras(path: Path, cameras: dict[int, RenderCamera], keyframes: list[int]) -> None:
+    first = cameras[min(cameras)]
+    write_json(path, {
+        "width": first.width, "height": first.height, "K": first.K.tolist(),
+        "frames": {str(i): c.T_world_cam.tolist() for i, c in sorted(cameras.items())},
+        "keyframes": list(keyframes),
+    })
+
+
 class MappingPipeline:
     def __init__(self, cfg: DictConfig, registry: PluginRegistry | None = None):
         self.cfg = cfg
         self.registry = registry or PluginRegistry()
         self.plugins = validate(cfg, self.registry)  # every section checked before anything is built
-        for stage in NOT_YET_CONSUMED:
-            name = self.plugins[stage][0]
-            if name != DISABLED:
-                raise ConfigError(
-                    f"{stage}: '{name}' is configured, but this version of the pipeline does not consume "
-                    f"the {stage} stage yet; set {stage}=none"
-                )
         torch.set_num_threads(int(cfg.mapping.num_threads))
         self.dataset: DatasetSource = self.registry.build("dataset", cfg.dataset)
         self.volume: VolumetricBackend = self.registry.build("volumetric", cfg.volumetric)
@@ -81,6 +103,14 @@ class MappingPipeline:
         self.detector = self.registry.build("detector", cfg.detector)
         self.segmenter = self.registry.build("segmenter", cfg.segmenter)
         self.encoder = self.registry.build("encoder", cfg.encoder)
+        self.gaussians: GaussianOptimizer | None = self.registry.build("gaussians", cfg.gaussians)
+        if self.gaussians is not None:
+            if self.camera is None:
+                raise ConfigError("camera: the gaussians stage renders through a camera model; set camera=identity or camera=blur_exposure")
+            requested = getattr(self.plugins["gaussians"][1], "rasterizer", "auto")
+            self.rasterizer_name, rasterizer = build_rasterizer(self.registry, requested)
+            log.info("gaussians: rasterizer %s", self.rasterizer_name)
+            self.gaussians.bind(rasterizer, self.camera)
         if self.segmenter is not None:
             if self.encoder is None:
                 raise ConfigError("encoder: the segmenter's captions need a text encoder; set encoder=sbert")
@@ -99,7 +129,8 @@ class MappingPipeline:
         fusion = None
         if self.segmenter is not None:
             fusion = InstanceFusion(self.cfg.fusion, self.encoder.dim)
-        scene = SceneMap(volume=self.volume, instances=fusion)
+        scene = SceneMap(volume=self.volume, instances=fusion, gaussians=self.gaussians)
+        train_views: list[ReferenceView] = []
         timer = StageTimer()
         dataset_stage = f"dataset:{self.plugins['dataset'][0]}"
         start = time.perf_counter()
@@ -118,15 +149,24 @@ class MappingPipeline:
                 scene.new_voxels_per_frame.append(len(update.new_voxel_keys))
                 if fusion is not None and frame.index % self.cfg.fusion.instance_skip == 0:
                     scene.masks_per_semantic_frame.append(self.fuse_semantics(frame, fusion, timer))
+                if self.gaussians is not None:
+                    scene.cameras[frame.index] = RenderCamera.from_numpy(frame.K, frame.T_world_cam, frame.width, frame.height)
+                    if scene.frames_integrated % TRAIN_VIEW_STRIDE == 1 and self.cfg.eval.enabled:
+                        train_views.append(ReferenceView(f"frame_{frame.index}", frame.K, frame.T_world_cam, frame.rgb, frame.depth))
+                    with timer.frame("gaussians"):
+                        self.gaussians.step(frame, update, self.volume)
                 bar.update(1)
+        if self.gaussians is not None:
+            with timer.run_once("gaussian_refinement"):
+                self.gaussians.finish()
         mapping_seconds = time.perf_counter() - start
         log.info("mapped %d frames in %.1f s (%.2f frames/s)", scene.frames_integrated, mapping_seconds,
                  scene.frames_integrated / max(mapping_seconds, 1e-9))
 
         with timer.run_once("mesh_extraction"):
-            mesh = self.volume.extract_mesh(self.cfg.mapping.mesh_weight_threshold)
-        atomic_write(output_dir / "mesh.ply", lambda tmp: mesh.export(tmp, file_type="ply"))
-        log.info("mesh: %d vertices, %d triangles -> %s", len(mesh.vertices), len(mesh.faces), output_dir / "mesh.ply")
+            tsdf_mesh = self.volume.extract_mesh(self.cfg.mapping.mesh_weight_threshold)
+        tsdf_mesh_name = "mesh.ply" if self.gaussians is None else "mesh_tsdf.ply"
+        write_mesh(output_dir / tsdf_mesh_name, tsdf_mesh)
 
         keep = None
         if fusion is not None:
@@ -134,11 +174,36 @@ class MappingPipeline:
             write_instance_map(output_dir, fusion, self.volume.voxel_size, keep)
             log.info("instances: %d fused, %d exported", len(fusion.codebook), len(keep))
 
+        mesh = tsdf_mesh
+        splat_stats = None
+        if self.gaussians is not None:
+            splats = self.labelled_gaussians(fusion, keep)
+            write_gaussians_ply(output_dir / "gaussians.ply", splats)
+            splat_stats = {"count": len(splats), "model_size_mb": (output_dir / "gaussians.ply").stat().st_size / 2**20,
+                           "keyframes": len(self.gaussians.keyframe_indices()), "rasterizer": self.rasterizer_name}
+            log.info("gaussians: %d in %.1f MB, %d keyframes -> %s", splat_stats["count"], splat_stats["model_size_mb"],
+                     splat_stats["keyframes"], output_dir / "gaussians.ply")
+            write_cameras(output_dir / "cameras.json", scene.cameras, self.gaussians.keyframe_indices())
+            if self.camera.state():
+                write_json(output_dir / "camera_model.json", {"model": self.plugins["camera"][0], "frames": self.camera.state()})
+            with timer.run_once("rendered_mesh"):
+                mesh = rendered_depth_mesh(
+                    self.gaussians.rasterizer, splats, [scene.cameras[i] for i in self.gaussians.keyframe_indices()],
+                    self.registry.build("volumetric", {**OmegaConf.to_container(self.cfg.volumetric, resolve=True),
+                                                       "voxel_size": self.cfg.mapping.render_mesh_voxel_size}),
+                    background=torch.zeros(3), weight_threshold=0.0)
+            write_mesh(output_dir / "mesh.ply", mesh)
+
         metrics = {"dataset": self.plugins["dataset"][0], "frames": scene.frames_integrated, "mesh": None}
+        if splat_stats is not None:
+            metrics["gaussians"] = splat_stats
         if self.cfg.eval.enabled:
             with timer.run_once("evaluation"):
                 gt = self.dataset.ground_truth()
                 metrics.update(self.evaluate(mesh, gt))
+                if self.gaussians is not None:
+                    metrics["mesh_tsdf"] = self.evaluate(tsdf_mesh, gt)["mesh"]
+                    metrics["rendering"] = self.evaluate_rendering(splats, train_views, gt)
                 if fusion is not None:
                     metrics["semantics"] = self.evaluate_semantics(fusion, keep, gt)
         timings = timer.summary(scene.frames_integrated, mapping_seconds)
@@ -165,6 +230,31 @@ class MappingPipeline:
         with timer.frame("fusion"):
             fusion.integrate(frame, masks, self.volume)
         return len(masks)
+
+    def labelled_gaussians(self, fusion: InstanceFusion | None, keep: np.ndarray | None):
+        """The field with each Gaussian's instance id from the exported voxel instance map."""
+        splats = self.gaussians.gaussians()
+        ids = np.zeros(len(splats), dtype=np.int64)
+        if fusion is not None and len(keep):
+            keys, voxel_ids, _ = fusion.voxels.labels()
+            keys, voxel_ids = keys.numpy(), voxel_ids.numpy()
+            kept = np.isin(voxel_ids, keep)
+            ids = gaussian_instance_labels(splats.means.cpu().numpy().astype(np.float64), self.gaussians.source_voxel_keys(),
+                                           self.volume.voxel_size, keys[kept], voxel_ids[kept])
+        splats.instance_ids = torch.from_numpy(ids).to(splats.means.device)
+        return splats
+
+    def evaluate_rendering(self, splats, train_views: list[ReferenceView], gt: SceneGroundTruth | None) -> dict:
+        background = torch.zeros(3)
+        novel = [ReferenceView(f"novel_{i}", v.K, v.T_world_cam, v.rgb, v.depth) for i, v in enumerate(gt.novel_views)] if gt else []
+        result = {"train": render_quality(self.gaussians.rasterizer, splats, train_views, background),
+                  "novel": render_quality(self.gaussians.rasterizer, splats, novel, background),
+                  "train_view_stride": TRAIN_VIEW_STRIDE}
+        for split in ("train", "novel"):
+            if result[split]:
+                log.info("rendering (%s, %d views): PSNR %.2f dB, SSIM %.3f, depth L1 %.2f cm", split, result[split]["views"],
+                         result[split]["psnr"], result[split]["ssim"], result[split]["depth_l1_cm"])
+        return result
 
     def evaluate_semantics(self, fusion: InstanceFusion, keep: np.ndarray, gt: SceneGroundTruth | None) -> dict | None:
         centres, ids, _ = labelled_voxels(fusion, self.volume.voxel_size, keep)

@@ -25,6 +25,7 @@ from .interfaces import (
     DatasetSource,
     Detector,
     GaussianOptimizer,
+    Rasterizer,
     SegmenterCaptioner,
     TextEncoder,
     VolumetricBackend,
@@ -61,6 +62,13 @@ class Stage:
     hook: str
     interface: type
     optional: bool
+    #: for components chosen inside another stage's section rather than by a top-level config
+    #: group: the config key that names them (``gaussians.rasterizer``)
+    selected_by: str | None = None
+
+    @property
+    def top_level(self) -> bool:
+        return self.selected_by is None
 
 
 STAGES: dict[str, Stage] = {
@@ -73,6 +81,7 @@ STAGES: dict[str, Stage] = {
         Stage("volumetric", "omnimap_volumetric_backends", VolumetricBackend, optional=False),
         Stage("gaussians", "omnimap_gaussian_optimizers", GaussianOptimizer, optional=True),
         Stage("camera", "omnimap_camera_models", CameraModel, optional=True),
+        Stage("rasterizer", "omnimap_rasterizers", Rasterizer, optional=True, selected_by="gaussians.rasterizer"),
     )
 }
 

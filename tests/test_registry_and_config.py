@@ -122,7 +122,7 @@ def test_default_config_validates_and_selects_paper_defaults(compose_config, reg
 
 
 def group_options():
-    for group in STAGES:
+    for group in (key for key, stage in STAGES.items() if stage.top_level):
         for path in sorted((REPO / "configs" / group).glob("*.yaml")):
             yield group, path.stem
 
@@ -165,6 +165,9 @@ def test_optional_stages_switch_off(compose_config, registry):
     assert parsed["camera"] == ("none", None)
 
 
+from omnimap_plugins.rasterizers.gsplat_cuda import GsplatRasterizer  # noqa: E402  (import-light: gsplat loads lazily)
+
+
 class FakeFrontEndPlugin:
     """A detector and a Gaussian optimiser that do nothing, to test how the pipeline wires stages."""
 
@@ -189,10 +192,16 @@ class FakeFrontEndPlugin:
             def __init__(self, config):
                 pass
 
-            def step(self, frame, volume, camera):
+            def step(self, frame, update, volume):
                 pass
 
-            def save(self, output_dir):
+            def gaussians(self):
+                raise NotImplementedError
+
+            def source_voxel_keys(self):
+                raise NotImplementedError
+
+            def keyframe_indices(self):
                 return []
 
         return [PluginSpec("fake_gaussians", Fake, EmptyConfig)]
@@ -201,7 +210,10 @@ class FakeFrontEndPlugin:
 @pytest.mark.parametrize(
     "overrides, message",
     [
-        (["gaussians.name=fake_gaussians"], "gaussians: 'fake_gaussians' is configured, but this version"),
+        (["gaussians.name=fake_gaussians", "camera=none"], "camera: the gaussians stage renders through a camera model"),
+        (["gaussians=incremental", "gaussians.rasterizer=nonexistent"], "gaussians.rasterizer: unknown rasterizer 'nonexistent'. Available: auto,"),
+        pytest.param(["gaussians=incremental", "gaussians.rasterizer=gsplat"], "gaussians.rasterizer: 'gsplat' cannot run here",
+                     marks=pytest.mark.skipif(GsplatRasterizer.unavailable_reason() is None, reason="gsplat runs here")),
         (["detector.name=fake_detector"], "segmenter: a detector alone does not reach the map"),
         (["segmenter=dataset_masks"], "encoder: the segmenter's captions need a text encoder"),
     ],

@@ -12,6 +12,7 @@ height: 240
 focal: 260.0              # px: 63 degree horizontal field of view at 320 px
 num_frames: 100           # one full turn of the trajectory
 motion_blur: false
+blur_every: 1             # blur every N-th frame only
 blur_samples: 8
 shutter: 0.8              # fraction of the frame interval the shutter is open
 exposure_log_std: 0.0

@@ -2,3 +2,4 @@
 num_threads: 2              # torch CPU threads (reference machine: 2 cores)
 progress_bar: true
 mesh_weight_threshold: 3.0  # Open3D extract_triangle_mesh default
+render_mesh_voxel_size: 0.01  # m; the paper's mesh protocol fuses rendered keyframe depth at 1 cm

@@ -10,6 +10,7 @@ from .dataset import DatasetSource
 from .detector import Detector
 from .encoder import TextEncoder
 from .gaussians import GaussianOptimizer
+from .rasterizer import Gaussians, Rasterizer, RenderCamera, RenderOutput
 from .segmenter import SegmenterCaptioner
 from .types import (
     Detection,
@@ -29,8 +30,12 @@ __all__ = [
     "Detector",
     "Frame",
     "GaussianOptimizer",
+    "Gaussians",
     "InstanceMask",
     "NovelView",
+    "Rasterizer",
+    "RenderCamera",
+    "RenderOutput",
     "SceneGroundTruth",
     "SegmenterCaptioner",
     "TextEncoder",

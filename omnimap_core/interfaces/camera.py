@@ -10,8 +10,9 @@ import torch
 class CameraModel(ABC):
     """Per-frame differentiable image formation applied after rasterization.
 
-    Novel-view renders and evaluation use the raw render; only the training loss sees
-    :meth:`apply`'s output.
+    Novel-view renders and evaluation use the raw render C̄; only the training loss sees
+    :meth:`apply`'s output. Parameters are per input frame (the paper's four per-frame values);
+    the model creates them the first time a frame index is seen.
     """
 
     @abstractmethod
@@ -19,5 +20,10 @@ class CameraModel(ABC):
         """``image``: float [H, W, 3] raw render. Returns the modelled sensor image, same shape."""
 
     @abstractmethod
-    def parameters(self, frame_index: int) -> list[torch.Tensor]:
-        """The tensors the optimiser should update for ``frame_index`` (possibly empty)."""
+    def param_groups(self, frame_index: int) -> list[dict]:
+        """torch.optim parameter groups (``{"params": [...], "lr": ...}``) of ``frame_index``'s
+        parameters, to be added to the optimiser once when the frame first trains (possibly empty)."""
+
+    def state(self) -> dict[str, list[float]]:
+        """Per-frame parameter values for the run's outputs (frame index -> values); {} if none."""
+        return {}

@@ -4,18 +4,44 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 
+import numpy as np
+
 from .camera import CameraModel
-from .types import Frame
+from .rasterizer import Gaussians, Rasterizer
+from .types import Frame, VoxelUpdate
 from .volumetric import VolumetricBackend
 
 
 class GaussianOptimizer(ABC):
-    """Grows Gaussians from newly observed voxels and optimises them over keyframes."""
+    """Grows Gaussians from newly observed voxels and optimises them over keyframes.
+
+    The pipeline binds the rasterizer and camera model chosen by the config before the first
+    frame (:meth:`bind`), then calls :meth:`step` once per frame, after the volumetric backend
+    has integrated it, and :meth:`finish` after the last frame.
+    """
+
+    rasterizer: Rasterizer
+    camera: CameraModel
+
+    def bind(self, rasterizer: Rasterizer, camera: CameraModel) -> None:
+        self.rasterizer = rasterizer
+        self.camera = camera
 
     @abstractmethod
-    def step(self, frame: Frame, volume: VolumetricBackend, camera: CameraModel) -> None:
-        """Consume one frame: initialise Gaussians from ``volume``'s new voxels, then optimise."""
+    def step(self, frame: Frame, update: VoxelUpdate, volume: VolumetricBackend) -> None:
+        """Consume one frame: initialise Gaussians from ``update``'s new voxels, then optimise."""
+
+    def finish(self) -> None:
+        """Optional final refinement over the keyframes once the stream has ended."""
 
     @abstractmethod
-    def save(self, output_dir: str) -> list[str]:
-        """Write the field (e.g. ``gaussians.ply``) into ``output_dir``; return the paths written."""
+    def gaussians(self) -> Gaussians:
+        """The current field (detached tensors)."""
+
+    @abstractmethod
+    def source_voxel_keys(self) -> np.ndarray:
+        """int64 [N, 3] key of the voxel each Gaussian was initialised from (row-aligned)."""
+
+    @abstractmethod
+    def keyframe_indices(self) -> list[int]:
+        """Frame indices in the keyframe buffer, in insertion order."""

@@ -23,7 +23,7 @@ class IdentityCamera(CameraModel):
     def apply(self, image: torch.Tensor, frame_index: int) -> torch.Tensor:
         return image
 
-    def parameters(self, frame_index: int) -> list[torch.Tensor]:
+    def param_groups(self, frame_index: int) -> list[dict]:
         return []
 
 

@@ -17,7 +17,6 @@ from typing import Iterator, List, Optional
 import cv2
 import numpy as np
 
-from omnimap_core.checks import rigid_transform_problem
 from omnimap_core.errors import DatasetError
 from omnimap_core.geometry import resize_intrinsics
 from omnimap_core.interfaces import DatasetSource, Frame
@@ -114,26 +113,6 @@ def read_label_image(path: Path) -> np.ndarray:
     if raw is None or raw.ndim != 2 or raw.dtype not in (np.uint8, np.uint16):
         raise DatasetError(f"label image {path}: expected a single-channel 8/16-bit PNG")
     return raw.astype(np.int32)
-
-
-def read_matrix(path: Path, rows: int, cols: int) -> np.ndarray:
-    """A whitespace-separated rows x cols float64 matrix from a text file."""
-    if not path.is_file():
-        raise DatasetError(f"missing file: {path}")
-    try:
-        values = np.array(path.read_text().split(), dtype=np.float64)
-    except ValueError as exc:
-        raise DatasetError(f"{path}: not a numeric matrix ({exc})") from exc
-    if values.size != rows * cols:
-        raise DatasetError(f"{path}: expected a {rows}x{cols} matrix ({rows * cols} numbers), got {values.size}")
-    return values.reshape(rows, cols)
-
-
-def check_pose(T: np.ndarray, where: str) -> np.ndarray:
-    problem = rigid_transform_problem(T)
-    if problem:
-        raise DatasetError(f"{where}: camera pose {problem}")
-    return T
 
 
 @dataclass

@@ -18,9 +18,10 @@ from omegaconf import MISSING
 
 from omnimap_core.errors import DatasetError
 from omnimap_core.hookspecs import hookimpl
+from omnimap_core.posefiles import check_pose
 from omnimap_core.registry import PluginSpec
 
-from ._sequence import FileSequenceSource, FrameRecord, SequenceOptions, check_pose
+from ._sequence import FileSequenceSource, FrameRecord, SequenceOptions
 
 
 @dataclass

@@ -25,9 +25,10 @@ from omegaconf import MISSING
 
 from omnimap_core.errors import DatasetError
 from omnimap_core.hookspecs import hookimpl
+from omnimap_core.posefiles import check_pose, read_matrix
 from omnimap_core.registry import PluginSpec
 
-from ._sequence import FileSequenceSource, FrameRecord, SequenceOptions, check_pose, read_matrix
+from ._sequence import FileSequenceSource, FrameRecord, SequenceOptions
 
 log = logging.getLogger(__name__)
 

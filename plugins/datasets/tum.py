@@ -14,18 +14,17 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Optional
 
 import numpy as np
 from omegaconf import MISSING
 
 from omnimap_core.errors import DatasetError
-from omnimap_core.geometry import quaternion_to_matrix
 from omnimap_core.hookspecs import hookimpl
+from omnimap_core.posefiles import read_timestamped, tum_pose
 from omnimap_core.registry import PluginSpec
 
-from ._sequence import FileSequenceSource, FrameRecord, SequenceOptions, check_pose
+from ._sequence import FileSequenceSource, FrameRecord, SequenceOptions
 
 log = logging.getLogger(__name__)
 
@@ -49,25 +48,6 @@ class TUMConfig(SequenceOptions):
     depth_scale: float = 5000.0
     #: seconds; pairs further apart are not associated (TUM associate.py default)
     max_time_difference: float = 0.02
-
-
-def read_timestamped(path: Path, columns: int) -> list[tuple[float, list[str]]]:
-    """Rows of a TUM list file: (timestamp, the remaining ``columns`` fields)."""
-    if not path.is_file():
-        raise DatasetError(f"tum: missing file {path}")
-    rows = []
-    for line_number, line in enumerate(path.read_text().splitlines(), start=1):
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
-        parts = line.replace(",", " ").split()
-        if len(parts) != columns + 1:
-            raise DatasetError(f"{path} line {line_number}: expected {columns + 1} fields, got {len(parts)}")
-        try:
-            rows.append((float(parts[0]), parts[1:]))
-        except ValueError as exc:
-            raise DatasetError(f"{path} line {line_number}: bad timestamp {parts[0]!r}") from exc
-    return rows
 
 
 def nearest(times: np.ndarray, t: float) -> tuple[int, float]:
@@ -115,19 +95,11 @@ class TUMSource(FileSequenceSource):
             if d_dt > limit or g_dt > limit:
                 dropped += 1
                 continue
-            values = gt[gi][1]
-            try:
-                tx, ty, tz, qx, qy, qz, qw = (float(v) for v in values)
-                T = np.eye(4)
-                T[:3, :3] = quaternion_to_matrix(qx, qy, qz, qw)
-            except ValueError as exc:
-                raise DatasetError(f"{self.root / 'groundtruth.txt'} at t={gt[gi][0]}: bad pose {values} ({exc})") from exc
-            T[:3, 3] = (tx, ty, tz)
             records.append(
                 FrameRecord(
                     rgb_path=self.root / rgb_name,
                     depth_path=self.root / depth[di][1][0],
-                    T_world_cam=check_pose(T, f"{self.root / 'groundtruth.txt'} at t={gt[gi][0]}"),
+                    T_world_cam=tum_pose(gt[gi][1], f"{self.root / 'groundtruth.txt'} at t={gt[gi][0]}"),
                     timestamp=t,
                 )
             )

@@ -38,6 +38,8 @@ class SyntheticConfig(SequenceOptions):
     num_frames: int = 100
     #: motion blur: average ``blur_samples`` renders over the last ``shutter`` of the frame interval
     motion_blur: bool = False
+    #: blur only every N-th frame (1 = all); the Gaussians issue's sequence blurs every third
+    blur_every: int = 1
     blur_samples: int = 8
     shutter: float = 0.8
     #: std of the log exposure gain per frame (0 = constant exposure)
@@ -57,8 +59,9 @@ class SyntheticSource(DatasetSource):
                 "dataset 'synthetic': num_frames >= 1, width/height >= 8 and focal > 0 required, got "
                 f"num_frames={config.num_frames}, {config.width}x{config.height}, focal={config.focal}"
             )
-        if config.motion_blur and config.blur_samples < 2:
-            raise DatasetError("dataset 'synthetic': blur_samples must be >= 2 with motion_blur")
+        if config.motion_blur and (config.blur_samples < 2 or config.blur_every < 1):
+            raise DatasetError("dataset 'synthetic': blur_samples >= 2 and blur_every >= 1 required with motion_blur, "
+                               f"got {config.blur_samples}, {config.blur_every}")
         self.config = config
         self.renderer = SceneRenderer(build_room(config.seed))
         self.frame_ids = list(select_frames(config.num_frames, config, "dataset 'synthetic'"))
@@ -93,7 +96,7 @@ class SyntheticSource(DatasetSource):
             T = self.pose(frame_id)
             view = self.renderer.render(self.K, T, c.width, c.height)
             rgb = view["rgb"]
-            if c.motion_blur:
+            if c.motion_blur and frame_id % c.blur_every == 0:
                 times = np.linspace(frame_id - c.shutter, frame_id, c.blur_samples)
                 rgb = np.mean([self.renderer.render(self.K, self.pose(s), c.width, c.height)["rgb"] for s in times], axis=0)
             rgb = np.clip(rgb * self.gains[frame_id], 0.0, 1.0).astype(np.float32)

@@ -1,0 +1,27 @@
+# @package _global_
+# The paper's ScanNet settings for every stage (official OmniMap configuration where the paper is
+# silent), on whichever dataset is selected:
+#   omnimap run experiment=paper_scannet dataset=scannet dataset.root=/data/scannet/scene0000_00
+# Its schedule renders 20 views per frame: on CPU expect tens of seconds per frame with the torch
+# rasterizer.
+defaults:
+  - override /gaussians: incremental
+  - override /camera: blur_exposure
+
+gaussians:
+  warmup_iters: 1000        # paper: 1000 warm-up iterations on the first frame
+  frame_iters: 1            # paper: each input frame once ...
+  window_size: 19           # ... with 19 random keyframes
+  post_iters: 500           # official post_itr
+  keyframe_threshold: 0.05  # official
+  keyframe_max_gap: 10      # official N_key on ScanNet
+  init_scale_first: 0.2     # paper: 0.2 x voxel size
+  init_scale: 0.2
+  loss_alpha: 0.8           # official on ScanNet
+  loss_ssim: null           # 0.25 * alpha
+  loss_normal: 0.05
+volumetric:
+  voxel_size: 0.03          # paper
+fusion:
+  threshold: 0.2            # official xi on ScanNet
+  instance_skip: 20         # official

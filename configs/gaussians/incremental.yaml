@@ -1,0 +1,30 @@
+# OmniMap's motion-robust incremental 3DGS (plugins/gaussians/incremental.py).
+# Defaults sized for the README's main job on 2 CPU cores; experiment=paper_replica and
+# experiment=paper_scannet restore the paper's schedule (values marked "paper" / "official").
+name: incremental
+rasterizer: auto            # gsplat on CUDA, else the compiled CPU kernel, else the torch reference
+device: auto                # cuda when available
+sh_degree: 0                # paper: RGB colours
+init_scale_first: 0.2       # x voxel size; paper 0.2 (official code: voxel/5 on the first frame ...
+init_scale: 0.2             # ... and voxel/2 afterwards)
+init_opacity: 0.5           # paper
+surface_band: 0.5           # voxels: |sdf| <= half a voxel, about one lattice layer per surface (project choice)
+keyframe_threshold: 0.05    # paper / official: unregistered-voxel ratio tau >= 0.05
+keyframe_max_gap: 20        # N_key; official 20 (Replica), 10 (ScanNet)
+keyframe_min_gap: 0
+keyframe_pixel_stride: 2    # depth pixels sampled for tau (project choice)
+warmup_iters: 1000          # paper / official: 1000 on the first frame
+frame_iters: 1              # official frame_itr
+window_size: 19             # paper: 19 random keyframes with each frame
+post_iters: 0               # official post_itr 500 (final refinement)
+lr_means: 1.6e-4            # official learning rates (OmniMap / MonoGS)
+lr_colors: 2.5e-3
+lr_opacity: 0.05
+lr_scaling: 1.0e-3
+lr_rotation: 1.0e-3
+loss_alpha: 0.9             # official: 0.9 Replica, 0.8 ScanNet
+loss_ssim: null             # null = 0.25 * loss_alpha (official)
+loss_normal: 0.05           # official
+prune_opacity: 0.0          # 0 = no pruning (paper)
+background: [0.0, 0.0, 0.0]
+seed: 0

@@ -1,0 +1,100 @@
+"""The Gaussian mapping loss of the paper (Sec. "Loss Function").
+
+    L = α · L1(rgb) + (1 − α) · L1(depth) + λ_ssim · (1 − SSIM(rgb)) + λ_n · (1 − ⟨n̂, n⟩)
+
+The rgb terms compare the render after the camera model (Ĉ^cam) with the observed image; the
+normal term compares normals from the rendered depth with normals from the sensor depth (both
+from :func:`omnimap_core.gaussians.normals.normals_from_depth`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from pytorch_msssim import ssim
+
+#: pytorch_msssim's default Gaussian window (11 px, sigma 1.5); smaller images use a smaller one
+SSIM_WINDOW = 11
+
+
+@dataclass
+class LossWeights:
+    #: weight of the rgb L1; (1 - alpha) weighs the depth L1. Official OmniMap defaults: 0.9 on
+    #: Replica, 0.8 on ScanNet
+    alpha: float = 0.9
+    #: weight of (1 - SSIM); None means 0.25 * alpha, the official OmniMap default
+    ssim: float | None = None
+    #: weight of the normal cosine loss; official OmniMap default 0.05
+    normal: float = 0.05
+
+    @property
+    def ssim_weight(self) -> float:
+        return 0.25 * self.alpha if self.ssim is None else self.ssim
+
+
+def ssim_rgb(render_rgb: torch.Tensor, target_rgb: torch.Tensor) -> torch.Tensor:
+    """Mean SSIM of two float [H, W, 3] images in [0, 1] (``pytorch_msssim.ssim``).
+
+    pytorch_msssim filters without padding, so the statistics are taken over the windows that
+    fit inside the image; images smaller than its 11-pixel window get the largest odd window
+    that fits (same sigma 1.5). Images under 3x3 pixels are refused.
+    """
+    height, width = render_rgb.shape[:2]
+    window = min(SSIM_WINDOW, height, width)
+    window -= 1 - window % 2  # largest odd size that fits
+    if window < 3:
+        raise ValueError(f"SSIM needs images of at least 3x3 pixels, got {height}x{width}")
+    return ssim(render_rgb.permute(2, 0, 1)[None], target_rgb.permute(2, 0, 1)[None],
+                data_range=1.0, size_average=True, win_size=window)
+
+
+def mapping_loss(
+    render_rgb: torch.Tensor,
+    render_depth: torch.Tensor,
+    render_normals: torch.Tensor,
+    target_rgb: torch.Tensor,
+    target_depth: torch.Tensor,
+    target_normals: torch.Tensor,
+    weights: LossWeights,
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """The paper's weighted loss for one keyframe.
+
+    Args:
+        render_rgb: float [H, W, 3] render after the camera model.
+        render_depth: float [H, W] rendered depth.
+        render_normals: float [H, W, 3] unit normals from ``render_depth`` (0 = undefined).
+        target_rgb: float [H, W, 3] observed image in [0, 1].
+        target_depth: float [H, W] sensor depth, 0 where invalid.
+        target_normals: float [H, W, 3] unit normals from ``target_depth`` (0 = undefined).
+        weights: the term weights.
+
+    Every term is a mean: the rgb L1 over all pixels and channels, the depth L1 over the pixels
+    with valid sensor depth (> 0) only, the normal term over the pixels where both normals are
+    defined (non-zero). A term with no pixel to average over is 0.
+
+    Returns:
+        The total (a scalar tensor, differentiable in the render) and its parts as floats:
+        ``rgb_l1``, ``depth_l1``, ``ssim`` (the SSIM value, not 1 - SSIM), ``normal`` (mean
+        1 - cos) and ``total``.
+    """
+    rgb_l1 = (render_rgb - target_rgb).abs().mean()
+
+    valid_depth = target_depth > 0
+    depth_l1 = _masked_mean((render_depth - target_depth).abs(), valid_depth)
+
+    ssim_value = ssim_rgb(render_rgb, target_rgb)
+
+    both_normals = (render_normals != 0).any(dim=-1) & (target_normals != 0).any(dim=-1)
+    cosine = (render_normals * target_normals).sum(dim=-1)
+    normal = _masked_mean(1.0 - cosine, both_normals)
+
+    total = (weights.alpha * rgb_l1 + (1.0 - weights.alpha) * depth_l1
+             + weights.ssim_weight * (1.0 - ssim_value) + weights.normal * normal)
+    parts = {"rgb_l1": rgb_l1, "depth_l1": depth_l1, "ssim": ssim_value, "normal": normal, "total": total}
+    return total, {key: float(value.detach()) for key, value in parts.items()}
+
+
+def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean of ``values`` where ``mask``; 0 (still attached to the graph) where the mask is empty."""
+    return torch.where(mask, values, torch.zeros_like(values)).sum() / mask.sum().clamp(min=1)

@@ -1,0 +1,97 @@
+"""``blur_exposure`` camera model: the paper's motion-blur and exposure model (Sec. "Camera Modeling").
+
+The sensor image is a weighted sum of the raw render and a translated copy of it,
+
+    Ĉ = ω_trans · T(x_trans, y_trans)(C̄) + ω_raw · C̄,
+
+where T moves the image content by (x_trans, y_trans) pixels (+x to the right, +y down) with
+bilinear interpolation. The translated copy stands for the latent sharp image at the start of
+the exposure (blur); ω_raw + ω_trans above / below 1 brightens / darkens (exposure). The four
+values [ω_raw, ω_trans, x_trans, y_trans] are optimised per frame from [0.5, 0.5, 0, 0].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from omnimap_core.hookspecs import hookimpl
+from omnimap_core.interfaces import CameraModel
+from omnimap_core.registry import PluginSpec
+
+#: the paper's initial [ω_raw, ω_trans] and [x_trans, y_trans]
+INITIAL_WEIGHTS = (0.5, 0.5)
+INITIAL_SHIFT = (0.0, 0.0)
+
+
+@dataclass
+class BlurExposureCameraConfig:
+    #: Adam learning rate of ω_raw and ω_trans (official OmniMap implementation)
+    lr_weights: float = 0.01
+    #: Adam learning rate of x_trans and y_trans, in pixels (official OmniMap implementation)
+    lr_shift: float = 1e-3
+
+
+def translate_image(image: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
+    """Move the content of ``image`` [H, W, C] by ``shift`` = (x, y) pixels, sub-pixel and
+    differentiable in both: out(u, v) = image(u - x, v - y), bilinear, with the border pixels
+    repeated where the source point falls outside the image. Needs H, W >= 2."""
+    height, width = image.shape[:2]
+    if height < 2 or width < 2:
+        raise ValueError(f"image translation needs at least 2x2 pixels, got {height}x{width}")
+    shift = shift.to(image)
+    u = torch.arange(width, dtype=image.dtype, device=image.device)
+    v = torch.arange(height, dtype=image.dtype, device=image.device)
+    # align_corners=True maps pixel centre 0 to -1 and pixel centre W-1 to +1
+    gx = (2.0 * (u - shift[0]) / (width - 1) - 1.0)[None, :].expand(height, width)
+    gy = (2.0 * (v - shift[1]) / (height - 1) - 1.0)[:, None].expand(height, width)
+    grid = torch.stack([gx, gy], dim=-1)[None]
+    moved = F.grid_sample(image.permute(2, 0, 1)[None], grid, mode="bilinear",
+                          padding_mode="border", align_corners=True)
+    return moved[0].permute(1, 2, 0)
+
+
+class BlurExposureCamera(CameraModel):
+    """Per-frame [ω_raw, ω_trans, x_trans, y_trans], created the first time a frame index is seen.
+
+    The weights are not clamped to the paper's [0, 1]: the optimiser sees them unconstrained.
+    The parameters (four floats a frame) live on the CPU and are moved to the image's device in
+    :meth:`apply` (a differentiable copy), so they can be created before any image is seen.
+    """
+
+    def __init__(self, config: BlurExposureCameraConfig):
+        self.config = config
+        #: frame index -> (weights [ω_raw, ω_trans], shift [x_trans, y_trans]), leaf tensors
+        self._frames: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+
+    def _parameters(self, frame_index: int) -> tuple[torch.Tensor, torch.Tensor]:
+        frame_index = int(frame_index)
+        if frame_index not in self._frames:
+            weights = torch.tensor(INITIAL_WEIGHTS, dtype=torch.float32, requires_grad=True)
+            shift = torch.tensor(INITIAL_SHIFT, dtype=torch.float32, requires_grad=True)
+            self._frames[frame_index] = (weights, shift)
+        return self._frames[frame_index]
+
+    def apply(self, image: torch.Tensor, frame_index: int) -> torch.Tensor:
+        weights, shift = self._parameters(frame_index)
+        weights = weights.to(image)
+        return weights[1] * translate_image(image, shift) + weights[0] * image
+
+    def param_groups(self, frame_index: int) -> list[dict]:
+        weights, shift = self._parameters(frame_index)
+        return [
+            {"params": [weights], "lr": self.config.lr_weights},
+            {"params": [shift], "lr": self.config.lr_shift},
+        ]
+
+    def state(self) -> dict[str, list[float]]:
+        return {str(index): [float(x) for x in torch.cat([weights, shift]).detach()]
+                for index, (weights, shift) in sorted(self._frames.items())}
+
+
+@hookimpl
+def omnimap_camera_models():
+    return [PluginSpec("blur_exposure", BlurExposureCamera, BlurExposureCameraConfig,
+                       "per-frame blur (shifted copy) and exposure (weights) model of the paper")]

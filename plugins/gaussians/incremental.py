@@ -1,0 +1,273 @@
+"""``incremental``: the paper's motion-robust incremental 3DGS reconstructor.
+
+Per frame (after the TSDF integrated it):
+
+1. keyframe discrimination on the frame's observed voxels (:mod:`omnimap_core.gaussians.keyframes`);
+2. voxel-based initialisation: one Gaussian per voxel the frame first observed that lies on the
+   surface (|sdf| <= ``surface_band`` voxels), at the voxel's lattice point, with the voxel's
+   fused colour, isotropic scale ``init_scale`` x voxel size, opacity ``init_opacity`` and the
+   identity rotation; each Gaussian remembers its source voxel key (its instance label comes
+   from that voxel);
+3. optimisation: on the first frame ``warmup_iters`` iterations on it; afterwards
+   ``frame_iters`` iterations, each over the current frame plus ``window_size`` random
+   keyframes (losses of the views summed, one Adam step), through the camera model.
+
+No densification; optional pruning of transparent Gaussians (``prune_opacity``).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import List
+
+import numpy as np
+import torch
+
+from omnimap_core.gaussians.keyframes import KeyframeSelector
+from omnimap_core.gaussians.losses import LossWeights, mapping_loss
+from omnimap_core.gaussians.normals import normals_from_depth
+from omnimap_core.hookspecs import hookimpl
+from omnimap_core.interfaces import Frame, GaussianOptimizer, Gaussians, RenderCamera, VolumetricBackend, VoxelUpdate
+from omnimap_core.registry import PluginSpec
+
+log = logging.getLogger(__name__)
+
+SH_C0 = 0.28209479177387814  # degree-0 spherical-harmonics constant: rgb = 0.5 + C0 * f_dc
+PARAMETERS = ("means", "sh_dc", "sh_rest", "opacity_logits", "log_scales", "quats")
+
+
+@dataclass
+class IncrementalGaussiansConfig:
+    #: rasterizer plugin: auto (gsplat on CUDA, else the compiled CPU kernel, else torch) or a name
+    rasterizer: str = "auto"
+    #: "auto" = cuda when available, else cpu
+    device: str = "auto"
+    #: spherical-harmonics degree of the colour (0 = view-independent RGB; the paper uses RGB)
+    sh_degree: int = 0
+    #: initial scale in voxel sizes: the paper says 0.2; the official code uses voxel/5 on the
+    #: first frame and voxel/2 afterwards (init_scale_first=0.2, init_scale=0.5)
+    init_scale_first: float = 0.2
+    init_scale: float = 0.2
+    #: initial opacity (paper: 0.5)
+    init_opacity: float = 0.5
+    #: new voxels within this many voxel sizes of the surface (|sdf|) get a Gaussian: 0.5 keeps
+    #: about one layer of lattice points per surface
+    surface_band: float = 0.5
+    #: keyframe when the unregistered-voxel ratio τ reaches this (paper / official: 0.05) ...
+    keyframe_threshold: float = 0.05
+    #: ... or after this many frames without one (N_key; official 20 on Replica, 10 on ScanNet)
+    keyframe_max_gap: int = 20
+    #: and never sooner than this many frames after the previous keyframe
+    keyframe_min_gap: int = 0
+    #: pixel stride of the depth samples whose voxels count as observed for τ
+    keyframe_pixel_stride: int = 2
+    #: iterations on the first frame (paper / official: 1000)
+    warmup_iters: int = 1000
+    #: iterations per frame (official frame_itr 1), each over the frame + window_size keyframes (19)
+    frame_iters: int = 1
+    window_size: int = 19
+    #: final refinement iterations over random keyframe windows after the stream (official 500)
+    post_iters: int = 0
+    #: Adam learning rates (official OmniMap / MonoGS values)
+    lr_means: float = 1.6e-4
+    lr_colors: float = 2.5e-3
+    lr_opacity: float = 0.05
+    lr_scaling: float = 1e-3
+    lr_rotation: float = 1e-3
+    #: loss weights: alpha 0.9 (Replica) / 0.8 (ScanNet), ssim null = 0.25 alpha, normal 0.05
+    loss_alpha: float = 0.9
+    loss_ssim: float | None = None
+    loss_normal: float = 0.05
+    #: remove Gaussians whose opacity falls below this at each keyframe (0 = never, as the paper)
+    prune_opacity: float = 0.0
+    #: RGB behind the Gaussians
+    background: List[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    seed: int = 0
+
+
+@dataclass
+class TrainingView:
+    """What a keyframe keeps for supervision (tensors on the optimiser's device)."""
+
+    frame_index: int
+    camera: RenderCamera
+    rgb: torch.Tensor  # [H, W, 3]
+    depth: torch.Tensor  # [H, W], 0 = invalid
+    normals: torch.Tensor  # [H, W, 3] from the sensor depth
+
+
+class IncrementalGaussians(GaussianOptimizer):
+    def __init__(self, config: IncrementalGaussiansConfig):
+        self.config = config
+        if config.sh_degree not in (0, 1, 2, 3):
+            raise ValueError(f"gaussians.sh_degree: must be 0..3, got {config.sh_degree}")
+        if len(config.background) != 3:
+            raise ValueError(f"gaussians.background: need 3 values (RGB), got {list(config.background)}")
+        self.device = torch.device(("cuda" if torch.cuda.is_available() else "cpu") if config.device == "auto" else config.device)
+        self.keyframer = KeyframeSelector(config.keyframe_threshold, config.keyframe_max_gap, config.keyframe_min_gap)
+        self.loss_weights = LossWeights(alpha=config.loss_alpha, ssim=config.loss_ssim, normal=config.loss_normal)
+        self.background = torch.tensor(config.background, dtype=torch.float32, device=self.device)
+        self.generator = torch.Generator().manual_seed(config.seed)
+        rest = (config.sh_degree + 1) ** 2 - 1
+        empty = {"means": (0, 3), "sh_dc": (0, 1, 3), "sh_rest": (0, rest, 3), "opacity_logits": (0,),
+                 "log_scales": (0, 3), "quats": (0, 4)}
+        self.params = {k: torch.nn.Parameter(torch.zeros(shape, device=self.device)) for k, shape in empty.items()}
+        lrs = {"means": config.lr_means, "sh_dc": config.lr_colors, "sh_rest": config.lr_colors / 20.0,
+               "opacity_logits": config.lr_opacity, "log_scales": config.lr_scaling, "quats": config.lr_rotation}
+        self.optimizer = torch.optim.Adam([{"params": [self.params[k]], "lr": lrs[k], "name": k} for k in PARAMETERS],
+                                          lr=0.0, eps=1e-15)
+        self.camera_optimizer: torch.optim.Adam | None = None
+        self._camera_frames: set[int] = set()
+        self.source_keys = np.zeros((0, 3), dtype=np.int64)
+        self.views: dict[int, TrainingView] = {}
+        self.iterations = 0
+        self.last_losses: dict[str, float] = {}
+
+    # --- GaussianOptimizer ----------------------------------------------------------------
+    def step(self, frame: Frame, update: VoxelUpdate, volume: VolumetricBackend) -> None:
+        view = self._training_view(frame)
+        decision = self.keyframer.observe(frame.index, torch.from_numpy(self._observed_keys(frame, volume)))
+        first_frame = len(self.views) == 0 and decision.reason == "first"
+        self._add_gaussians(update.new_voxel_keys, volume,
+                            self.config.init_scale_first if first_frame else self.config.init_scale)
+        if decision.is_keyframe:
+            self.views[frame.index] = view
+            if self.config.prune_opacity > 0:
+                self._prune(torch.sigmoid(self.params["opacity_logits"].detach()) < self.config.prune_opacity)
+        if first_frame:
+            for _ in range(self.config.warmup_iters):
+                self._iterate([view])
+            return
+        for _ in range(self.config.frame_iters):
+            self._iterate([view, *self._random_keyframes(self.config.window_size, exclude=frame.index)])
+
+    def finish(self) -> None:
+        for _ in range(self.config.post_iters):
+            self._iterate(self._random_keyframes(self.config.window_size + 1, exclude=None))
+
+    def gaussians(self) -> Gaussians:
+        return self._as_gaussians({k: v.detach() for k, v in self.params.items()})
+
+    def source_voxel_keys(self) -> np.ndarray:
+        return self.source_keys
+
+    def keyframe_indices(self) -> list[int]:
+        return list(self.views)
+
+    # --- frames and keyframes -------------------------------------------------------------
+    def _training_view(self, frame: Frame) -> TrainingView:
+        camera = RenderCamera.from_numpy(frame.K, frame.T_world_cam, frame.width, frame.height)
+        depth = torch.from_numpy(frame.depth).to(self.device)
+        return TrainingView(frame.index, camera, torch.from_numpy(frame.rgb).to(self.device), depth,
+                            normals_from_depth(depth, camera.K))
+
+    def _observed_keys(self, frame: Frame, volume: VolumetricBackend) -> np.ndarray:
+        s = self.config.keyframe_pixel_stride
+        depth = frame.depth[::s, ::s]
+        v, u = np.nonzero(depth > 0)
+        z = depth[v, u].astype(np.float64)
+        K = frame.K
+        points = np.stack([(u * s - K[0, 2]) / K[0, 0] * z, (v * s - K[1, 2]) / K[1, 1] * z, z], axis=1)
+        points = points @ frame.T_world_cam[:3, :3].T + frame.T_world_cam[:3, 3]
+        return volume.point_keys(points)
+
+    def _random_keyframes(self, count: int, exclude: int | None) -> list[TrainingView]:
+        candidates = [i for i in self.views if i != exclude]
+        if len(candidates) <= count:
+            return [self.views[i] for i in candidates]
+        picks = torch.randperm(len(candidates), generator=self.generator)[:count].tolist()
+        return [self.views[candidates[i]] for i in picks]
+
+    # --- Gaussians ------------------------------------------------------------------------
+    def _add_gaussians(self, new_keys: np.ndarray, volume: VolumetricBackend, scale_voxels: float) -> None:
+        if len(new_keys) == 0:
+            return
+        values = volume.lookup_values(new_keys)
+        on_surface = values.found & (values.weight > 0) & (np.abs(values.sdf) <= self.config.surface_band * volume.voxel_size)
+        keys = new_keys[on_surface]
+        if len(keys) == 0:
+            return
+        n = len(keys)
+        dev = self.device
+        color = torch.from_numpy(values.color[on_surface]).float().to(dev)
+        quats = torch.zeros((n, 4), device=dev)
+        quats[:, 0] = 1.0
+        new = {
+            "means": torch.from_numpy(volume.voxel_centers(keys)).float().to(dev),
+            "sh_dc": ((color - 0.5) / SH_C0)[:, None, :],
+            "sh_rest": torch.zeros((n, self.params["sh_rest"].shape[1], 3), device=dev),
+            "opacity_logits": torch.full((n,), math.log(self.config.init_opacity / (1 - self.config.init_opacity)), device=dev),
+            "log_scales": torch.full((n, 3), math.log(scale_voxels * volume.voxel_size), device=dev),
+            "quats": quats,
+        }
+        self._replace_parameters(lambda name, old, state: torch.cat([old, new[name] if state is None else torch.zeros_like(new[name])]))
+        self.source_keys = np.concatenate([self.source_keys, keys.astype(np.int64)])
+
+    def _prune(self, remove: torch.Tensor) -> None:
+        if not bool(remove.any()):
+            return
+        keep = ~remove
+        self._replace_parameters(lambda name, old, state: old[keep])
+        self.source_keys = self.source_keys[keep.cpu().numpy()]
+        log.debug("pruned %d transparent Gaussians", int(remove.sum()))
+
+    def _replace_parameters(self, edit) -> None:
+        """Swap every parameter for ``edit(name, old, None)`` and its Adam moments for
+        ``edit(name, moment, moment)`` (new rows start with zero moments), as reference 3DGS does."""
+        for group in self.optimizer.param_groups:
+            name = group["name"]
+            old = group["params"][0]
+            state = self.optimizer.state.pop(old, None)
+            param = torch.nn.Parameter(edit(name, old.detach(), None))
+            if state:
+                for moment in ("exp_avg", "exp_avg_sq"):
+                    state[moment] = edit(name, state[moment], state[moment])
+                self.optimizer.state[param] = state
+            group["params"][0] = param
+            self.params[name] = param
+
+    # --- optimisation ---------------------------------------------------------------------
+    def _camera_groups(self, views: list[TrainingView]) -> None:
+        for view in views:
+            if view.frame_index in self._camera_frames:
+                continue
+            self._camera_frames.add(view.frame_index)
+            for group in self.camera.param_groups(view.frame_index):
+                if self.camera_optimizer is None:
+                    self.camera_optimizer = torch.optim.Adam([group])
+                else:
+                    self.camera_optimizer.add_param_group(group)
+
+    def _iterate(self, views: list[TrainingView]) -> None:
+        if not views or len(self.params["means"]) == 0:
+            return
+        self._camera_groups(views)
+        totals: dict[str, float] = {}
+        for view in views:  # backward per view: the sum's gradient without holding every graph
+            render = self.rasterizer.render(self._as_gaussians(self.params), view.camera, self.background)
+            sensor_rgb = self.camera.apply(render.rgb, view.frame_index)
+            loss, parts = mapping_loss(sensor_rgb, render.depth, render.normals, view.rgb, view.depth, view.normals,
+                                       self.loss_weights)
+            loss.backward()
+            for k, v in parts.items():
+                totals[k] = totals.get(k, 0.0) + v / len(views)
+        self.optimizer.step()
+        self.optimizer.zero_grad(set_to_none=True)
+        if self.camera_optimizer is not None:
+            self.camera_optimizer.step()
+            self.camera_optimizer.zero_grad(set_to_none=True)
+        self.iterations += 1
+        self.last_losses = totals
+
+    @staticmethod
+    def _as_gaussians(p: dict[str, torch.Tensor]) -> Gaussians:
+        return Gaussians(means=p["means"], quats=p["quats"], log_scales=p["log_scales"],
+                         opacity_logits=p["opacity_logits"], sh=torch.cat([p["sh_dc"], p["sh_rest"]], dim=1))
+
+
+@hookimpl
+def omnimap_gaussian_optimizers():
+    return [PluginSpec("incremental", IncrementalGaussians, IncrementalGaussiansConfig,
+                       "OmniMap's voxel-initialised incremental 3DGS with keyframe windows")]

@@ -1,0 +1,1 @@
+"""Gaussian rasterizers (Rasterizer interface): differentiable renderers of 3D Gaussians."""

@@ -1,0 +1,207 @@
+"""The ``blur_exposure`` (paper) and ``affine_exposure`` camera models."""
+
+import dataclasses
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+from omegaconf import OmegaConf
+
+from omnimap_core.registry import PluginRegistry
+from omnimap_plugins.cameras.affine_exposure import AffineExposureCamera, AffineExposureCameraConfig
+from omnimap_plugins.cameras.blur_exposure import BlurExposureCamera, BlurExposureCameraConfig
+
+from .conftest import REPO
+
+
+def random_image(height=12, width=16, seed=0):
+    return torch.rand((height, width, 3), generator=torch.Generator().manual_seed(seed))
+
+
+def texture(height=32, width=32, seed=3):
+    """Random noise smoothed by a 5-tap binomial filter: detail of a few pixels, so a shift of
+    one or two pixels is identifiable and the loss is smooth in it."""
+    noise = random_image(height + 4, width + 4, seed).permute(2, 0, 1)[None]
+    taps = torch.tensor([1.0, 4.0, 6.0, 4.0, 1.0]) / 16.0
+    kernel = (taps[:, None] * taps[None, :]).expand(3, 1, 5, 5)
+    return F.conv2d(noise, kernel, groups=3)[0].permute(1, 2, 0)
+
+
+def blur_camera(frame=0, values=None):
+    camera = BlurExposureCamera(BlurExposureCameraConfig())
+    if values is not None:
+        weights, shift = camera.param_groups(frame)[0]["params"][0], camera.param_groups(frame)[1]["params"][0]
+        with torch.no_grad():
+            weights.copy_(torch.tensor(values[:2]))
+            shift.copy_(torch.tensor(values[2:]))
+    return camera
+
+
+# --- blur_exposure -------------------------------------------------------------------------
+def test_blur_exposure_starts_as_the_raw_image():
+    image = random_image()
+    camera = blur_camera()
+    torch.testing.assert_close(camera.apply(image, 0), image)
+    assert camera.state() == {"0": [0.5, 0.5, 0.0, 0.0]}
+
+
+def test_integer_shift_moves_the_content_by_whole_pixels():
+    image = random_image()
+    out = blur_camera(values=[0.0, 1.0, 2.0, 0.0]).apply(image, 0)
+    torch.testing.assert_close(out[:, 2:], torch.roll(image, shifts=2, dims=1)[:, 2:])
+    out = blur_camera(values=[0.0, 1.0, 0.0, -3.0]).apply(image, 0)
+    torch.testing.assert_close(out[:-3], torch.roll(image, shifts=-3, dims=0)[:-3])
+    # outside the image the border pixels are repeated
+    out = blur_camera(values=[0.0, 1.0, 2.0, 0.0]).apply(image, 0)
+    torch.testing.assert_close(out[:, :2], image[:, :1].expand(-1, 2, -1))
+
+
+def test_sub_pixel_shift_is_bilinear_interpolation():
+    image = random_image()
+    out = blur_camera(values=[0.0, 1.0, 0.3, 0.6]).apply(image, 0)
+    # out(u, v) = image(u - 0.3, v - 0.6): 0.7 of column u, 0.3 of column u-1; 0.4 of row v, 0.6 of row v-1
+    expected = (0.7 * 0.4 * image[1:, 1:] + 0.3 * 0.4 * image[1:, :-1]
+                + 0.7 * 0.6 * image[:-1, 1:] + 0.3 * 0.6 * image[:-1, :-1])
+    torch.testing.assert_close(out[1:, 1:], expected)
+
+
+def test_weight_sum_sets_the_exposure():
+    image = random_image()
+    torch.testing.assert_close(blur_camera(values=[0.6, 0.7, 0.0, 0.0]).apply(image, 0), 1.3 * image)
+    torch.testing.assert_close(blur_camera(values=[0.3, 0.4, 0.0, 0.0]).apply(image, 0), 0.7 * image)
+
+
+def test_gradients_reach_all_four_parameters_and_match_finite_differences():
+    # float64 image: the difference quotients below are free of float32 rounding
+    image = texture(16, 20).double().requires_grad_(True)
+    probe = random_image(16, 20, seed=1).double()
+    camera = blur_camera(values=[0.4, 0.7, 0.3, -0.45])
+    weights, shift = (group["params"][0] for group in camera.param_groups(0))
+
+    def loss():
+        return (camera.apply(image, 0) * probe).sum()
+
+    loss().backward()
+    for grad in (weights.grad, shift.grad, image.grad):
+        assert grad is not None and torch.all(grad != 0)
+    # bilinear interpolation is linear in the shift inside a pixel cell: central differences
+    # that stay inside the cell are exact up to float rounding
+    eps = 0.05
+    for axis in range(2):
+        with torch.no_grad():
+            shift[axis] += eps
+            up = loss()
+            shift[axis] -= 2 * eps
+            down = loss()
+            shift[axis] += eps
+        assert float(shift.grad[axis]) == pytest.approx(float(up - down) / (2 * eps), rel=1e-3)
+
+
+def test_adam_recovers_a_known_shift_and_exposure():
+    image = texture()
+    truth = [0.35, 0.85, 1.4, -0.7]
+    target = blur_camera(values=truth).apply(image, 0).detach()
+    camera = blur_camera()
+    # the plugin's groups, with larger steps than the mapping defaults to converge in 1000 steps
+    groups = camera.param_groups(0)
+    groups[0]["lr"], groups[1]["lr"] = 0.02, 0.05
+    optimiser = torch.optim.Adam(groups)
+    for _ in range(1000):
+        optimiser.zero_grad()
+        loss = ((camera.apply(image, 0) - target)[2:-2, 2:-2] ** 2).mean()
+        loss.backward()
+        optimiser.step()
+    assert camera.state()["0"] == pytest.approx(truth, abs=0.01)
+
+
+def test_parameters_are_per_frame_and_listed_once_with_their_learning_rates():
+    camera = BlurExposureCamera(BlurExposureCameraConfig(lr_weights=0.01, lr_shift=1e-3))
+    groups3 = camera.param_groups(3)
+    assert [group["lr"] for group in groups3] == [0.01, 1e-3]
+    assert [len(group["params"]) for group in groups3] == [1, 1]
+    assert [tuple(group["params"][0].shape) for group in groups3] == [(2,), (2,)]
+    # the same tensors every time, and none shared with another frame
+    again = camera.param_groups(3)
+    assert all(a["params"][0] is b["params"][0] for a, b in zip(groups3, again))
+    groups5 = camera.param_groups(5)
+    ids3 = {id(group["params"][0]) for group in groups3}
+    assert ids3.isdisjoint(id(group["params"][0]) for group in groups5)
+
+    image = random_image()
+    camera.apply(image, 3).sum().backward()
+    assert all(group["params"][0].grad is not None for group in groups3)
+    assert all(group["params"][0].grad is None for group in groups5)
+    with torch.no_grad():
+        groups3[0]["params"][0].copy_(torch.tensor([1.0, 0.2]))
+    torch.testing.assert_close(camera.apply(image, 5), image)
+    assert camera.state() == {"3": pytest.approx([1.0, 0.2, 0.0, 0.0]), "5": [0.5, 0.5, 0.0, 0.0]}
+
+
+def test_apply_creates_a_frame_on_first_sight():
+    camera = BlurExposureCamera(BlurExposureCameraConfig())
+    camera.apply(random_image(), 7)
+    assert list(camera.state()) == ["7"]
+
+
+# --- affine_exposure -----------------------------------------------------------------------
+def affine_camera(frame=0, log_gain=None, offset=None):
+    camera = AffineExposureCamera(AffineExposureCameraConfig())
+    if log_gain is not None:
+        a, b = camera.param_groups(frame)[0]["params"]
+        with torch.no_grad():
+            a.fill_(log_gain)
+            b.copy_(torch.tensor(offset))
+    return camera
+
+
+def test_affine_exposure_starts_as_the_raw_image_and_applies_gain_and_offset():
+    image = random_image()
+    camera = affine_camera()
+    torch.testing.assert_close(camera.apply(image, 0), image)
+    assert camera.state() == {"0": [0.0, 0.0, 0.0, 0.0]}
+    out = affine_camera(log_gain=math.log(2.0), offset=[0.1, 0.0, -0.1]).apply(image, 0)
+    torch.testing.assert_close(out, 2.0 * image + torch.tensor([0.1, 0.0, -0.1]))
+
+
+def test_affine_exposure_gradients_and_adam_recovery():
+    image = random_image()
+    truth = [math.log(1.3), 0.05, -0.08, 0.02]
+    target = affine_camera(log_gain=truth[0], offset=truth[1:]).apply(image, 0).detach()
+    camera = affine_camera()
+    groups = camera.param_groups(0)
+    camera.apply(image, 0).sum().backward()
+    assert all(torch.all(p.grad != 0) for p in groups[0]["params"])
+    optimiser = torch.optim.Adam(groups)
+    for _ in range(500):
+        optimiser.zero_grad()
+        ((camera.apply(image, 0) - target) ** 2).mean().backward()
+        optimiser.step()
+    assert camera.state()["0"] == pytest.approx(truth, abs=0.01)
+
+
+def test_affine_exposure_is_per_frame_with_one_group_at_its_learning_rate():
+    camera = AffineExposureCamera(AffineExposureCameraConfig())
+    groups3, groups5 = camera.param_groups(3), camera.param_groups(5)
+    assert len(groups3) == 1 and groups3[0]["lr"] == 0.02
+    assert [tuple(p.shape) for p in groups3[0]["params"]] == [(1,), (3,)]
+    assert all(a is b for a, b in zip(groups3[0]["params"], camera.param_groups(3)[0]["params"]))
+    assert {id(p) for p in groups3[0]["params"]}.isdisjoint(id(p) for p in groups5[0]["params"])
+    image = random_image()
+    camera.apply(image, 3).sum().backward()
+    assert all(p.grad is None for p in groups5[0]["params"])
+    with torch.no_grad():
+        groups3[0]["params"][0].fill_(0.5)
+    torch.testing.assert_close(camera.apply(image, 5), image)
+    assert camera.state()["3"] == pytest.approx([0.5, 0.0, 0.0, 0.0])
+
+
+# --- registration and configs --------------------------------------------------------------
+@pytest.mark.parametrize("name, config_class", [("blur_exposure", BlurExposureCameraConfig),
+                                                ("affine_exposure", AffineExposureCameraConfig)])
+def test_registered_and_yaml_lists_every_parameter_at_its_default(name, config_class):
+    registry = PluginRegistry()
+    assert registry.get("camera", name).spec.config is config_class
+    yaml = OmegaConf.to_container(OmegaConf.load(REPO / "configs" / "camera" / f"{name}.yaml"))
+    assert yaml.pop("name") == name
+    assert yaml == dataclasses.asdict(config_class())
