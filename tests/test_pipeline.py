@@ -107,3 +107,37 @@ def test_instance_map_files(compose_config, registry, tmp_path):
     captions = [json.loads(c) for c in book["captions"]]
     assert all(sum(c.values()) == n for c, n in zip(captions, book["observations"]))
     assert "semantics" in result.metrics and "segmenter" in result.timings["per_frame"]
+
+
+def test_gaussian_stage_outputs(compose_config, registry, tmp_path):
+    """A short run with every map component: splats, both meshes, cameras, metrics."""
+    from omnimap_core.gaussians.ply import read_gaussians_ply
+
+    cfg = compose_config(["experiment=tiny", "dataset.num_frames=12", "segmenter=dataset_masks", "encoder=sbert",
+                          "fusion.instance_skip=2", "fusion.min_observations=2", "gaussians=incremental",
+                          "gaussians.rasterizer=torch", "gaussians.warmup_iters=15", "gaussians.window_size=1",
+                          "camera=blur_exposure", "mapping.render_mesh_voxel_size=0.03"])
+    result = MappingPipeline(cfg, registry).run(tmp_path)
+    names = {p.name for p in tmp_path.iterdir()}
+    assert {"gaussians.ply", "mesh.ply", "mesh_tsdf.ply", "cameras.json", "camera_model.json", "instances.ply"} <= names
+    splats = read_gaussians_ply(tmp_path / "gaussians.ply")
+    field = result.map.gaussians.gaussians()
+    assert torch_equal(splats.means, field.means) and len(splats) == result.metrics["gaussians"]["count"] > 1000
+    # Gaussians carry the instance of their source voxel: the exported ids, and most are labelled
+    exported = set(np.load(tmp_path / "instances.npz")["exported_instance_ids"].tolist())
+    labelled = splats.instance_ids[splats.instance_ids > 0]
+    assert set(labelled.tolist()) <= exported and len(labelled) > 0.05 * len(splats)
+    cameras = json.loads((tmp_path / "cameras.json").read_text())
+    assert cameras["width"] == 160 and len(cameras["frames"]) == 12 and cameras["keyframes"][0] == 0
+    assert len(json.loads((tmp_path / "camera_model.json").read_text())["frames"]) >= len(cameras["keyframes"])
+    metrics = result.metrics
+    assert metrics["rendering"]["train"]["views"] == 3 and metrics["rendering"]["novel"]["views"] == 2
+    # even a few iterations render the room recognisably (far above an empty image's PSNR)
+    assert metrics["rendering"]["train"]["psnr"] > 18
+    # 12 frames around the room: the TSDF mesh (weight > 3) is sparse, the rendered-depth mesh is not
+    assert metrics["mesh"]["f_score"] > 0.7 and metrics["mesh_tsdf"]["f_score"] > 0.15
+    assert "gaussians" in result.timings["per_frame"] and "rendered_mesh" in result.timings["per_run_s"]
+
+
+def torch_equal(a, b) -> bool:
+    return bool((a == b).all())

@@ -1,0 +1,422 @@
+// cpu_kernel rasterizer: tile binning and alpha compositing of projected 3D Gaussians on the CPU,
+// forward and backward, with the exact rules of the torch reference (see
+// omnimap_core/interfaces/rasterizer.py). The projection stays in torch; this file sees only its
+// outputs. Plain C++ with an extern "C" interface called through ctypes: without torch headers
+// it compiles in about a second instead of most of a minute.
+//
+// Parallelism: OpenMP over tiles (binning: over tile rows). Inside a tile the innermost loop runs
+// over one row of the tile's pixels for one Gaussian at a time, so that it vectorises; every
+// per-pixel decision is a select, not a branch.
+//
+// Forward and backward must take the same per-pixel decisions (does Gaussian k count here?), so
+// both evaluate alpha through the same inline functions, and the file is built without
+// -ffast-math and with -ffp-contract=off (see cpu_kernel.py): the compiler may then neither
+// reassociate nor fuse differently in the two loops. exp() comes from our own vectorisable
+// polynomial, since glibc's vector expf is only used under -ffast-math.
+
+#include <omp.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <vector>
+
+namespace {
+
+constexpr float kAlphaThreshold = 1.0f / 255.0f;
+constexpr float kTransmittanceStop = 1e-4f;
+constexpr float kMaxAlpha = 0.99f;
+// per-Gaussian gradient channels: means2d (2), conics (3), opacity, colour (3), depth
+constexpr int kChannels = 10;
+
+// e^x to ~1 ulp (Cephes expf). x is clamped to [-87, 88]: e^-87 ~ 1.6e-38 is far below any alpha
+// that counts, and a NaN input also becomes e^-87 (a NaN power never counts in the reference).
+inline float exp_approx(float x) {
+  x = x > -87.0f ? x : -87.0f;
+  x = x < 88.0f ? x : 88.0f;
+  const float n = std::floor(x * 1.44269504088896341f + 0.5f);
+  float r = x - n * 0.693359375f;
+  r = r + n * 2.12194440e-4f;
+  float p = 1.9875691500e-4f;
+  p = p * r + 1.3981999507e-3f;
+  p = p * r + 8.3334519073e-3f;
+  p = p * r + 4.1665795894e-2f;
+  p = p * r + 1.6666665459e-1f;
+  p = p * r + 5.0000001201e-1f;
+  p = p * r * r + r + 1.0f;
+  const int32_t bits = (static_cast<int32_t>(n) + 127) << 23;
+  float scale;
+  std::memcpy(&scale, &bits, sizeof scale);
+  return p * scale;
+}
+
+// the exponent of the Gaussian at offset (dx, dy) from its centre, as the reference computes it
+inline float gauss_power(float ca, float cb, float cc, float dx, float dy) {
+  return -0.5f * (ca * dx * dx + cc * dy * dy) - cb * dx * dy;
+}
+
+struct Scene {
+  const float* means2d;    // [N, 2]
+  const float* conics;     // [N, 3]
+  const float* opacities;  // [N]
+  const float* colors;     // [N, 3]
+  const float* depths;     // [N]
+  const int32_t* boxes;    // [N, 4] pixel box x0, x1, y0, y1 (inclusive) of each kept Gaussian
+  const int64_t* offsets;  // [tiles + 1] start of each tile's list in ids
+  const int32_t* ids;      // [M] Gaussian indices, each tile's list front to back
+  int width, height, tile_size, tiles_x, tiles_y;
+};
+
+// Key whose unsigned order is the float order (negative depths included).
+inline uint32_t sortable(float value) {
+  uint32_t bits;
+  std::memcpy(&bits, &value, sizeof bits);
+  return (bits & 0x80000000u) ? ~bits : bits | 0x80000000u;
+}
+
+// Stable LSD radix sort of ``order`` by ``keys``: equal depths keep ascending Gaussian index.
+void radix_sort(std::vector<uint32_t>& keys, std::vector<int32_t>& order) {
+  const size_t n = keys.size();
+  std::vector<uint32_t> keys_tmp(n);
+  std::vector<int32_t> order_tmp(n);
+  for (int shift = 0; shift < 32; shift += 8) {
+    size_t count[257] = {0};
+    for (size_t i = 0; i < n; ++i) ++count[((keys[i] >> shift) & 0xFF) + 1];
+    for (int b = 0; b < 256; ++b) count[b + 1] += count[b];
+    for (size_t i = 0; i < n; ++i) {
+      const size_t dst = count[(keys[i] >> shift) & 0xFF]++;
+      keys_tmp[dst] = keys[i];
+      order_tmp[dst] = order[i];
+    }
+    keys.swap(keys_tmp);
+    order.swap(order_tmp);
+  }
+}
+
+template <int TS>
+void forward_tiles(const Scene& s, int threads, float* rgb, float* depth_out, float* T_out,
+                   int32_t* best_out, int32_t* last_out) {
+  const int n_tiles = s.tiles_x * s.tiles_y;
+#pragma omp parallel num_threads(threads)
+  {
+    const int ts = TS > 0 ? TS : s.tile_size;
+    const int P = ts * ts;
+    std::vector<float> T(P), done(P), R(P), G(P), B(P), D(P), best_w(P);
+    std::vector<int32_t> best(P), last(P);
+#pragma omp for schedule(dynamic, 1)
+    for (int tile = 0; tile < n_tiles; ++tile) {
+      const int u0 = tile % s.tiles_x * ts, v0 = tile / s.tiles_x * ts;
+      for (int i = 0; i < P; ++i) {
+        const bool inside = u0 + i % ts < s.width && v0 + i / ts < s.height;
+        T[i] = 1.0f;
+        done[i] = inside ? 0.0f : 1.0f;  // padding beyond the image edge starts done
+        R[i] = G[i] = B[i] = D[i] = best_w[i] = 0.0f;
+        best[i] = -1;
+        last[i] = 0;
+      }
+      const int64_t begin = s.offsets[tile], end = s.offsets[tile + 1];
+      for (int64_t k = begin; k < end; ++k) {
+        if ((k - begin) % 32 == 0 && std::all_of(done.begin(), done.end(), [](float d) { return d != 0.0f; })) break;
+        const int32_t g = s.ids[k];
+        const int32_t position = static_cast<int32_t>(k - begin) + 1;
+        const float mx = s.means2d[2 * g], my = s.means2d[2 * g + 1];
+        const float ca = s.conics[3 * g], cb = s.conics[3 * g + 1], cc = s.conics[3 * g + 2];
+        const float o = s.opacities[g], z = s.depths[g];
+        const float cr = s.colors[3 * g], cg = s.colors[3 * g + 1], cbl = s.colors[3 * g + 2];
+        // only the tile rows that the Gaussian's ellipse reaches
+        const int row0 = std::max(s.boxes[4 * g + 2], v0) - v0, row1 = std::min(s.boxes[4 * g + 3], v0 + ts - 1) - v0;
+        for (int row = row0; row <= row1; ++row) {
+          const float dy = static_cast<float>(v0 + row) - my;
+          float* __restrict Tr = T.data() + row * ts;
+          float* __restrict doner = done.data() + row * ts;
+          float* __restrict Rr = R.data() + row * ts;
+          float* __restrict Gr = G.data() + row * ts;
+          float* __restrict Br = B.data() + row * ts;
+          float* __restrict Dr = D.data() + row * ts;
+          float* __restrict bwr = best_w.data() + row * ts;
+          int32_t* __restrict bestr = best.data() + row * ts;
+          int32_t* __restrict lastr = last.data() + row * ts;
+#pragma omp simd
+          for (int col = 0; col < ts; ++col) {
+            const float dx = static_cast<float>(u0 + col) - mx;
+            const float power = gauss_power(ca, cb, cc, dx, dy);
+            const float oG = o * exp_approx(power);
+            const float alpha = oG > kMaxAlpha ? kMaxAlpha : oG;
+            const bool counted = (doner[col] == 0.0f) & (power <= 0.0f) & (alpha >= kAlphaThreshold);
+            const float test_T = Tr[col] * (1.0f - alpha);
+            // the first Gaussian that would take T below the stop ends the pixel, uncomposited
+            const bool stop = counted & (test_T < kTransmittanceStop);
+            const bool contributes = counted & !stop;
+            const float w = contributes ? alpha * Tr[col] : 0.0f;
+            Rr[col] += w * cr;
+            Gr[col] += w * cg;
+            Br[col] += w * cbl;
+            Dr[col] += w * z;
+            const bool better = w > bwr[col];  // strict: ties go to the nearer Gaussian
+            bwr[col] = better ? w : bwr[col];
+            bestr[col] = better ? g : bestr[col];
+            Tr[col] = contributes ? test_T : Tr[col];
+            doner[col] = stop ? 1.0f : doner[col];
+            lastr[col] = contributes ? position : lastr[col];
+          }
+        }
+      }
+      for (int i = 0; i < P; ++i) {
+        const int u = u0 + i % ts, v = v0 + i / ts;
+        if (u >= s.width || v >= s.height) continue;
+        const int64_t p = static_cast<int64_t>(v) * s.width + u;
+        rgb[3 * p] = R[i];
+        rgb[3 * p + 1] = G[i];
+        rgb[3 * p + 2] = B[i];
+        depth_out[p] = D[i];
+        T_out[p] = T[i];
+        best_out[p] = best[i];
+        last_out[p] = last[i];
+      }
+    }
+  }
+}
+
+// Walks each tile's list back to front from each pixel's last contributor, recovering the
+// transmittance before Gaussian k as T_k = T_(k+1) / (1 - alpha_k), as the reference CUDA
+// backward does. With f_k = c_k · dL/drgb + z_k · dL/ddepth and rest_k = Σ_(j>k) w_j f_j +
+// T_final · dL/dT:  dL/dalpha_k = T_k f_k - rest_k / (1 - alpha_k).
+template <int TS>
+void backward_tiles(const Scene& s, int64_t n, int threads, const float* T_final, const int32_t* last_in,
+                    const float* grad_rgb, const float* grad_depth, const float* grad_T, std::vector<float>& buffers) {
+  const int n_tiles = s.tiles_x * s.tiles_y;
+#pragma omp parallel num_threads(threads)
+  {
+    const int ts = TS > 0 ? TS : s.tile_size;
+    const int P = ts * ts;
+    float* __restrict grads = buffers.data() + static_cast<size_t>(omp_get_thread_num()) * n * kChannels;
+    std::fill(grads, grads + n * kChannels, 0.0f);
+    std::vector<float> Tcur(P), rest(P), gR(P), gG(P), gB(P), gD(P);
+    std::vector<int32_t> last(P);
+    std::vector<float> acc(kChannels * ts);
+#pragma omp for schedule(dynamic, 1)
+    for (int tile = 0; tile < n_tiles; ++tile) {
+      const int u0 = tile % s.tiles_x * ts, v0 = tile / s.tiles_x * ts;
+      int32_t max_last = 0;
+      for (int i = 0; i < P; ++i) {
+        const int u = u0 + i % ts, v = v0 + i / ts;
+        if (u >= s.width || v >= s.height) {
+          Tcur[i] = rest[i] = gR[i] = gG[i] = gB[i] = gD[i] = 0.0f;
+          last[i] = 0;
+          continue;
+        }
+        const int64_t p = static_cast<int64_t>(v) * s.width + u;
+        Tcur[i] = T_final[p];
+        rest[i] = T_final[p] * grad_T[p];
+        gR[i] = grad_rgb[3 * p];
+        gG[i] = grad_rgb[3 * p + 1];
+        gB[i] = grad_rgb[3 * p + 2];
+        gD[i] = grad_depth[p];
+        last[i] = last_in[p];
+        max_last = std::max(max_last, last[i]);
+      }
+      const int64_t begin = s.offsets[tile];
+      for (int64_t k = begin + max_last - 1; k >= begin; --k) {
+        const int32_t g = s.ids[k];
+        const int32_t position = static_cast<int32_t>(k - begin);
+        const float mx = s.means2d[2 * g], my = s.means2d[2 * g + 1];
+        const float ca = s.conics[3 * g], cb = s.conics[3 * g + 1], cc = s.conics[3 * g + 2];
+        const float o = s.opacities[g], z = s.depths[g];
+        const float cr = s.colors[3 * g], cg = s.colors[3 * g + 1], cbl = s.colors[3 * g + 2];
+        const int row0 = std::max(s.boxes[4 * g + 2], v0) - v0, row1 = std::min(s.boxes[4 * g + 3], v0 + ts - 1) - v0;
+        std::fill(acc.begin(), acc.end(), 0.0f);
+        // per-channel lanes, summed after the pixel loop: a reduction inside it stops vectorisation
+        float* __restrict a_mx = acc.data();
+        float* __restrict a_my = a_mx + ts;
+        float* __restrict a_ca = a_my + ts;
+        float* __restrict a_cb = a_ca + ts;
+        float* __restrict a_cc = a_cb + ts;
+        float* __restrict a_o = a_cc + ts;
+        float* __restrict a_r = a_o + ts;
+        float* __restrict a_g = a_r + ts;
+        float* __restrict a_b = a_g + ts;
+        float* __restrict a_z = a_b + ts;
+        for (int row = row0; row <= row1; ++row) {
+          const float dy = static_cast<float>(v0 + row) - my;
+          float* __restrict Tr = Tcur.data() + row * ts;
+          float* __restrict restr = rest.data() + row * ts;
+          const float* __restrict gRr = gR.data() + row * ts;
+          const float* __restrict gGr = gG.data() + row * ts;
+          const float* __restrict gBr = gB.data() + row * ts;
+          const float* __restrict gDr = gD.data() + row * ts;
+          const int32_t* __restrict lastr = last.data() + row * ts;
+#pragma omp simd
+          for (int col = 0; col < ts; ++col) {
+            const float dx = static_cast<float>(u0 + col) - mx;
+            const float power = gauss_power(ca, cb, cc, dx, dy);
+            const float G = exp_approx(power);
+            const float oG = o * G;
+            const float alpha = oG > kMaxAlpha ? kMaxAlpha : oG;
+            // before the pixel's last contributor, every Gaussian that counts contributed
+            const bool used = (position < lastr[col]) & (power <= 0.0f) & (alpha >= kAlphaThreshold);
+            const float one_minus = 1.0f - alpha;
+            const float T_k = Tr[col] / one_minus;
+            const float f = cr * gRr[col] + cg * gGr[col] + cbl * gBr[col] + z * gDr[col];
+            const float w = used ? alpha * T_k : 0.0f;
+            const float d_alpha = T_k * f - restr[col] / one_minus;
+            restr[col] += w * f;
+            Tr[col] = used ? T_k : Tr[col];
+            // clamp_max passes the gradient where its input is <= the maximum
+            const bool unclamped = used & (oG <= kMaxAlpha);
+            const float d_power = unclamped ? d_alpha * alpha : 0.0f;
+            a_o[col] += unclamped ? d_alpha * G : 0.0f;
+            a_r[col] += w * gRr[col];
+            a_g[col] += w * gGr[col];
+            a_b[col] += w * gBr[col];
+            a_z[col] += w * gDr[col];
+            a_ca[col] += -0.5f * dx * dx * d_power;
+            a_cb[col] += -dx * dy * d_power;
+            a_cc[col] += -0.5f * dy * dy * d_power;
+            // d power / d mean = -(d power / d offset)
+            a_mx[col] += (ca * dx + cb * dy) * d_power;
+            a_my[col] += (cc * dy + cb * dx) * d_power;
+          }
+        }
+        if (row0 > row1) continue;
+        float* __restrict out = grads + static_cast<int64_t>(g) * kChannels;
+        for (int c = 0; c < kChannels; ++c) {
+          float sum = 0.0f;
+          for (int col = 0; col < ts; ++col) sum += acc[c * ts + col];
+          out[c] += sum;
+        }
+      }
+    }
+  }
+}
+
+}  // namespace
+
+extern "C" {
+
+// Pixel boxes of the Gaussians and the tile lists' sizes. A Gaussian's box is its bounding square
+// [u - r, u + r] x [v - r, v + r] (r = radius; the reference bins by it) cut to the bounding box
+// of the ellipse where its alpha reaches 1/255 (with a margin for rounding), and to the image.
+// Writes boxes [N, 4], the kept Gaussians front to back (depth, then index) into order [N],
+// and offsets [tiles + 1]; returns the number kept.
+int64_t omnimap_bin_prepare(int64_t n, const float* means2d, const float* conics, const float* opacities,
+                            const float* depths, const int32_t* radii, int width, int height, int tile_size,
+                            int threads, int32_t* boxes, int32_t* order, int64_t* offsets) {
+  const int tiles_x = (width + tile_size - 1) / tile_size, tiles_y = (height + tile_size - 1) / tile_size;
+#pragma omp parallel for num_threads(threads) schedule(static)
+  for (int64_t g = 0; g < n; ++g) {
+    int32_t* box = boxes + 4 * g;
+    box[0] = box[2] = 0;
+    box[1] = box[3] = -1;  // empty
+    if (radii[g] <= 0) continue;
+    const float u = means2d[2 * g], v = means2d[2 * g + 1], r = static_cast<float>(radii[g]);
+    float x0 = std::max(std::ceil(u - r), 0.0f), x1 = std::min(std::floor(u + r), width - 1.0f);
+    float y0 = std::max(std::ceil(v - r), 0.0f), y1 = std::min(std::floor(v + r), height - 1.0f);
+    const float ca = conics[3 * g], cb = conics[3 * g + 1], cc = conics[3 * g + 2];
+    const float det = ca * cc - cb * cb;
+    // alpha >= 1/255  <=>  offsetᵀ conic offset <= 2 ln(255 o): an ellipse with half-widths
+    // sqrt(e2 Σxx), sqrt(e2 Σyy), Σ = conic⁻¹
+    const float e2 = 2.0f * std::log(std::max(255.0f * opacities[g], 1.0f));
+    if (det > 0.0f && std::isfinite(det)) {
+      const float hx = std::sqrt(e2 * cc / det) * 1.001f + 0.05f, hy = std::sqrt(e2 * ca / det) * 1.001f + 0.05f;
+      x0 = std::max(x0, std::ceil(u - hx));
+      x1 = std::min(x1, std::floor(u + hx));
+      y0 = std::max(y0, std::ceil(v - hy));
+      y1 = std::min(y1, std::floor(v + hy));
+    }
+    if (!(x0 <= x1 && y0 <= y1)) continue;
+    box[0] = static_cast<int32_t>(x0);
+    box[1] = static_cast<int32_t>(x1);
+    box[2] = static_cast<int32_t>(y0);
+    box[3] = static_cast<int32_t>(y1);
+  }
+  std::vector<uint32_t> keys;
+  std::vector<int32_t> kept;
+  for (int64_t g = 0; g < n; ++g) {
+    if (boxes[4 * g] <= boxes[4 * g + 1]) {
+      keys.push_back(sortable(depths[g]));
+      kept.push_back(static_cast<int32_t>(g));
+    }
+  }
+  radix_sort(keys, kept);
+  std::fill(offsets, offsets + tiles_x * tiles_y + 1, 0);
+  for (const int32_t g : kept) {
+    const int32_t* box = boxes + 4 * g;
+    for (int ty = box[2] / tile_size; ty <= box[3] / tile_size; ++ty)
+      for (int tx = box[0] / tile_size; tx <= box[1] / tile_size; ++tx) ++offsets[ty * tiles_x + tx + 1];
+  }
+  for (int t = 0; t < tiles_x * tiles_y; ++t) offsets[t + 1] += offsets[t];
+  std::copy(kept.begin(), kept.end(), order);
+  return static_cast<int64_t>(kept.size());
+}
+
+// Fills ids [M] with each tile's list, front to back, from omnimap_bin_prepare's results.
+void omnimap_bin_fill(int64_t n_kept, const int32_t* order, const int32_t* boxes, int width, int height,
+                      int tile_size, int threads, const int64_t* offsets, int32_t* ids) {
+  const int tiles_x = (width + tile_size - 1) / tile_size, tiles_y = (height + tile_size - 1) / tile_size;
+#pragma omp parallel num_threads(threads)
+  {
+    std::vector<int64_t> cursor(tiles_x);
+#pragma omp for schedule(dynamic, 1)
+    for (int ty = 0; ty < tiles_y; ++ty) {
+      std::copy(offsets + ty * tiles_x, offsets + (ty + 1) * tiles_x, cursor.begin());
+      for (int64_t k = 0; k < n_kept; ++k) {
+        const int32_t* box = boxes + 4 * order[k];
+        if (box[2] / tile_size > ty || box[3] / tile_size < ty) continue;
+        for (int tx = box[0] / tile_size; tx <= box[1] / tile_size; ++tx) ids[cursor[tx]++] = order[k];
+      }
+    }
+  }
+}
+
+// Front-to-back compositing. Writes rgb [H, W, 3] (Σ w c, no background), depth [H, W] (Σ w z),
+// T [H, W] (final transmittance), best [H, W] (Gaussian of the largest w, -1 if none) and
+// last [H, W] (1 + position in the tile's list of the pixel's last contributor, 0 if none).
+void omnimap_forward(const float* means2d, const float* conics, const float* opacities, const float* colors,
+                     const float* depths, const int32_t* boxes, const int64_t* offsets, const int32_t* ids,
+                     int width, int height, int tile_size, int threads, float* rgb, float* depth, float* T,
+                     int32_t* best, int32_t* last) {
+  const Scene s{means2d, conics, opacities, colors, depths, boxes, offsets, ids, width, height, tile_size,
+                (width + tile_size - 1) / tile_size, (height + tile_size - 1) / tile_size};
+  if (tile_size == 16)
+    forward_tiles<16>(s, threads, rgb, depth, T, best, last);
+  else
+    forward_tiles<0>(s, threads, rgb, depth, T, best, last);
+}
+
+// Gradients of a loss w.r.t. the forward's inputs, from those of its outputs rgb, depth and T.
+// Writes grad_means2d [N, 2], grad_conics [N, 3], grad_opacities [N], grad_colors [N, 3] and
+// grad_depths [N].
+void omnimap_backward(int64_t n, const float* means2d, const float* conics, const float* opacities,
+                      const float* colors, const float* depths, const int32_t* boxes, const int64_t* offsets,
+                      const int32_t* ids, int width, int height, int tile_size, int threads, const float* T_final,
+                      const int32_t* last, const float* grad_rgb, const float* grad_depth, const float* grad_T,
+                      float* grad_means2d, float* grad_conics, float* grad_opacities, float* grad_colors,
+                      float* grad_depths) {
+  const Scene s{means2d, conics, opacities, colors, depths, boxes, offsets, ids, width, height, tile_size,
+                (width + tile_size - 1) / tile_size, (height + tile_size - 1) / tile_size};
+  // one gradient buffer per thread, summed below: no atomics in the tile loop
+  std::vector<float> buffers(static_cast<size_t>(threads) * n * kChannels);
+  if (tile_size == 16)
+    backward_tiles<16>(s, n, threads, T_final, last, grad_rgb, grad_depth, grad_T, buffers);
+  else
+    backward_tiles<0>(s, n, threads, T_final, last, grad_rgb, grad_depth, grad_T, buffers);
+#pragma omp parallel for num_threads(threads) schedule(static)
+  for (int64_t g = 0; g < n; ++g) {
+    float sum[kChannels] = {0.0f};
+    for (int t = 0; t < threads; ++t)
+      for (int c = 0; c < kChannels; ++c) sum[c] += buffers[(static_cast<size_t>(t) * n + g) * kChannels + c];
+    grad_means2d[2 * g] = sum[0];
+    grad_means2d[2 * g + 1] = sum[1];
+    grad_conics[3 * g] = sum[2];
+    grad_conics[3 * g + 1] = sum[3];
+    grad_conics[3 * g + 2] = sum[4];
+    grad_opacities[g] = sum[5];
+    grad_colors[3 * g] = sum[6];
+    grad_colors[3 * g + 1] = sum[7];
+    grad_colors[3 * g + 2] = sum[8];
+    grad_depths[g] = sum[9];
+  }
+}
+
+}  // extern "C"
