@@ -69,7 +69,8 @@ def plugins_command(overrides: list[str]) -> int:
             cfg = compose(config_name="config", overrides=overrides)
         selected = {stage: OmegaConf.select(cfg, info.selected_by or f"{stage}.name") for stage, info in STAGES.items()}
     for stage, info in STAGES.items():
-        print(f"{stage} ({info.interface.__name__}{', optional' if info.optional else ''}):")
+        how = f", chosen by {info.selected_by}" if info.selected_by else ", optional" if info.optional else ""
+        print(f"{stage} ({info.interface.__name__}{how}):")
         rows = sorted(registry.available(stage).items())
         if info.optional and info.top_level:
             print(f"  {'*' if selected.get(stage) == DISABLED else ' '} {DISABLED:<14} stage switched off")
