@@ -14,6 +14,9 @@ Commands:
                 omnimap render map=DIR poses=P out=OUT [depth=true] [normal=true] [instance=true]
                     [video=true] [fps=10] [width=W height=H] [fx= fy= cx= cy=] [rasterizer=auto]
                     -> OUT/rgb/<name>.png (+ depth/ mm, normal/, instance/ PNGs, video.mp4); JSON summary
+    bench     time components on random data:
+                omnimap bench rasterizer [sizes=20000x160x120,100000x320x240] [repeats=5]
+                    -> Markdown table of forward and forward+backward ms of every available rasterizer
 """
 
 from __future__ import annotations
@@ -147,6 +150,29 @@ def render_command(args: list[str]) -> int:
     return 0
 
 
+def bench_command(args: list[str]) -> int:
+    from .bench import DEFAULT_SIZES, bench_rasterizer, parse_sizes
+
+    if not args or args[0] != "rasterizer":
+        raise ConfigError("bench: give what to time; available: rasterizer")
+    try:
+        options = OmegaConf.from_dotlist(args[1:])
+    except Exception as exc:
+        raise ConfigError(f"bench: cannot parse {args[1:]} as key=value ({exc})") from exc
+    unknown = set(options) - {"sizes", "repeats"}
+    if unknown:
+        raise ConfigError(f"bench: unknown option(s) {sorted(unknown)}; options: sizes, repeats")
+    try:
+        sizes = parse_sizes(str(options.sizes)) if "sizes" in options else DEFAULT_SIZES
+    except ValueError as exc:
+        raise ConfigError(f"bench: {exc}") from None
+    repeats = options.get("repeats", 5)
+    if not isinstance(repeats, int) or repeats < 1:
+        raise ConfigError(f"bench: repeats must be a positive integer, got {repeats!r}")
+    print(bench_rasterizer(sizes, repeats))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help", "help"):
@@ -162,6 +188,8 @@ def main(argv: list[str] | None = None) -> int:
             return eval_command(rest)
         if command == "render":
             return render_command(rest)
+        if command == "bench":
+            return bench_command(rest)
         if command == "run":
             register_configs(PluginRegistry())
             sys.argv = ["omnimap run", *route_output_dir(rest)]
@@ -170,7 +198,7 @@ def main(argv: list[str] | None = None) -> int:
     except OmniMapError as exc:
         print(f"omnimap {command}: {exc}", file=sys.stderr)
         return 1
-    print(f"omnimap: unknown command '{command}'. Commands: run, plugins, eval, query, render", file=sys.stderr)
+    print(f"omnimap: unknown command '{command}'. Commands: run, plugins, eval, query, render, bench", file=sys.stderr)
     return 2
 
 

@@ -134,7 +134,7 @@ def test_read_poses_directory_errors(tmp_path):
 def test_every_pose_layout_renders_the_same_images(capsys, map_dir, pose_files, tmp_path):
     for layout, path in pose_files.items():
         summary = render(capsys, map_dir, path, tmp_path / layout)
-        assert summary["count"] == 3 and summary["rasterizer"] == "torch"
+        assert summary["count"] == 3 and summary["rasterizer"] in ("cpu_kernel", "torch")  # auto on CPU
         assert (summary["width"], summary["height"]) == (WIDTH, HEIGHT)
     assert {p.stem for p in (tmp_path / "tum" / "rgb").iterdir()} == set(TUM_NAMES)
     assert {p.stem for p in (tmp_path / "scannet" / "rgb").iterdir()} == set(SCANNET_NAMES)

@@ -143,12 +143,15 @@ void forward_tiles(const Scene& s, int threads, float* rgb, float* depth_out, fl
             const float power = gauss_power(ca, cb, cc, dx, dy);
             const float oG = o * exp_approx(power);
             const float alpha = oG > kMaxAlpha ? kMaxAlpha : oG;
-            const bool counted = (doner[col] == 0.0f) & (power <= 0.0f) & (alpha >= kAlphaThreshold);
-            const float test_T = Tr[col] * (1.0f - alpha);
+            // masks as 0/1 floats, and alpha >= 1/255 tested as oG >= 1/255 (the same, as
+            // 0.99 > 1/255): GCC 12 does not vectorise this loop with bool selects mixed in
+            const float counted = (doner[col] == 0.0f) & (power <= 0.0f) & (oG >= kAlphaThreshold) ? 1.0f : 0.0f;
+            const float T_here = Tr[col];
+            const float test_T = T_here * (1.0f - alpha);
             // the first Gaussian that would take T below the stop ends the pixel, uncomposited
-            const bool stop = counted & (test_T < kTransmittanceStop);
-            const bool contributes = counted & !stop;
-            const float w = contributes ? alpha * Tr[col] : 0.0f;
+            const float stop = test_T < kTransmittanceStop ? counted : 0.0f;
+            const float contributes = counted - stop;
+            const float w = contributes * (alpha * T_here);
             Rr[col] += w * cr;
             Gr[col] += w * cg;
             Br[col] += w * cbl;
@@ -156,9 +159,9 @@ void forward_tiles(const Scene& s, int threads, float* rgb, float* depth_out, fl
             const bool better = w > bwr[col];  // strict: ties go to the nearer Gaussian
             bwr[col] = better ? w : bwr[col];
             bestr[col] = better ? g : bestr[col];
-            Tr[col] = contributes ? test_T : Tr[col];
-            doner[col] = stop ? 1.0f : doner[col];
-            lastr[col] = contributes ? position : lastr[col];
+            Tr[col] = contributes != 0.0f ? test_T : T_here;
+            doner[col] += stop;
+            lastr[col] = contributes != 0.0f ? position : lastr[col];
           }
         }
       }
@@ -254,18 +257,18 @@ void backward_tiles(const Scene& s, int64_t n, int threads, const float* T_final
             const float oG = o * G;
             const float alpha = oG > kMaxAlpha ? kMaxAlpha : oG;
             // before the pixel's last contributor, every Gaussian that counts contributed
-            const bool used = (position < lastr[col]) & (power <= 0.0f) & (alpha >= kAlphaThreshold);
+            const float used = (position < lastr[col]) & (power <= 0.0f) & (oG >= kAlphaThreshold) ? 1.0f : 0.0f;
             const float one_minus = 1.0f - alpha;
             const float T_k = Tr[col] / one_minus;
             const float f = cr * gRr[col] + cg * gGr[col] + cbl * gBr[col] + z * gDr[col];
-            const float w = used ? alpha * T_k : 0.0f;
+            const float w = used * (alpha * T_k);
             const float d_alpha = T_k * f - restr[col] / one_minus;
             restr[col] += w * f;
-            Tr[col] = used ? T_k : Tr[col];
+            Tr[col] = used != 0.0f ? T_k : Tr[col];
             // clamp_max passes the gradient where its input is <= the maximum
-            const bool unclamped = used & (oG <= kMaxAlpha);
-            const float d_power = unclamped ? d_alpha * alpha : 0.0f;
-            a_o[col] += unclamped ? d_alpha * G : 0.0f;
+            const float d_opacity = oG <= kMaxAlpha ? used * (d_alpha * G) : 0.0f;
+            const float d_power = d_opacity * o;  // = dL/dalpha · alpha where unclamped
+            a_o[col] += d_opacity;
             a_r[col] += w * gRr[col];
             a_g[col] += w * gGr[col];
             a_b[col] += w * gBr[col];
@@ -350,22 +353,16 @@ int64_t omnimap_bin_prepare(int64_t n, const float* means2d, const float* conics
   return static_cast<int64_t>(kept.size());
 }
 
-// Fills ids [M] with each tile's list, front to back, from omnimap_bin_prepare's results.
+// Fills ids [M] with each tile's list, front to back, from omnimap_bin_prepare's results. Serial:
+// one pass of M writes is faster than threads that each scan every Gaussian for their tiles.
 void omnimap_bin_fill(int64_t n_kept, const int32_t* order, const int32_t* boxes, int width, int height,
-                      int tile_size, int threads, const int64_t* offsets, int32_t* ids) {
+                      int tile_size, const int64_t* offsets, int32_t* ids) {
   const int tiles_x = (width + tile_size - 1) / tile_size, tiles_y = (height + tile_size - 1) / tile_size;
-#pragma omp parallel num_threads(threads)
-  {
-    std::vector<int64_t> cursor(tiles_x);
-#pragma omp for schedule(dynamic, 1)
-    for (int ty = 0; ty < tiles_y; ++ty) {
-      std::copy(offsets + ty * tiles_x, offsets + (ty + 1) * tiles_x, cursor.begin());
-      for (int64_t k = 0; k < n_kept; ++k) {
-        const int32_t* box = boxes + 4 * order[k];
-        if (box[2] / tile_size > ty || box[3] / tile_size < ty) continue;
-        for (int tx = box[0] / tile_size; tx <= box[1] / tile_size; ++tx) ids[cursor[tx]++] = order[k];
-      }
-    }
+  std::vector<int64_t> cursor(offsets, offsets + tiles_x * tiles_y);
+  for (int64_t k = 0; k < n_kept; ++k) {
+    const int32_t* box = boxes + 4 * order[k];
+    for (int ty = box[2] / tile_size; ty <= box[3] / tile_size; ++ty)
+      for (int tx = box[0] / tile_size; tx <= box[1] / tile_size; ++tx) ids[cursor[ty * tiles_x + tx]++] = order[k];
   }
 }
 

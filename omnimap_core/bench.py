@@ -1,0 +1,123 @@
+"""``omnimap bench rasterizer``: render time of every rasterizer that can run here.
+
+Random scenes (a slab of Gaussians 1-4 m in front of the camera filling the view, standard
+deviations 1-3 cm, random rotations and opacities, SH degree 0 as the mapping uses) are rendered
+by each available rasterizer: the median over ``repeats`` of the forward pass alone (no autograd
+graph) and of forward + backward of a loss on rgb, depth and alpha, with the speed-up over the
+``torch`` reference. The table is Markdown; its last line is ``min speedup vs torch: X``, the
+smallest forward+backward speed-up of the other rasterizers.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+import time
+
+import torch
+
+from .interfaces import Gaussians, Rasterizer, RenderCamera
+from .registry import PluginRegistry
+
+#: (Gaussians, width, height) of the default scenes
+DEFAULT_SIZES = ((20_000, 160, 120), (20_000, 320, 240), (100_000, 160, 120), (100_000, 320, 240))
+#: the reference first: the others are compared with it
+ORDER = ("torch", "cpu_kernel", "gsplat")
+
+
+def random_scene(n: int, width: int, height: int, seed: int = 0) -> tuple[Gaussians, RenderCamera]:
+    gen = torch.Generator().manual_seed(seed)
+    focal = 0.9 * width
+    K = torch.tensor([[focal, 0.0, (width - 1) / 2], [0.0, focal, (height - 1) / 2], [0.0, 0.0, 1.0]],
+                     dtype=torch.float64)
+    z = 1.0 + 3.0 * torch.rand(n, generator=gen)
+    u, v = width * torch.rand(n, generator=gen), height * torch.rand(n, generator=gen)
+    means = torch.stack([(u - K[0, 2]) / focal * z, (v - K[1, 2]) / focal * z, z], dim=-1).float()
+    gaussians = Gaussians(
+        means=means,
+        quats=torch.randn(n, 4, generator=gen),
+        log_scales=torch.log(0.01 + 0.02 * torch.rand(n, 3, generator=gen)),
+        opacity_logits=-2.0 + 5.0 * torch.rand(n, generator=gen),
+        sh=0.5 * torch.randn(n, 1, 3, generator=gen),
+    )
+    return gaussians, RenderCamera(K, torch.eye(4, dtype=torch.float64), width, height)
+
+
+def _median_ms(step, repeats: int, sync) -> float:
+    seconds = []
+    for _ in range(repeats):
+        sync()
+        start = time.perf_counter()
+        step()
+        sync()
+        seconds.append(time.perf_counter() - start)
+    return 1e3 * statistics.median(seconds)
+
+
+def time_rasterizer(rasterizer: Rasterizer, gaussians: Gaussians, camera: RenderCamera, repeats: int,
+                    device: str = "cpu") -> tuple[float, float]:
+    """(forward ms, forward + backward ms), medians over ``repeats`` after one warm-up of each."""
+    leaves = {name: getattr(gaussians, name).to(device).requires_grad_(True)
+              for name in ("means", "quats", "log_scales", "opacity_logits", "sh")}
+    scene = Gaussians(**leaves)
+    background = torch.zeros(3, device=device)
+    sync = torch.cuda.synchronize if device == "cuda" else lambda: None
+
+    def forward():
+        with torch.no_grad():
+            rasterizer.render(scene, camera, background)
+
+    def forward_backward():
+        out = rasterizer.render(scene, camera, background)
+        (out.rgb.sum() + out.depth.sum() + out.alpha.sum()).backward()
+        for leaf in leaves.values():
+            leaf.grad = None
+
+    forward()
+    forward_backward()
+    return _median_ms(forward, repeats, sync), _median_ms(forward_backward, repeats, sync)
+
+
+def available_rasterizers(registry: PluginRegistry) -> list[str]:
+    plugins = registry.available("rasterizer")
+    return [name for name in ORDER if name in plugins and plugins[name].spec.factory.unavailable_reason() is None]
+
+
+def bench_rasterizer(sizes=DEFAULT_SIZES, repeats: int = 5, registry: PluginRegistry | None = None) -> str:
+    """The Markdown table (and last line) described in the module docstring."""
+    registry = registry or PluginRegistry()
+    names = available_rasterizers(registry)
+    lines = [f"{torch.get_num_threads()} torch threads, median of {repeats}; forward without autograd.", "",
+             "| rasterizer | Gaussians | image | forward (ms) | forward+backward (ms) | forward speed-up "
+             + "| forward+backward speed-up |",
+             "|---|---|---|---|---|---|---|"]
+    min_speedup = math.inf
+    for n, width, height in sizes:
+        gaussians, camera = random_scene(n, width, height)
+        reference = None
+        for name in names:
+            plugin = registry.get("rasterizer", name)
+            rasterizer = plugin.spec.factory(plugin.spec.config())
+            forward, both = time_rasterizer(rasterizer, gaussians, camera, repeats,
+                                            device="cuda" if name == "gsplat" else "cpu")
+            if name == "torch":
+                reference = (forward, both)
+            speedups = ("", "") if reference is None else (reference[0] / forward, reference[1] / both)
+            if reference is not None and name != "torch":
+                min_speedup = min(min_speedup, speedups[1])
+            lines.append(f"| {name} | {n} | {width}x{height} | {forward:.1f} | {both:.1f} | "
+                         + " | ".join(f"{s:.1f}x" if s else "" for s in speedups) + " |")
+    lines += ["", f"min speedup vs torch: {min_speedup:.2f}" if math.isfinite(min_speedup)
+              else "min speedup vs torch: n/a (no other rasterizer available)"]
+    return "\n".join(lines)
+
+
+def parse_sizes(text: str) -> tuple[tuple[int, int, int], ...]:
+    """"20000x160x120,100000x320x240" -> ((20000, 160, 120), (100000, 320, 240))."""
+    try:
+        sizes = tuple(tuple(int(part) for part in size.split("x")) for size in text.split(","))
+    except ValueError:
+        sizes = ()
+    if not sizes or any(len(size) != 3 or min(size) <= 0 for size in sizes):
+        raise ValueError(f"sizes: expected NxWxH[,NxWxH...] (Gaussians x width x height), got {text!r}")
+    return sizes

@@ -1,0 +1,209 @@
+"""``cpu_kernel`` rasterizer: the torch reference's binning and compositing compiled for the CPU.
+
+Same outputs as the ``torch`` plugin (within float rounding; tested against it): the projection
+is the shared torch :func:`~omnimap_core.gaussians.projection.project_gaussians`, so torch
+autograd carries the gradients on to the Gaussian parameters; tile binning, front-to-back
+compositing and its backward are C++ (``cpu_kernel.cpp``), multi-threaded with OpenMP and
+vectorised over each tile row's pixels.
+
+The C++ is compiled on first use with ``torch.utils.cpp_extension.load`` (needs a C++ compiler
+and ninja) into ``${XDG_CACHE_HOME:-~/.cache}/omnimap/torch_extensions/<torch>-<hash>``, the
+hash covering the source, the flags and the CPU (it is built with ``-march=native``), so an
+edited source, another torch or another CPU rebuilds; cpp_extension's lock file there makes
+concurrent first uses safe. The source includes no torch headers (they take most of a minute to
+compile) and is called through ctypes on the tensors' memory.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import logging
+import math
+import os
+import platform
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torch.utils import cpp_extension
+
+from omnimap_core.gaussians.normals import normals_from_depth
+from omnimap_core.gaussians.projection import project_gaussians
+from omnimap_core.hookspecs import hookimpl
+from omnimap_core.interfaces import Gaussians, Rasterizer, RenderCamera, RenderOutput
+from omnimap_core.registry import PluginSpec
+
+log = logging.getLogger(__name__)
+
+SOURCE = Path(__file__).with_name("cpu_kernel.cpp")
+# no -ffast-math: forward and backward must round alike to take the same per-pixel decisions
+# (see the .cpp), and NaNs must compare as in the reference
+CFLAGS = ["-O3", "-march=native", "-fopenmp", "-fno-math-errno", "-fno-trapping-math", "-ffp-contract=off"]
+LDFLAGS = ["-fopenmp"]
+
+_f32, _i32, _i64 = ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p  # pointers, named for readability
+_int, _long = ctypes.c_int, ctypes.c_int64
+SIGNATURES = {
+    "omnimap_bin_prepare": (_long, [_long, _f32, _f32, _f32, _f32, _i32, _int, _int, _int, _int, _i32, _i32, _i64]),
+    "omnimap_bin_fill": (None, [_long, _i32, _i32, _int, _int, _int, _i64, _i32]),
+    "omnimap_forward": (None, [_f32, _f32, _f32, _f32, _f32, _i32, _i64, _i32, _int, _int, _int, _int,
+                               _f32, _f32, _f32, _i32, _i32]),
+    "omnimap_backward": (None, [_long, _f32, _f32, _f32, _f32, _f32, _i32, _i64, _i32, _int, _int, _int, _int,
+                                _f32, _i32, _f32, _f32, _f32, _f32, _f32, _f32, _f32, _f32]),
+}
+
+
+@dataclass
+class CpuKernelRasterizerConfig:
+    #: tile side in pixels (16 is the vectorised fast path; other sizes work, slower)
+    tile_size: int = 16
+    #: OpenMP threads; 0 = torch.get_num_threads()
+    threads: int = 0
+
+
+def _build_directory(source: str) -> Path:
+    cpu = next((line for line in Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("model name")),
+               platform.processor()) if Path("/proc/cpuinfo").exists() else platform.processor()
+    digest = hashlib.sha256("\n".join([source, *CFLAGS, *LDFLAGS, cpu]).encode()).hexdigest()[:16]
+    cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return cache / "omnimap" / "torch_extensions" / f"{torch.__version__}-{digest}"
+
+
+def _ninja_available() -> bool:
+    """Whether cpp_extension finds ninja; the pip package's binary (a dependency of omnimap) sits in
+    the environment's bin folder, which is not on PATH unless the environment is activated."""
+    if not cpp_extension.is_ninja_available():
+        try:
+            import ninja
+        except ImportError:
+            return False
+        os.environ["PATH"] = os.pathsep.join([ninja.BIN_DIR, os.environ.get("PATH", "")])
+    return cpp_extension.is_ninja_available()
+
+
+def _compiler_error(error: Exception) -> str:
+    """The first lines of the compiler's complaint inside cpp_extension's build error."""
+    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+    errors = [line for line in lines if "error" in line.lower() and not line.startswith("Error building extension")]
+    return " | ".join((errors or lines)[:4])
+
+
+@functools.cache
+def _library() -> tuple[ctypes.CDLL | None, str | None]:
+    """(the compiled kernel, None), or (None, why it is unavailable); built at most once per process."""
+    compiler = cpp_extension.get_cxx_compiler()
+    if shutil.which(compiler) is None:
+        reason = f"no C++ compiler found ('{compiler}'; set CXX to use another)"
+    elif not _ninja_available():
+        reason = "ninja, which torch.utils.cpp_extension builds with, is not on PATH (pip install ninja)"
+    else:
+        source = SOURCE.read_text()
+        build_dir = _build_directory(source)
+        try:
+            build_dir.mkdir(parents=True, exist_ok=True)
+            path = cpp_extension.load(f"omnimap_cpu_kernel_{build_dir.name.rsplit('-', 1)[1]}", [str(SOURCE)],
+                                      extra_cflags=list(CFLAGS), extra_ldflags=list(LDFLAGS),  # (it appends to them)
+                                      build_directory=str(build_dir),
+                                      is_python_module=False)
+            library = ctypes.CDLL(path)
+        except Exception as error:  # noqa: BLE001 - any build or load failure makes it unavailable
+            reason = f"building the C++ kernel failed: {_compiler_error(error)}"
+        else:
+            for name, (restype, argtypes) in SIGNATURES.items():
+                function = getattr(library, name)
+                function.restype, function.argtypes = restype, argtypes
+            return library, None
+    log.warning("cpu_kernel rasterizer unavailable: %s", reason)
+    return None, reason
+
+
+def _ptr(tensor: torch.Tensor) -> int:
+    return tensor.data_ptr()
+
+
+class _Composite(torch.autograd.Function):
+    """(rgb Σ w c [H, W, 3], depth Σ w z [H, W], final T [H, W], best Gaussian [H, W] int64 or -1)
+    of the projected Gaussians; differentiable in means2d, conics, opacities, colors, depths."""
+
+    @staticmethod
+    def forward(ctx, means2d, conics, opacities, colors, depths, radii, width, height, tile_size, threads):
+        library = _library()[0]
+        means2d, conics, opacities, colors, depths, radii = (
+            t.detach().contiguous() for t in (means2d, conics, opacities, colors, depths, radii))
+        n = len(means2d)
+        tiles = math.ceil(width / tile_size) * math.ceil(height / tile_size)
+        boxes = torch.empty((n, 4), dtype=torch.int32)
+        order = torch.empty(n, dtype=torch.int32)
+        offsets = torch.empty(tiles + 1, dtype=torch.int64)
+        n_kept = library.omnimap_bin_prepare(n, _ptr(means2d), _ptr(conics), _ptr(opacities), _ptr(depths),
+                                             _ptr(radii), width, height, tile_size, threads, _ptr(boxes),
+                                             _ptr(order), _ptr(offsets))
+        ids = torch.empty(int(offsets[-1]), dtype=torch.int32)
+        library.omnimap_bin_fill(n_kept, _ptr(order), _ptr(boxes), width, height, tile_size, _ptr(offsets), _ptr(ids))
+        rgb = torch.empty((height, width, 3))
+        depth, T = torch.empty((height, width)), torch.empty((height, width))
+        best, last = torch.empty((height, width), dtype=torch.int32), torch.empty((height, width), dtype=torch.int32)
+        library.omnimap_forward(_ptr(means2d), _ptr(conics), _ptr(opacities), _ptr(colors), _ptr(depths),
+                                _ptr(boxes), _ptr(offsets), _ptr(ids), width, height, tile_size, threads,
+                                _ptr(rgb), _ptr(depth), _ptr(T), _ptr(best), _ptr(last))
+        ctx.save_for_backward(means2d, conics, opacities, colors, depths, boxes, offsets, ids, T, last)
+        ctx.image = (width, height, tile_size, threads)
+        best = best.long()
+        ctx.mark_non_differentiable(best)
+        return rgb, depth, T, best
+
+    @staticmethod
+    def backward(ctx, grad_rgb, grad_depth, grad_T, _grad_best):
+        library = _library()[0]
+        means2d, conics, opacities, colors, depths, boxes, offsets, ids, T, last = ctx.saved_tensors
+        grad_rgb, grad_depth, grad_T = (g.contiguous().float() for g in (grad_rgb, grad_depth, grad_T))
+        grads = [torch.empty_like(t) for t in (means2d, conics, opacities, colors, depths)]
+        library.omnimap_backward(len(means2d), _ptr(means2d), _ptr(conics), _ptr(opacities), _ptr(colors),
+                                 _ptr(depths), _ptr(boxes), _ptr(offsets), _ptr(ids), *ctx.image, _ptr(T), _ptr(last),
+                                 _ptr(grad_rgb), _ptr(grad_depth), _ptr(grad_T), *(_ptr(g) for g in grads))
+        return (*grads, None, None, None, None, None)
+
+
+class CpuKernelRasterizer(Rasterizer):
+    def __init__(self, config: CpuKernelRasterizerConfig | None = None):
+        self.config = config or CpuKernelRasterizerConfig()
+
+    @classmethod
+    def unavailable_reason(cls) -> str | None:
+        return _library()[1]
+
+    def render(self, gaussians: Gaussians, camera: RenderCamera, background: torch.Tensor) -> RenderOutput:
+        reason = self.unavailable_reason()
+        if reason:
+            raise RuntimeError(f"cpu_kernel rasterizer unavailable: {reason}")
+        if gaussians.means.device.type != "cpu" or gaussians.means.dtype != torch.float32:
+            raise ValueError("the cpu_kernel rasterizer renders float32 CPU tensors only")
+        threads = self.config.threads or torch.get_num_threads()
+        width, height = camera.width, camera.height
+        projected = project_gaussians(gaussians, camera)
+        rgb, depth, T, best = _Composite.apply(projected.means2d, projected.conics, projected.opacities,
+                                               projected.colors, projected.depths, projected.radii,
+                                               width, height, self.config.tile_size, threads)
+        if gaussians.instance_ids is None:
+            instance = torch.zeros((height, width), dtype=torch.int64)
+        else:
+            # best = -1 (nothing composited) picks the leading 0
+            ids = torch.cat([torch.zeros(1, dtype=torch.int64), gaussians.instance_ids.to(torch.int64)])
+            instance = ids[best + 1]
+        return RenderOutput(
+            rgb=rgb + T[..., None] * background.to(torch.float32),
+            depth=depth,
+            alpha=1.0 - T,
+            normals=normals_from_depth(depth, camera.K),
+            instance=instance,
+            radii=projected.radii,
+        )
+
+
+@hookimpl
+def omnimap_rasterizers():
+    return [PluginSpec("cpu_kernel", CpuKernelRasterizer, CpuKernelRasterizerConfig,
+                       "compiled multi-threaded CPU rasterizer (C++ / OpenMP, exact as torch)")]

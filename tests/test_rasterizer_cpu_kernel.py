@@ -1,0 +1,135 @@
+"""The ``cpu_kernel`` rasterizer against the exact ``torch`` reference: outputs, instance maps and
+the gradients of every Gaussian parameter; thread-count independence; the ``auto`` fallback to
+the reference when the kernel cannot be built."""
+
+from __future__ import annotations
+
+import logging
+
+import pytest
+import torch
+from omnimap_plugins.rasterizers import cpu_kernel
+from omnimap_plugins.rasterizers.cpu_kernel import CpuKernelRasterizer, CpuKernelRasterizerConfig
+from omnimap_plugins.rasterizers.torch_reference import TorchRasterizer
+
+from omnimap_core.gaussians.rasterizers import build_rasterizer
+from omnimap_core.interfaces import RenderCamera
+from omnimap_core.registry import PluginRegistry
+
+from .test_rasterizer_torch import BACKGROUND, intrinsics, pose, random_scene, to_gaussians
+
+REASON = CpuKernelRasterizer.unavailable_reason()
+needs_kernel = pytest.mark.skipif(REASON is not None, reason=f"cpu_kernel unavailable: {REASON}")
+
+# (seed, Gaussians, width, height, SH degree, opacity logits, log scales); the first Gaussians of
+# every scene are culled (behind the camera, off-screen, too faint), the others overflow the
+# image edges and straddle tile borders
+SCENES = [
+    (0, 50, 37, 29, 0, (-3.0, 4.0), (-3.5, -1.5)),
+    (1, 300, 37, 29, 1, (0.0, 7.0), (-3.0, -1.5)),  # opaque: many pixels stop early
+    (2, 2000, 96, 64, 1, (-1.0, 6.0), (-3.5, -2.0)),  # early stop active, ~1000 Gaussians per tile
+]
+
+
+def loss_weights(height, width, seed):
+    gen = torch.Generator().manual_seed(seed)
+    return (torch.rand(height, width, 3, generator=gen), torch.rand(height, width, generator=gen),
+            torch.rand(height, width, generator=gen))
+
+
+def render_and_backward(rasterizer, p, K, T_world_cam, width, height, ids):
+    gaussians, leaves = to_gaussians(p, instance_ids=ids, requires_grad=True)
+    out = rasterizer.render(gaussians, RenderCamera(K, T_world_cam, width, height), BACKGROUND)
+    w_rgb, w_depth, w_alpha = loss_weights(height, width, 5)
+    ((w_rgb * out.rgb).sum() + (w_depth * out.depth).sum() + (w_alpha * out.alpha).sum()
+     + out.normals.sum()).backward()
+    return out, {k: v.grad for k, v in leaves.items()}
+
+
+def test_registered_as_cpu_kernel():
+    plugin = PluginRegistry().get("rasterizer", "cpu_kernel")
+    assert plugin.spec.factory is CpuKernelRasterizer and plugin.spec.config is CpuKernelRasterizerConfig
+
+
+@needs_kernel
+@pytest.mark.parametrize("seed, n, width, height, sh_degree, opacity, log_scale", SCENES)
+def test_matches_torch_reference(seed, n, width, height, sh_degree, opacity, log_scale):
+    K = intrinsics(0.9 * width, 0.95 * width, width / 2 - 1.2, height / 2 + 0.4)
+    T_world_cam = pose(seed)
+    p = random_scene(seed, n, width, height, K, T_world_cam, sh_degree=sh_degree, opacity=opacity, log_scale=log_scale)
+    ids = torch.randint(1, 20, (n,), generator=torch.Generator().manual_seed(seed))
+    ref, ref_grads = render_and_backward(TorchRasterizer(), p, K, T_world_cam, width, height, ids)
+    out, grads = render_and_backward(CpuKernelRasterizer(), p, K, T_world_cam, width, height, ids)
+
+    assert (ref.radii[:6] == 0).all() and torch.equal(out.radii, ref.radii)
+    if opacity[0] >= 0:  # the opaque scenes: transmittance near the 1e-4 stop at many pixels
+        assert (ref.alpha > 0.999).float().mean() > 0.3
+    for key in ("rgb", "depth", "alpha", "normals"):
+        err = (getattr(out, key) - getattr(ref, key)).abs().max().item()
+        assert err <= 1e-4, f"{key}: max abs error {err}"
+    assert torch.equal(out.instance, ref.instance)
+    for key, expected in ref_grads.items():
+        rel = ((grads[key] - expected).norm() / expected.norm()).item()
+        assert rel <= 1e-3, f"{key}: relative gradient error {rel}"
+
+
+@needs_kernel
+def test_thread_count_and_tile_size_do_not_change_the_result():
+    width, height, n = 96, 64, 2000
+    K = intrinsics(80.0, 82.0, 47.3, 31.6)
+    p = random_scene(3, n, width, height, K, pose(3), sh_degree=1, opacity=(-1.0, 6.0), log_scale=(-3.5, -2.0))
+    ids = torch.arange(1, n + 1)
+    runs = [render_and_backward(CpuKernelRasterizer(CpuKernelRasterizerConfig(threads=threads)), p, K, pose(3),
+                                width, height, ids) for threads in (1, 2, 3)]
+    (single, single_grads), *others = runs
+    for out, grads in others:
+        for key in ("rgb", "depth", "alpha", "instance"):
+            assert torch.equal(getattr(out, key), getattr(single, key)), key
+        for key, grad in grads.items():
+            # per-thread gradient buffers are summed in a different grouping: rounding only
+            torch.testing.assert_close(grad, single_grads[key], rtol=1e-5, atol=1e-6 * grad.abs().max().item())
+    # a tile size off the vectorised fast path gives the same image
+    other, _ = render_and_backward(CpuKernelRasterizer(CpuKernelRasterizerConfig(tile_size=8)), p, K, pose(3),
+                                   width, height, ids)
+    torch.testing.assert_close(other.rgb, single.rgb, atol=1e-5, rtol=0)
+    assert torch.equal(other.instance, single.instance)
+
+
+@needs_kernel
+def test_nothing_visible_renders_background():
+    p = random_scene(4, 6, 20, 17, intrinsics(20.0, 20.0, 10.0, 8.0), pose(4))  # all six are culled ones
+    out, grads = render_and_backward(CpuKernelRasterizer(), p, intrinsics(20.0, 20.0, 10.0, 8.0), pose(4), 20, 17, None)
+    assert (out.radii == 0).all() and (out.alpha == 0).all() and (out.instance == 0).all()
+    torch.testing.assert_close(out.rgb, BACKGROUND.expand(17, 20, 3), atol=0, rtol=0)
+    assert all((grad == 0).all() for grad in grads.values())
+
+
+def test_auto_falls_back_to_torch_when_the_build_fails(monkeypatch, caplog):
+    def failing_load(*args, **kwargs):
+        raise RuntimeError("Error building extension 'omnimap_cpu_kernel':\n[1/2] c++ -c cpu_kernel.cpp\n"
+                           "cpu_kernel.cpp:3:10: fatal error: omp.h: No such file or directory\n"
+                           "compilation terminated.\nninja: build stopped: subcommand failed.")
+
+    monkeypatch.setattr(cpu_kernel.cpp_extension, "load", failing_load)
+    cpu_kernel._library.cache_clear()
+    try:
+        with caplog.at_level(logging.INFO):
+            name, rasterizer = build_rasterizer(PluginRegistry(), "auto")
+        reason = CpuKernelRasterizer.unavailable_reason()
+    finally:
+        monkeypatch.undo()
+        cpu_kernel._library.cache_clear()
+    assert name == "torch" and isinstance(rasterizer, TorchRasterizer)
+    assert reason.startswith("building the C++ kernel failed: cpu_kernel.cpp:3:10: fatal error: omp.h")
+    assert f"skipping cpu_kernel ({reason})" in caplog.text
+
+
+def test_no_compiler_is_a_clear_reason(monkeypatch):
+    monkeypatch.setenv("CXX", "no-such-compiler-omnimap")
+    cpu_kernel._library.cache_clear()
+    try:
+        reason = CpuKernelRasterizer.unavailable_reason()
+    finally:
+        monkeypatch.undo()
+        cpu_kernel._library.cache_clear()
+    assert reason == "no C++ compiler found ('no-such-compiler-omnimap'; set CXX to use another)"
