@@ -62,10 +62,10 @@ def quaternion_to_rotation(quats: torch.Tensor) -> torch.Tensor:
     ], dim=-1).reshape(-1, 3, 3)
 
 
-def covariance_3d(quats: torch.Tensor, log_scales: torch.Tensor) -> torch.Tensor:
-    """World-frame covariances Σ = R S Sᵀ Rᵀ [N, 3, 3] from quaternions and log standard deviations."""
-    M = quaternion_to_rotation(quats) * torch.exp(log_scales)[:, None, :]  # R S
-    return M @ M.transpose(1, 2)
+def scaled_rotation(quats: torch.Tensor, log_scales: torch.Tensor) -> torch.Tensor:
+    """M = R S [N, 3, 3] from quaternions and log standard deviations: the world-frame
+    covariance is Σ = M Mᵀ = R S Sᵀ Rᵀ."""
+    return quaternion_to_rotation(quats) * torch.exp(log_scales)[:, None, :]
 
 
 def sh_basis(directions: torch.Tensor, degree: int) -> torch.Tensor:
@@ -127,11 +127,13 @@ def project_gaussians(gaussians: Gaussians, camera: RenderCamera) -> ProjectedGa
     zeros = torch.zeros_like(z)
     J = torch.stack([fx / z, zeros, -fx * tx / z,
                      zeros, fy / z, -fy * ty / z], dim=-1).reshape(-1, 2, 3)
-    JW = J @ R_cw
-    cov2d = JW @ covariance_3d(gaussians.quats, gaussians.log_scales) @ JW.transpose(1, 2)
-    a = cov2d[:, 0, 0] + LOW_PASS_VARIANCE
-    b = cov2d[:, 0, 1]
-    c = cov2d[:, 1, 1] + LOW_PASS_VARIANCE
+    JW = (J.reshape(-1, 3) @ R_cw).reshape(-1, 2, 3)
+    # Σ' = (JW M)(JW M)ᵀ with M = R S, written out elementwise: batched 3x3 matmuls (bmm) are
+    # slow on CPU, and this form is positive semi-definite by construction
+    A = (JW[:, :, :, None] * scaled_rotation(gaussians.quats, gaussians.log_scales)[:, None, :, :]).sum(2)
+    a = (A[:, 0] * A[:, 0]).sum(-1) + LOW_PASS_VARIANCE
+    b = (A[:, 0] * A[:, 1]).sum(-1)
+    c = (A[:, 1] * A[:, 1]).sum(-1) + LOW_PASS_VARIANCE
     det = a * c - b * b  # >= 0.3² since cov2d is positive semi-definite
     conics = torch.stack([c / det, -b / det, a / det], dim=-1)
 
