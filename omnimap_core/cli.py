@@ -5,7 +5,8 @@ Commands:
     plugins   list every stage's implementations and the distribution each comes from; with
               overrides, mark the ones the composed config selects
     eval      evaluate a saved map against its dataset's GT: omnimap eval map=DIR [key=value ...]
-              (mesh accuracy / completion / F-score; zero-shot segmentation) -> DIR/metrics.json
+              (mesh accuracy / completion / F-score; zero-shot segmentation; rendering PSNR / SSIM /
+              depth L1, LPIPS with eval.lpips_weights=PATH; frames/s, model size) -> DIR/metrics.json
     query     query a map directory:
                 omnimap query map=DIR text="red chair" [top_k=5]     -> JSON, best match first
                 omnimap query map=DIR labels=[chair,table] out=FILE.ply
@@ -17,6 +18,9 @@ Commands:
     bench     time components on random data:
                 omnimap bench rasterizer [sizes=20000x160x120,100000x320x240] [repeats=5]
                     -> Markdown table of forward and forward+backward ms of every available rasterizer
+    report    tables and plots of a sweep (Hydra multirun directory) or of several run directories:
+                omnimap report DIR [DIR ...] [out=DIR]
+                    -> report.csv, report.md, metrics_vs_<parameter>.png, time_per_frame.png
 """
 
 from __future__ import annotations
@@ -190,6 +194,10 @@ def main(argv: list[str] | None = None) -> int:
             return render_command(rest)
         if command == "bench":
             return bench_command(rest)
+        if command == "report":
+            from .report import report_command
+
+            return report_command(rest)
         if command == "run":
             register_configs(PluginRegistry())
             sys.argv = ["omnimap run", *route_output_dir(rest)]
@@ -198,7 +206,7 @@ def main(argv: list[str] | None = None) -> int:
     except OmniMapError as exc:
         print(f"omnimap {command}: {exc}", file=sys.stderr)
         return 1
-    print(f"omnimap: unknown command '{command}'. Commands: run, plugins, eval, query, render, bench", file=sys.stderr)
+    print(f"omnimap: unknown command '{command}'. Commands: run, plugins, eval, query, render, bench, report", file=sys.stderr)
     return 2
 
 

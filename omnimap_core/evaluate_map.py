@@ -1,69 +1,275 @@
 """``omnimap eval map=DIR``: evaluate a saved map against its dataset's ground truth.
 
 The run's ``config.yaml`` says which dataset (and encoder) built the map; ``key=value`` overrides
-change it (e.g. ``dataset.root=...`` on another machine, ``eval.f_score_threshold=0.02``). Reads
-``mesh.ply`` and, where present, the instance map; writes ``metrics.json`` in the map directory
-(replacing the ``mesh`` and ``semantics`` entries) and returns the metrics.
+change it (e.g. ``dataset.root=...`` on another machine, ``eval.f_score_threshold=0.02``). Every
+metric is recomputed from the map's files (docs/EVALUATION.md gives the protocol):
+
+* ``mesh`` (``mesh.ply``) and, for Gaussian runs, ``mesh_tsdf`` (``mesh_tsdf.ply``): accuracy,
+  completion, completion ratio, precision, F-score against the GT points the cameras saw;
+  ``eval.f_score_threshold`` may be a list here, the first threshold giving the main entry and
+  all of them ``at_thresholds``;
+* ``semantics`` (the instance map): mIoU, fIoU, mAcc, fAcc over the foreground classes;
+* ``rendering`` (``gaussians.ply`` rendered from the poses in ``cameras.json``): PSNR, SSIM,
+  LPIPS and depth L1 on the training views (every ``TRAIN_VIEW_STRIDE``-th frame of the stream,
+  as the pipeline picks them) and on the dataset's novel views;
+* ``efficiency`` (``timings.json``, ``gaussians.ply``): frames/s of the run and per stage,
+  Gaussian count, model size, peak memory where the run recorded it.
+
+Two options exist only here, not in ``omnimap run``'s schema: ``eval.lpips_weights`` (a file, or a
+list of files, with the AlexNet backbone and LPIPS's lin0..lin4 layers; LPIPS is null without it)
+and ``eval.rasterizer`` (``auto`` by default). The entries above replace those of the map's
+``metrics.json``; the others are kept.
 """
 
 from __future__ import annotations
 
 import json
+import math
+from dataclasses import fields
 from pathlib import Path
 
+import numpy as np
+import torch
 import trimesh
-from omegaconf import OmegaConf
+from omegaconf import DictConfig, ListConfig, OmegaConf
 
-from .config import validate
+from .config import EvalConfig, validate
 from .errors import ConfigError, OmniMapError
+from .gaussians.evaluation import ReferenceView, render_quality
+from .gaussians.lpips import AlexLPIPS
+from .gaussians.ply import read_gaussians_ply
+from .gaussians.rasterizers import AUTO, build_rasterizer
+from .interfaces import DatasetSource, Gaussians, Rasterizer, RenderCamera, RenderOutput, SceneGroundTruth
 from .io import write_json
 from .metrics import evaluate_mesh
+from .pipeline import TRAIN_VIEW_STRIDE
 from .query import build_encoder, load_instance_map
 from .registry import PluginRegistry
 from .semantics.evaluation import semantic_metrics
 
+#: ``eval.*`` options only ``omnimap eval`` reads, with their defaults
+EVAL_ONLY_OPTIONS = {"lpips_weights": None, "rasterizer": AUTO}
+LPIPS_HINT = ("give eval.lpips_weights=PATH (AlexNet conv1..conv5 + LPIPS lin0..lin4 state dict; "
+              "a list of files is merged)")
+PEAK_MEMORY_HINT = "timings.json does not record peak memory (peak_memory.rss_mb)"
+
 
 def evaluate_map(directory: str | Path, overrides: list[str] = (), registry: PluginRegistry | None = None) -> dict:
     directory = Path(directory)
-    config_path = directory / "config.yaml"
-    if not config_path.is_file():
-        raise OmniMapError(f"eval: {config_path} is missing (map= must name an `omnimap run` output directory)")
-    try:
-        cfg = OmegaConf.merge(OmegaConf.load(config_path), OmegaConf.from_dotlist(list(overrides)))
-    except Exception as exc:
-        raise ConfigError(f"eval: cannot apply overrides {list(overrides)} ({exc})") from exc
+    cfg = load_run_config(directory, overrides)
+    lpips = AlexLPIPS.from_files(_paths(cfg.eval.lpips_weights)) if cfg.eval.lpips_weights else None  # fail before any work
     registry = registry or PluginRegistry()
     validate(cfg, registry)
-    gt = registry.build("dataset", cfg.dataset).ground_truth()
+    dataset = registry.build("dataset", cfg.dataset)
+    gt = dataset.ground_truth()
     metrics_path = directory / "metrics.json"
     metrics = json.loads(metrics_path.read_text()) if metrics_path.is_file() else {}
     if gt is None:
         metrics.update(mesh=None, mesh_reason="the dataset provides no ground truth")
-        write_json(metrics_path, metrics)
-        return metrics
-    mesh_file = directory / "mesh.ply"
-    if not mesh_file.is_file():
-        raise OmniMapError(f"eval: {mesh_file} is missing")
-    mesh = trimesh.load(mesh_file, process=False, force="mesh")
-    metrics["mesh"] = evaluate_mesh(mesh, gt, cfg.eval)
-    if (directory / "instances.npz").is_file():
-        instances = load_instance_map(directory)
-        metrics["semantics"] = semantic_metrics(
-            instances.centers, instances.voxel_ids, instances.instance_ids, instances.embeddings, gt,
-            build_encoder(instances, registry).encode, list(cfg.eval.semantic_exclude), cfg.eval.label_transfer_k)
+    else:
+        metrics.pop("mesh_reason", None)
+        mesh_file = directory / "mesh.ply"
+        if not mesh_file.is_file():
+            raise OmniMapError(f"eval: {mesh_file} is missing")
+        metrics["mesh"] = mesh_quality(mesh_file, gt, cfg.eval)
+        if (directory / "mesh_tsdf.ply").is_file():
+            metrics["mesh_tsdf"] = mesh_quality(directory / "mesh_tsdf.ply", gt, cfg.eval)
+        if (directory / "instances.npz").is_file():
+            instances = load_instance_map(directory)
+            metrics["semantics"] = semantic_metrics(
+                instances.centers, instances.voxel_ids, instances.instance_ids, instances.embeddings, gt,
+                build_encoder(instances, registry).encode, list(cfg.eval.semantic_exclude), cfg.eval.label_transfer_k)
+    splats = None
+    if (directory / "gaussians.ply").is_file():
+        splats = read_gaussians_ply(directory / "gaussians.ply")
+        metrics["rendering"] = evaluate_rendering(directory, splats, dataset, gt, lpips, str(cfg.eval.rasterizer), registry)
+    metrics["efficiency"] = efficiency(directory, splats)
     write_json(metrics_path, metrics)
     return metrics
 
 
+def load_run_config(directory: Path, overrides: list[str]) -> DictConfig:
+    """The run's config.yaml with ``overrides`` and the eval-only options' defaults applied."""
+    config_path = directory / "config.yaml"
+    if not config_path.is_file():
+        raise OmniMapError(f"eval: {config_path} is missing (map= must name an `omnimap run` output directory)")
+    try:
+        cfg = OmegaConf.merge(OmegaConf.load(config_path), {"eval": EVAL_ONLY_OPTIONS}, OmegaConf.from_dotlist(list(overrides)))
+    except Exception as exc:
+        raise ConfigError(f"eval: cannot apply overrides {list(overrides)} ({exc})") from exc
+    known = [f.name for f in fields(EvalConfig)] + list(EVAL_ONLY_OPTIONS)
+    unknown = sorted(set(cfg.eval) - set(known))
+    if unknown:
+        raise ConfigError(f"eval: unknown option(s) {', '.join(f'eval.{k}' for k in unknown)}; "
+                          f"known: {', '.join(f'eval.{k}' for k in known)}")
+    return cfg
+
+
+def f_score_thresholds(eval_cfg: DictConfig) -> list[float]:
+    """``eval.f_score_threshold`` as a non-empty list of positive distances (m)."""
+    value = eval_cfg.f_score_threshold
+    thresholds = list(value) if isinstance(value, (list, ListConfig)) else [value]
+    if not thresholds or not all(isinstance(t, (int, float)) and not isinstance(t, bool) and t > 0 for t in thresholds):
+        raise ConfigError(f"eval.f_score_threshold: expected a positive distance in m or a list of them, got {value!r}")
+    return [float(t) for t in thresholds]
+
+
+def mesh_quality(path: Path, gt: SceneGroundTruth, eval_cfg: DictConfig) -> dict:
+    """Mesh metrics at the first threshold; with several, each threshold's ratios in ``at_thresholds``."""
+    mesh = trimesh.load(path, process=False, force="mesh")
+    results = []
+    for threshold in f_score_thresholds(eval_cfg):
+        at = eval_cfg.copy()
+        at.f_score_threshold = threshold
+        results.append(evaluate_mesh(mesh, gt, at))
+    main = results[0]
+    if len(results) > 1:
+        main["at_thresholds"] = [{key: r[key] for key in ("threshold_cm", "precision", "completion_ratio", "f_score")}
+                                 for r in results]
+    return main
+
+
+class _ScoreLPIPS(Rasterizer):
+    """Passes renders through and scores each with LPIPS against its reference view, so that LPIPS
+    sees exactly the images ``render_quality`` scored, without rendering any view twice or keeping
+    the images (``render_quality`` renders ``views`` once each, in order)."""
+
+    def __init__(self, inner: Rasterizer, lpips: AlexLPIPS, views: list[ReferenceView]):
+        self.inner, self.lpips, self.targets = inner, lpips, iter(views)
+        self.scores: list[float] = []
+
+    def render(self, gaussians: Gaussians, camera: RenderCamera, background: torch.Tensor) -> RenderOutput:
+        out = self.inner.render(gaussians, camera, background)
+        self.scores.append(self.lpips(out.rgb.clamp(0, 1), torch.from_numpy(next(self.targets).rgb)))
+        return out
+
+
+def training_views(dataset: DatasetSource, cameras: dict) -> list[ReferenceView]:
+    """The pipeline's training views: stream positions 0, TRAIN_VIEW_STRIDE, 2 TRAIN_VIEW_STRIDE, ...
+    against the input images (the sensor's, blur and exposure included), each at the pose the map
+    recorded in ``cameras.json`` and the frame's own intrinsics (as the pipeline renders them)."""
+    poses = cameras["frames"]
+    if len(dataset) != len(poses):
+        raise OmniMapError(f"eval: the dataset delivers {len(dataset)} frames but cameras.json has {len(poses)}; "
+                           "evaluate with the dataset settings the map was built with")
+    views = []
+    for position, frame in enumerate(dataset):
+        if position % TRAIN_VIEW_STRIDE:
+            continue
+        if str(frame.index) not in poses:
+            raise OmniMapError(f"eval: cameras.json has no pose for frame {frame.index}")
+        views.append(ReferenceView(f"frame_{frame.index}", frame.K, np.asarray(poses[str(frame.index)], np.float64),
+                                   frame.rgb, frame.depth))
+    return views
+
+
+def evaluate_rendering(directory: Path, splats: Gaussians, dataset: DatasetSource, gt: SceneGroundTruth | None,
+                       lpips: AlexLPIPS | None, rasterizer_name: str, registry: PluginRegistry) -> dict:
+    """``render_quality`` of the saved field on the training and novel views, plus LPIPS where given."""
+    cameras_path = directory / "cameras.json"
+    if not cameras_path.is_file():
+        raise OmniMapError(f"eval: {cameras_path} is missing (a Gaussian map needs the poses it was built from)")
+    cameras = json.loads(cameras_path.read_text())
+    name, rasterizer = build_rasterizer(registry, rasterizer_name)
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")  # as `omnimap render`
+    splats = Gaussians(**{k: None if v is None else v.to(device) for k, v in vars(splats).items()})
+    background = torch.zeros(3, device=device)  # the pipeline evaluates over black too
+    novel = [ReferenceView(f"novel_{i}", v.K, v.T_world_cam, v.rgb, v.depth) for i, v in enumerate(gt.novel_views)] if gt else []
+    result = {}
+    for split, views in (("train", training_views(dataset, cameras)), ("novel", novel)):
+        scorer = _ScoreLPIPS(rasterizer, lpips, views) if lpips else None
+        quality = render_quality(scorer or rasterizer, splats, views, background)
+        if quality is not None:
+            quality["lpips"] = float(np.mean(scorer.scores)) if scorer else None
+            for view, score in zip(views, scorer.scores if scorer else []):
+                quality["per_view"][view.name]["lpips"] = score
+        result[split] = quality
+    result.update(train_view_stride=TRAIN_VIEW_STRIDE, rasterizer=name)
+    if lpips is None:
+        result["lpips_reason"] = f"no LPIPS weights: {LPIPS_HINT}"
+    return result
+
+
+def _paths(value) -> list[str]:
+    return [str(p) for p in value] if isinstance(value, (list, ListConfig)) else [str(value)]
+
+
+def efficiency(directory: Path, splats: Gaussians | None) -> dict:
+    """Frames/s of the whole run and of each stage (``timings.json``), the Gaussian field's count and
+    file size, the voxel backend's memory, and peak memory where ``timings.json`` records it."""
+    timings_path = directory / "timings.json"
+    timings = json.loads(timings_path.read_text()) if timings_path.is_file() else {}
+    stages = {}
+    for stage, t in timings.get("per_frame", {}).items():
+        stages[stage] = {"frames": len(t["per_frame_s"]), "mean_ms": 1000.0 * t["mean_s"],
+                         "frames_per_second": 1.0 / t["mean_s"] if t["mean_s"] > 0 else None}
+    peak = timings.get("peak_memory") or {}
+    result = {
+        "frames": timings.get("frames"), "wall_s": timings.get("wall_s"),
+        "frames_per_second": timings.get("frames_per_second"), "stages": stages,
+        "per_run_s": timings.get("per_run_s", {}),
+        "gaussians": None if splats is None else len(splats),
+        "model_size_mb": None if splats is None else (directory / "gaussians.ply").stat().st_size / 2**20,
+        "voxel_memory_mb": timings["memory"]["bytes"] / 2**20 if "bytes" in timings.get("memory", {}) else None,
+        "peak_rss_mb": peak.get("rss_mb"), "peak_cuda_mb": peak.get("cuda_mb"),
+    }
+    if not timings:
+        result["reason"] = f"{timings_path.name} is missing"
+    elif result["peak_rss_mb"] is None:
+        result["peak_memory_reason"] = PEAK_MEMORY_HINT
+    return result
+
+
+def _fmt(value, spec: str, scale: float = 1.0) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "n/a"
+    return format(value * scale, spec)
+
+
 def format_table(metrics: dict) -> str:
-    rows = []
-    mesh = metrics.get("mesh")
-    if mesh:
-        rows += [("mesh accuracy (cm)", f"{mesh['accuracy_cm']:.2f}"), ("mesh completion (cm)", f"{mesh['completion_cm']:.2f}"),
-                 ("completion ratio (%)", f"{100 * mesh['completion_ratio']:.1f}"),
-                 (f"F-score @ {mesh['threshold_cm']:.0f} cm (%)", f"{100 * mesh['f_score']:.1f}")]
+    """The metrics as aligned ``name  value`` rows, one block per section, with notes on what is
+    missing (n/a) and why."""
+    blocks: list[list[tuple[str, str]]] = []
+    notes: list[str] = []
+    for key, prefix in (("mesh", "mesh"), ("mesh_tsdf", "TSDF mesh")):
+        mesh = metrics.get(key)
+        if not mesh:
+            continue
+        rows = [(f"{prefix} accuracy (cm)", _fmt(mesh["accuracy_cm"], ".2f")),
+                (f"{prefix} completion (cm)", _fmt(mesh["completion_cm"], ".2f"))]
+        for at in mesh.get("at_thresholds", [mesh]):
+            rows += [(f"{prefix} completion ratio @ {at['threshold_cm']:g} cm (%)", _fmt(at["completion_ratio"], ".1f", 100)),
+                     (f"{prefix} F-score @ {at['threshold_cm']:g} cm (%)", _fmt(at["f_score"], ".1f", 100))]
+        blocks.append(rows)
+    if metrics.get("mesh_reason"):
+        notes.append(f"mesh: {metrics['mesh_reason']}")
     semantics = metrics.get("semantics")
     if semantics:
-        rows += [(name, f"{100 * semantics[name]:.1f}") for name in ("mIoU", "fIoU", "mAcc", "fAcc")]
-    width = max((len(r[0]) for r in rows), default=10)
-    return "\n".join(f"{name:<{width}}  {value:>8}" for name, value in rows) or "no ground truth: nothing to evaluate"
+        blocks.append([(name, _fmt(semantics[name], ".1f", 100)) for name in ("mIoU", "fIoU", "mAcc", "fAcc")])
+    rendering = metrics.get("rendering") or {}
+    for split in ("train", "novel"):
+        quality = rendering.get(split)
+        if quality:
+            blocks.append([(f"{split} PSNR (dB, {quality['views']} views)", _fmt(quality["psnr"], ".2f")),
+                           (f"{split} SSIM", _fmt(quality["ssim"], ".3f")),
+                           (f"{split} LPIPS", _fmt(quality.get("lpips"), ".3f")),
+                           (f"{split} depth L1 (cm)", _fmt(quality["depth_l1_cm"], ".2f"))])
+    if rendering.get("lpips_reason"):
+        notes.append(f"LPIPS: {rendering['lpips_reason']}")
+    speed = metrics.get("efficiency") or {}
+    if speed.get("frames") is not None:
+        rows = [("frames/s (whole run)", _fmt(speed["frames_per_second"], ".2f"))]
+        rows += [(f"  {stage} (ms/frame, {s['frames']} frames)", _fmt(s["mean_ms"], ".1f")) for stage, s in speed["stages"].items()]
+        if speed.get("gaussians") is not None:
+            rows += [("Gaussians", str(speed["gaussians"])), ("model size (MB)", _fmt(speed["model_size_mb"], ".2f"))]
+        rows.append(("peak memory RSS (MB)", _fmt(speed.get("peak_rss_mb"), ".0f")))
+        blocks.append(rows)
+    for reason_key in ("reason", "peak_memory_reason"):
+        if speed.get(reason_key):
+            notes.append(f"efficiency: {speed[reason_key]}")
+    rows = [row for block in blocks for row in block]
+    if not rows:
+        return "\n".join(["no ground truth: nothing to evaluate", *notes])
+    width = max(len(name) for name, _ in rows)
+    text = "\n\n".join("\n".join(f"{name:<{width}}  {value:>8}" for name, value in block) for block in blocks)
+    return text + ("\n\n" + "\n".join(notes) if notes else "")

@@ -1,0 +1,190 @@
+"""The evaluation metrics against hand-computed values: PSNR, SSIM / depth L1 rules, mesh F-score,
+the segmentation table and LPIPS (from a tiny weights file the test writes)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from omnimap_core.errors import ConfigError
+from omnimap_core.gaussians.evaluation import ReferenceView, psnr, render_quality
+from omnimap_core.gaussians.lpips import AlexLPIPS
+from omnimap_core.interfaces import Rasterizer, RenderOutput
+from omnimap_core.metrics import distances_to_points, mesh_metrics
+from omnimap_core.semantics.evaluation import confusion_matrix, segmentation_metrics
+
+
+# --- rendering -------------------------------------------------------------------------------
+def test_psnr_of_a_known_mse_on_valid_pixels_only():
+    target = torch.full((4, 5, 3), 0.5)
+    valid = torch.ones(4, 5, dtype=torch.bool)
+    valid[0] = False
+    prediction = target + 0.1  # MSE 0.01 on the valid pixels -> 20 dB
+    prediction[0] = 1.0  # large errors where the reference depth is invalid do not count
+    assert psnr(prediction, target, valid) == pytest.approx(20.0, abs=1e-5)
+    assert psnr(target + 0.01, target, valid) == pytest.approx(40.0, abs=1e-4)
+    assert psnr(target, target, valid) == math.inf
+
+
+class FixedRender(Rasterizer):
+    """Returns the same image, depth and alpha whatever it is asked to render."""
+
+    def __init__(self, rgb, depth, alpha):
+        self.output = RenderOutput(rgb=rgb, depth=depth, alpha=alpha, normals=torch.zeros((*depth.shape, 3)),
+                                   instance=torch.zeros(depth.shape, dtype=torch.int64), radii=torch.zeros(0, dtype=torch.int32))
+
+    def render(self, gaussians, camera, background):
+        return self.output
+
+
+def test_render_quality_applies_the_valid_pixel_and_alpha_rules():
+    h, w = 16, 16
+    K = np.array([[20.0, 0, 7.5], [0, 20.0, 7.5], [0, 0, 1]])
+    target_rgb = np.full((h, w, 3), 0.5, np.float32)
+    target_depth = np.full((h, w), 2.0, np.float32)
+    target_depth[:4] = 0.0  # invalid reference depth: excluded from PSNR and depth L1
+    rgb = torch.full((h, w, 3), 0.6)
+    rgb[:4] = 0.0
+    alpha = torch.full((h, w), 0.8)
+    alpha[12:] = 0.4  # below 0.5: excluded from depth L1 (but not from PSNR)
+    depth = alpha * 2.1  # expected depth sum(w z); divided by alpha -> 2.1 m, 10 cm off
+    depth[12:] = 0.4 * 5.0
+    view = ReferenceView("v", K, np.eye(4), target_rgb, target_depth)
+    result = render_quality(FixedRender(rgb, depth, alpha), None, [view], torch.zeros(3))
+    assert result["views"] == 1
+    assert result["psnr"] == pytest.approx(20.0, abs=1e-4)
+    assert result["depth_l1_cm"] == pytest.approx(10.0, abs=1e-4)
+    same = render_quality(FixedRender(torch.from_numpy(target_rgb), depth, alpha), None, [view], torch.zeros(3))
+    assert same["ssim"] == pytest.approx(1.0, abs=1e-6) and same["psnr"] == math.inf
+    assert render_quality(FixedRender(rgb, depth, alpha), None, [], torch.zeros(3)) is None
+
+
+# --- mesh ------------------------------------------------------------------------------------
+def square(z: float) -> trimesh.Trimesh:
+    vertices = np.array([[0, 0, z], [1, 0, z], [1, 1, z], [0, 1, z]], np.float64)
+    return trimesh.Trimesh(vertices, np.array([[0, 1, 2], [0, 2, 3]]), process=False)
+
+
+def test_mesh_f_score_of_known_distances():
+    """Predicted surface z = 0; GT surface z = 0.02 (every predicted point is 2 cm from it); GT
+    points: three on the GT surface (2 cm from the prediction) and one 20 cm above it."""
+    gt_surface = square(0.02)
+    gt_points = np.array([[0.2, 0.3, 0.02], [0.5, 0.5, 0.02], [0.8, 0.6, 0.02], [0.5, 0.5, 0.2]])
+
+    def at(threshold):
+        return mesh_metrics(square(0.0), gt_points, threshold=threshold, gt_vertices=gt_surface.vertices,
+                            gt_faces=gt_surface.faces, samples=2000, seed=0)
+
+    result = at(0.05)
+    assert result["accuracy_cm"] == pytest.approx(2.0, rel=1e-5)
+    assert result["completion_cm"] == pytest.approx((3 * 2.0 + 20.0) / 4, rel=1e-5)
+    assert result["precision"] == 1.0 and result["completion_ratio"] == 0.75
+    assert result["f_score"] == pytest.approx(2 * 1.0 * 0.75 / 1.75)
+    assert result["threshold_cm"] == 5.0 and result["gt_points"] == 4
+    strict = at(0.01)  # nothing within 1 cm either way
+    assert strict["precision"] == 0.0 and strict["completion_ratio"] == 0.0 and strict["f_score"] == 0.0
+    assert at(0.25)["f_score"] == 1.0
+    empty = mesh_metrics(trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64)), gt_points)
+    assert empty["f_score"] == 0.0 and empty["accuracy_cm"] == math.inf
+
+
+def test_point_to_point_distances():
+    targets = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    points = np.array([[0.0, 0.3, 0.0], [1.0, 0.0, 0.4], [0.5, 0.0, 0.0]])
+    assert distances_to_points(points, targets) == pytest.approx([0.3, 0.4, 0.5])
+
+
+# --- semantics -------------------------------------------------------------------------------
+def test_segmentation_table_of_a_known_confusion_matrix():
+    confusion = np.array([[5, 1, 0],   # rows: GT class, columns: predicted class
+                          [2, 3, 1],
+                          [0, 0, 4]])
+    # per class: TP 5, 3, 4; GT support 6, 6, 4; predicted 7, 4, 5
+    iou = [5 / (6 + 7 - 5), 3 / (6 + 4 - 3), 4 / (4 + 5 - 4)]
+    acc = [5 / 6, 3 / 6, 4 / 4]
+    freq = [6 / 16, 6 / 16, 4 / 16]
+    result = segmentation_metrics(confusion)
+    assert result["mIoU"] == pytest.approx(np.mean(iou))
+    assert result["fIoU"] == pytest.approx(np.dot(freq, iou))
+    assert result["mAcc"] == pytest.approx(np.mean(acc))
+    assert result["fAcc"] == pytest.approx(12 / 16)
+    assert result["classes"] == 3
+    # two more class-0 GT points got no prediction at all: false negatives of class 0
+    missed = segmentation_metrics(confusion, gt_counts=np.array([8, 6, 4]))
+    assert missed["mIoU"] == pytest.approx(np.mean([5 / (8 + 7 - 5), iou[1], iou[2]]))
+    assert missed["mAcc"] == pytest.approx(np.mean([5 / 8, acc[1], acc[2]]))
+    assert missed["fAcc"] == pytest.approx(12 / 18)
+
+
+def test_classes_absent_from_the_gt_are_not_averaged():
+    result = segmentation_metrics(np.array([[2, 1], [0, 0]]))  # class 1 only ever predicted
+    assert result["classes"] == 1
+    assert result["mIoU"] == pytest.approx(2 / 3) and result["mAcc"] == pytest.approx(2 / 3)
+
+
+def test_confusion_matrix_counts_and_ignores_missing_predictions():
+    matrix = confusion_matrix(np.array([0, 0, 1, 2, 2]), np.array([0, 1, 1, -1, 2]), 3)
+    assert matrix.tolist() == [[1, 1, 0], [0, 1, 0], [0, 0, 1]]
+
+
+# --- LPIPS -----------------------------------------------------------------------------------
+TINY_CHANNELS = (4, 6, 8, 5, 5)
+KERNELS = (11, 5, 3, 3, 3)
+
+
+def tiny_lpips_state(backbone_names: str = "torchvision", seed: int = 0) -> dict[str, torch.Tensor]:
+    """AlexNet-shaped weights with few channels, plus positive lin0..lin4 (LPIPS's are >= 0)."""
+    prefixes = {"torchvision": [f"features.{i}" for i in (0, 3, 6, 8, 10)],
+                "lpips": ["net.slice1.0", "net.slice2.3", "net.slice3.6", "net.slice4.8", "net.slice5.10"]}[backbone_names]
+    generator = torch.Generator().manual_seed(seed)
+    state, in_channels = {}, 3
+    for i, (prefix, channels, kernel) in enumerate(zip(prefixes, TINY_CHANNELS, KERNELS)):
+        state[f"{prefix}.weight"] = 0.1 * torch.randn(channels, in_channels, kernel, kernel, generator=generator)
+        state[f"{prefix}.bias"] = 0.01 * torch.randn(channels, generator=generator)
+        state[f"lin{i}.model.1.weight"] = torch.rand(1, channels, 1, 1, generator=generator)
+        in_channels = channels
+    return state
+
+
+def test_lpips_is_zero_for_identical_images_and_grows_with_noise(tmp_path):
+    path = tmp_path / "tiny_lpips.pth"
+    torch.save(tiny_lpips_state(), path)
+    lpips = AlexLPIPS.from_files(path)
+    generator = torch.Generator().manual_seed(1)
+    image = torch.rand(60, 80, 3, generator=generator)
+    noise = torch.randn(60, 80, 3, generator=generator)
+    assert lpips(image, image) == 0.0
+    scores = [lpips((image + sigma * noise).clamp(0, 1), image) for sigma in (0.02, 0.1, 0.3)]
+    assert 0 < scores[0] < scores[1] < scores[2]
+
+
+def test_lpips_reads_both_backbone_namings_and_merges_files(tmp_path):
+    torchvision_state, lpips_state = tiny_lpips_state("torchvision"), tiny_lpips_state("lpips")
+    backbone = {k: v for k, v in torchvision_state.items() if k.startswith("features.")}
+    linear = {k: v for k, v in torchvision_state.items() if k.startswith("lin")}
+    torch.save(backbone, tmp_path / "alexnet.pth")
+    torch.save(linear, tmp_path / "alex.pth")
+    torch.save(lpips_state, tmp_path / "lpips_full.pth")
+    a, b = torch.rand(64, 64, 3), torch.rand(64, 64, 3)
+    merged = AlexLPIPS.from_files([tmp_path / "alexnet.pth", tmp_path / "alex.pth"])(a, b)
+    assert merged == pytest.approx(AlexLPIPS(torchvision_state)(a, b))
+    assert AlexLPIPS.from_files(tmp_path / "lpips_full.pth")(a, b) == pytest.approx(merged)  # same seed, same weights
+
+
+def test_lpips_weights_errors_name_the_missing_parts(tmp_path):
+    with pytest.raises(ConfigError, match="does not exist.*nothing is downloaded"):
+        AlexLPIPS.from_files(tmp_path / "absent.pth")
+    state = tiny_lpips_state()
+    without_lin = {k: v for k, v in state.items() if not k.startswith("lin3")}
+    with pytest.raises(ConfigError, match=r"linear layers are missing: lin3\.model\.1\.weight"):
+        AlexLPIPS(without_lin)
+    without_conv5 = {k: v for k, v in state.items() if not k.startswith("features.10")}
+    with pytest.raises(ConfigError, match=r"backbone.*missing.*features\.10\.weight, features\.10\.bias"):
+        AlexLPIPS(without_conv5)
+    (tmp_path / "junk.pth").write_text("not a state dict")
+    with pytest.raises(ConfigError, match="cannot read"):
+        AlexLPIPS.from_files(tmp_path / "junk.pth")

@@ -1,0 +1,123 @@
+"""Hydra sweeps with both launchers, ``omnimap report`` on them, and the ablation presets."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+import subprocess
+import sys
+
+import pytest
+from omegaconf import OmegaConf
+
+from omnimap_core.cli import main
+from omnimap_core.errors import ConfigError
+from omnimap_core.pipeline import MappingPipeline
+from omnimap_core.report import write_report
+
+#: a seconds-long geometry-only scene: the first 6 frames of the tiny turn at 80x60
+TINY = ["experiment=tiny", "dataset.max_frames=6", "dataset.width=80", "dataset.height=60", "dataset.focal=65"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("launcher", ["joblib", "basic"])
+def test_multirun_over_two_voxel_sizes_and_its_report(launcher, tmp_path):
+    sweep = tmp_path / "sweep"
+    extra = ["hydra.launcher.n_jobs=2"] if launcher == "joblib" else []
+    done = subprocess.run([sys.executable, "-m", "omnimap_core.cli", "run", "-m", f"hydra/launcher={launcher}", *extra, *TINY,
+                           "volumetric.voxel_size=0.03,0.06", f"hydra.sweep.dir={sweep}"],
+                          capture_output=True, text=True, timeout=600, cwd=tmp_path, check=False)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert (sweep / "multirun.yaml").is_file()
+    assert sorted(d.name for d in sweep.iterdir() if d.is_dir()) == ["0", "1"]
+
+    result = write_report([sweep])
+    with open(sweep / "report.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert result["parameters"] == ["volumetric.voxel_size"]  # the other overrides are the same in both jobs
+    assert [r["run"] for r in rows] == ["0", "1"] and [float(r["volumetric.voxel_size"]) for r in rows] == [0.03, 0.06]
+    for job, row in zip(("0", "1"), rows):
+        metrics = json.loads((sweep / job / "metrics.json").read_text())
+        assert float(row["mesh_fscore_pct"]) == pytest.approx(100 * metrics["mesh"]["f_score"])
+    assert "psnr_train_db" not in rows[0]  # no Gaussian stage: no rendering column
+    plot = result["metric_plots"]["volumetric.voxel_size"]
+    assert plot["file"].stat().st_size > 0
+    f_scores = plot["series"]["mesh F-score (%)"]["all runs"]
+    assert [x for x, _ in f_scores] == [0.03, 0.06]
+    assert [y for _, y in f_scores] == pytest.approx([float(r["mesh_fscore_pct"]) for r in rows])
+    times = result["time_plot"]
+    assert times["file"].stat().st_size > 0
+    assert sorted(times["series"]) == ["volumetric.voxel_size=0.03", "volumetric.voxel_size=0.06"]
+    assert all(len(seconds) == 6 for seconds in times["series"].values())
+    markdown = (sweep / "report.md").read_text()
+    assert "| run | volumetric.voxel_size | mesh_fscore_pct |" in markdown and "metrics_vs_volumetric.voxel_size.png" in markdown
+
+
+def test_report_of_run_directories_compares_their_configs(compose_config, registry, tmp_path, capsys):
+    """Runs without Hydra's record (as the benchmarks write them) are told apart by config.yaml;
+    a job without metrics.json is listed as skipped."""
+    sweep = tmp_path / "sweep"
+    for job, voxel in (("0", 0.04), ("1", 0.05)):
+        MappingPipeline(compose_config([*TINY, f"volumetric.voxel_size={voxel}"]), registry).run(sweep / job)
+    (sweep / "2").mkdir()
+    shutil.copy(sweep / "1" / "config.yaml", sweep / "2" / "config.yaml")  # a job that never finished
+    out = tmp_path / "report"
+    assert main(["report", str(sweep / "0"), str(sweep / "1"), str(sweep / "2"), f"out={out}"]) == 0
+    assert "wrote" in capsys.readouterr().out
+    with open(out / "report.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [float(r["volumetric.voxel_size"]) for r in rows] == [0.04, 0.05]
+    assert (out / "metrics_vs_volumetric.voxel_size.png").stat().st_size > 0
+    assert "no metrics.json" in (out / "report.md").read_text()
+    assert write_report([sweep])["skipped"] == [f"{sweep / '2'}: no metrics.json (the job failed or has not finished)"]
+
+
+def test_report_errors(tmp_path):
+    with pytest.raises(ConfigError, match="does not exist"):
+        write_report([tmp_path / "absent"])
+    with pytest.raises(ConfigError, match="neither a run directory"):
+        write_report([tmp_path])
+    with pytest.raises(ConfigError, match="out=DIR"):
+        write_report([tmp_path, tmp_path])
+    assert main(["report"]) == 1
+    assert main(["report", str(tmp_path), "colour=red"]) == 1
+
+
+#: each ablation's changes to the full model: key -> value in the ablation
+ABLATIONS = {
+    "no_camera_model": {"camera.name": "identity"},
+    "no_normal_loss": {"gaussians.loss_normal": 0.0},
+    "no_keyframe_buffer": {"gaussians.window_size": 0},
+    "iou_association": {"fusion.strategy": "iou"},
+}
+
+
+def _flat(cfg) -> dict:
+    def walk(node, prefix=""):
+        for key, value in node.items():
+            if isinstance(value, dict):
+                yield from walk(value, f"{prefix}{key}.")
+            else:
+                yield f"{prefix}{key}", value
+
+    return dict(walk(OmegaConf.to_container(cfg)))
+
+
+def test_ablation_presets_change_one_component_of_the_full_model(compose_config):
+    full = _flat(compose_config(["experiment=ablation/full"]))
+    sensor_effects = _flat(compose_config(["experiment=sensor_effects"]))
+    default_gaussians = _flat(compose_config(["gaussians=incremental"]))
+    assert {k: v for k, v in full.items() if k.startswith("dataset.")} == {k: v for k, v in sensor_effects.items() if k.startswith("dataset.")}
+    assert full["dataset.motion_blur"] is True
+    assert {k: v for k, v in full.items() if k.startswith("gaussians.")} == {k: v for k, v in default_gaussians.items() if k.startswith("gaussians.")}
+    assert (full["camera.name"], full["fusion.strategy"], full["segmenter.name"], full["encoder.name"]) == \
+        ("blur_exposure", "probabilistic", "dataset_masks", "sbert")
+    for name, changes in ABLATIONS.items():
+        ablated = _flat(compose_config([f"experiment=ablation/{name}"]))
+        differing = {k for k in full.keys() | ablated.keys() if full.get(k) != ablated.get(k)}
+        if name == "no_camera_model":  # the blur / exposure model's own parameters go with it
+            differing -= {"camera.lr_weights", "camera.lr_shift"}
+        assert differing == set(changes), name
+        assert {key: ablated[key] for key in changes} == changes
+    assert _flat(compose_config(["experiment=ablation/no_camera_model", "dataset.max_frames=4"]))["dataset.max_frames"] == 4
