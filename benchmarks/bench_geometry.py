@@ -29,13 +29,13 @@ def main() -> None:
     lines = ["| backend | data | accuracy (cm) | completion (cm) | completion ratio (%) | F-score @ 5 cm (%) | ms / frame (dataset: render or load, + integrate) |",
              "|---|---|---|---|---|---|---|"]
     for backend in ("open3d_tsdf", "torch_tsdf"):
-        result = run_pipeline(registry, [f"volumetric={backend}", "segmenter=none", "encoder=none"])
+        result = run_pipeline(registry, [f"volumetric={backend}", "segmenter=none", "encoder=none", "gaussians=none"])
         m, t = result.metrics["mesh"], result.timings
         lines.append(f"| {backend} | synthetic, 100 frames 320x240 | {m['accuracy_cm']:.2f} | {m['completion_cm']:.2f} | "
                      f"{100 * m['completion_ratio']:.1f} | {100 * m['f_score']:.1f} | {1e3 * t['wall_s'] / t['frames']:.1f} |")
     if SEVEN_SCENES.is_dir():
         for backend in ("open3d_tsdf", "torch_tsdf"):
-            result = run_pipeline(registry, ["dataset=sevenscenes", f"dataset.root={SEVEN_SCENES}", f"volumetric={backend}"])
+            result = run_pipeline(registry, ["dataset=sevenscenes", f"dataset.root={SEVEN_SCENES}", f"volumetric={backend}", "gaussians=none"])
             t = result.timings
             lines.append(f"| {backend} | 7-Scenes redkitchen, {t['frames']} frames 640x480 (no GT mesh) | | | | | "
                          f"{1e3 * t['wall_s'] / t['frames']:.1f} |")

@@ -29,7 +29,7 @@ def main() -> None:
     for front_end in ("clean_masks", "semantic"):
         for strategy in ("probabilistic", "iou"):
             for seed in args.seeds:
-                result = run_pipeline(registry, [f"experiment={front_end}", f"fusion={strategy}", f"segmenter.seed={seed}"])
+                result = run_pipeline(registry, [f"experiment={front_end}", f"fusion={strategy}", f"segmenter.seed={seed}", "gaussians=none"])
                 rows.setdefault((front_end, strategy), []).append(result.metrics["semantics"])
                 t = result.timings["per_frame"]
                 sample = {k: statistics.mean(t[k]["per_frame_s"]) for k in ("volumetric", "segmenter", "encoder", "fusion")}
@@ -37,7 +37,7 @@ def main() -> None:
                 cost.setdefault(strategy, []).append(sample)
                 print(front_end, strategy, seed, {k: round(result.metrics["semantics"][k], 3) for k in ("mIoU", "fIoU", "mAcc", "fAcc")})
     for seed in args.seeds:  # fusion cost with many masks: every mask split in two (~15 per frame)
-        result = run_pipeline(registry, ["experiment=clean_masks", "segmenter.split_prob=1.0", f"segmenter.seed={seed}", "eval.enabled=false"])
+        result = run_pipeline(registry, ["experiment=clean_masks", "segmenter.split_prob=1.0", f"segmenter.seed={seed}", "eval.enabled=false", "gaussians=none"])
         t = result.timings["per_frame"]
         sample = {k: statistics.mean(t[k]["per_frame_s"]) for k in ("volumetric", "segmenter", "encoder", "fusion")}
         sample["masks"] = result.timings["semantic_frames"]["masks_mean"]

@@ -1,5 +1,5 @@
 # omnimap run configuration: one group per stage, each selecting a registered plugin by name.
-#   omnimap run                                   # synthetic room: Open3D TSDF + instance map
+#   omnimap run                                   # synthetic room: TSDF + instance map + 3DGS field
 #   omnimap run volumetric=torch_tsdf dataset.num_frames=50
 #   omnimap run -m volumetric.voxel_size=0.03,0.05     # Hydra multirun (sweep)
 #   omnimap run experiment=sensor_effects        # presets in experiment/ override everything
@@ -11,7 +11,7 @@ defaults:
   - encoder: none
   - dataset: synthetic
   - volumetric: open3d_tsdf
-  - gaussians: none
+  - gaussians: incremental  # the 3DGS field (gaussians=none: TSDF + instances only)
   - camera: identity
   - fusion: probabilistic
   - mapping: default

@@ -35,7 +35,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from .config import EvalConfig, validate
 from .errors import ConfigError, OmniMapError
-from .gaussians.evaluation import ReferenceView, render_quality
+from .gaussians.evaluation import ReferenceView, novel_reference, render_quality
 from .gaussians.lpips import AlexLPIPS
 from .gaussians.ply import read_gaussians_ply
 from .gaussians.rasterizers import AUTO, build_rasterizer
@@ -174,7 +174,7 @@ def evaluate_rendering(directory: Path, splats: Gaussians, dataset: DatasetSourc
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")  # as `omnimap render`
     splats = Gaussians(**{k: None if v is None else v.to(device) for k, v in vars(splats).items()})
     background = torch.zeros(3, device=device)  # the pipeline evaluates over black too
-    novel = [ReferenceView(f"novel_{i}", v.K, v.T_world_cam, v.rgb, v.depth) for i, v in enumerate(gt.novel_views)] if gt else []
+    novel = [novel_reference(f"novel_{i}", v) for i, v in enumerate(gt.novel_views)] if gt else []
     result = {}
     for split, views in (("train", training_views(dataset, cameras)), ("novel", novel)):
         scorer = _ScoreLPIPS(rasterizer, lpips, views) if lpips else None

@@ -24,18 +24,20 @@ Output directory (a public contract; see README "Outputs"):
 from __future__ import annotations
 
 import logging
+import resource
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
+import trimesh
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from .config import validate
 from .errors import ConfigError
-from .gaussians.evaluation import ReferenceView, render_quality
+from .gaussians.evaluation import ReferenceView, novel_reference, render_quality
 from .gaussians.labels import gaussian_instance_labels
 from .gaussians.mesh import rendered_depth_mesh
 from .gaussians.ply import write_gaussians_ply
@@ -77,7 +79,18 @@ class RunResult:
     metrics: dict
 
 
+def peak_memory() -> dict:
+    """Peak resident memory of this process so far (MB) and, on CUDA, peak allocated GPU memory."""
+    return {
+        "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,  # ru_maxrss is in KiB on Linux
+        "cuda_mb": torch.cuda.max_memory_allocated() / 2**20 if torch.cuda.is_available() else None,
+    }
+
+
 def write_mesh(path: Path, mesh) -> None:
+    if len(mesh.faces) == 0:  # trimesh cannot export empty vertex colours; keep the file in the contract
+        log.warning("mesh %s is empty (no voxel reached the weight threshold): writing a PLY without faces", path.name)
+        mesh = trimesh.Trimesh(vertices=np.zeros((0, 3)), faces=np.zeros((0, 3), dtype=np.int64))
     atomic_write(path, lambda tmp: mesh.export(tmp, file_type="ply"))
     log.info("mesh: %d vertices, %d triangles -> %s", len(mesh.vertices), len(mesh.faces), path)
 
@@ -208,6 +221,7 @@ class MappingPipeline:
                     metrics["semantics"] = self.evaluate_semantics(fusion, keep, gt)
         timings = timer.summary(scene.frames_integrated, mapping_seconds)
         timings["memory"] = self.volume.memory_stats()
+        timings["peak_memory"] = peak_memory()
         if fusion is not None:
             counts = scene.masks_per_semantic_frame
             timings["semantic_frames"] = {"frames": len(counts), "masks_mean": float(np.mean(counts)) if counts else 0.0,
@@ -246,7 +260,7 @@ class MappingPipeline:
 
     def evaluate_rendering(self, splats, train_views: list[ReferenceView], gt: SceneGroundTruth | None) -> dict:
         background = torch.zeros(3)
-        novel = [ReferenceView(f"novel_{i}", v.K, v.T_world_cam, v.rgb, v.depth) for i, v in enumerate(gt.novel_views)] if gt else []
+        novel = [novel_reference(f"novel_{i}", v) for i, v in enumerate(gt.novel_views)] if gt else []
         result = {"train": render_quality(self.gaussians.rasterizer, splats, train_views, background),
                   "novel": render_quality(self.gaussians.rasterizer, splats, novel, background),
                   "train_view_stride": TRAIN_VIEW_STRIDE}

@@ -96,7 +96,7 @@ def test_third_party_plugin_distribution_is_discovered_and_selected(tmp_path):
     assert listed.returncode == 0, listed.stderr
     assert "wall_scene" in listed.stdout and "[omnimap-wall-plugin 0.3.1]" in listed.stdout
 
-    out = omnimap("run", "dataset=wall_scene", "dataset.num_frames=8", "mapping.progress_bar=false",
+    out = omnimap("run", "dataset=wall_scene", "dataset.num_frames=8", "mapping.progress_bar=false", "gaussians=none",
                   f"output_dir={tmp_path / 'out'}", cwd=tmp_path, env=env)
     assert out.returncode == 0, out.stderr[-3000:]
     metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())

@@ -128,7 +128,8 @@ def test_voxel_initialisation_places_gaussians_on_new_surface_voxels(tiny_frames
 
     source, frames = tiny_frames
     volume = Open3DTSDF(Open3DTSDFConfig(voxel_size=0.05))
-    optimizer = IncrementalGaussians(IncrementalGaussiansConfig(warmup_iters=0, frame_iters=0, device="cpu"))
+    optimizer = IncrementalGaussians(IncrementalGaussiansConfig(warmup_iters=0, frame_iters=0, device="cpu",
+                                                                init_scale_first=0.2, init_scale=0.2))  # the paper's 0.2
     optimizer.bind(registry.get("rasterizer", "torch").spec.factory(registry.get("rasterizer", "torch").spec.config()),
                    registry.get("camera", "identity").spec.factory(None))
     total = 0

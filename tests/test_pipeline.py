@@ -17,7 +17,7 @@ from .conftest import shared_data
 @pytest.mark.parametrize("backend", ["open3d_tsdf", "torch_tsdf"])
 def test_synthetic_geometry_meets_the_acceptance_targets(compose_config, registry, tmp_path, backend):
     """Default synthetic scene (100 frames, 320x240), geometry only, 3 cm voxels."""
-    cfg = compose_config([f"volumetric={backend}", "segmenter=none", "encoder=none", "mapping.progress_bar=false"])
+    cfg = compose_config([f"volumetric={backend}", "segmenter=none", "encoder=none", "gaussians=none", "mapping.progress_bar=false"])
     assert cfg.volumetric.voxel_size == 0.03
     result = MappingPipeline(cfg, registry).run(tmp_path)
     mesh = result.metrics["mesh"]
@@ -63,7 +63,7 @@ def test_a_failing_write_leaves_the_previous_output_intact(tmp_path):
 @pytest.mark.slow
 def test_real_sevenscenes_subset_maps_into_a_mesh(compose_config, registry, tmp_path):
     root = shared_data("7scenes-redkitchen")
-    cfg = compose_config(["dataset=sevenscenes", f"dataset.root={root}", "mapping.progress_bar=false",
+    cfg = compose_config(["dataset=sevenscenes", f"dataset.root={root}", "mapping.progress_bar=false", "gaussians=none",
                           "mapping.mesh_weight_threshold=1.0"])
     result = MappingPipeline(cfg, registry).run(tmp_path)
     mesh = trimesh.load(tmp_path / "mesh.ply")
@@ -79,7 +79,7 @@ def test_real_sevenscenes_subset_maps_into_a_mesh(compose_config, registry, tmp_
 @pytest.mark.parametrize("preset, target", [("clean_masks", 0.70), ("semantic", 0.55)])
 def test_semantic_mapping_meets_the_acceptance_targets(compose_config, registry, tmp_path, preset, target):
     """Foreground zero-shot segmentation on the synthetic scene with GT masks, clean and noisy."""
-    cfg = compose_config([f"experiment={preset}", "mapping.progress_bar=false"])
+    cfg = compose_config([f"experiment={preset}", "gaussians=none", "mapping.progress_bar=false"])
     result = MappingPipeline(cfg, registry).run(tmp_path)
     semantics = result.metrics["semantics"]
     assert semantics["mIoU"] >= target, semantics
@@ -115,7 +115,7 @@ def test_gaussian_stage_outputs(compose_config, registry, tmp_path):
 
     cfg = compose_config(["experiment=tiny", "dataset.num_frames=12", "segmenter=dataset_masks", "encoder=sbert",
                           "fusion.instance_skip=2", "fusion.min_observations=2", "gaussians=incremental",
-                          "gaussians.rasterizer=torch", "gaussians.warmup_iters=15", "gaussians.window_size=1",
+                          "gaussians.rasterizer=torch", "gaussians.warmup_iters=15", "gaussians.window_size=1", "gaussians.post_iters=0",
                           "camera=blur_exposure", "mapping.render_mesh_voxel_size=0.03"])
     result = MappingPipeline(cfg, registry).run(tmp_path)
     names = {p.name for p in tmp_path.iterdir()}

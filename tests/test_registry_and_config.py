@@ -115,8 +115,10 @@ def test_default_config_validates_and_selects_paper_defaults(compose_config, reg
     assert name == "open3d_tsdf" and volumetric.voxel_size == 0.03 and volumetric.block_resolution == 8
     # the synthetic room carries GT masks: its default front end is dataset_masks + sbert
     assert parsed["segmenter"][0] == "dataset_masks" and parsed["encoder"][0] == "sbert"
-    for stage in ("detector", "gaussians"):
-        assert parsed[stage] == ("none", None)
+    assert parsed["detector"] == ("none", None)
+    # the full map: the incremental 3DGS field, its rasterizer chosen automatically
+    name, gaussians = parsed["gaussians"]
+    assert name == "incremental" and gaussians.rasterizer == "auto" and gaussians.window_size == 19
     other = validate(compose_config(["dataset=sevenscenes", "dataset.root=/data"]), registry)
     assert other["segmenter"] == ("none", None) and other["encoder"] == ("none", None)
 

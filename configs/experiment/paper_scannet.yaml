@@ -15,8 +15,8 @@ gaussians:
   post_iters: 500           # official post_itr
   keyframe_threshold: 0.05  # official
   keyframe_max_gap: 10      # official N_key on ScanNet
-  init_scale_first: 0.2     # paper: 0.2 x voxel size
-  init_scale: 0.2
+  init_scale_first: 0.2     # official: voxel/5 on the first frame, voxel/2 afterwards (the paper's
+  init_scale: 0.5           # text says 0.2; 0.2 throughout leaves holes: 23.1 dB train PSNR here)
   loss_alpha: 0.8           # official on ScanNet
   loss_ssim: null           # 0.25 * alpha
   loss_normal: 0.05

@@ -4,6 +4,7 @@ defaults:
   - override /dataset: synthetic
   - override /segmenter: none
   - override /encoder: none
+  - override /gaussians: none
 
 dataset:
   width: 160

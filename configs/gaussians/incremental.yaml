@@ -1,12 +1,14 @@
 # OmniMap's motion-robust incremental 3DGS (plugins/gaussians/incremental.py).
-# Defaults sized for the README's main job on 2 CPU cores; experiment=paper_replica and
-# experiment=paper_scannet restore the paper's schedule (values marked "paper" / "official").
+# The paper's per-frame schedule (1000 warm-up iterations, then each frame with 19 random
+# keyframes) plus a final refinement; with the cpu_kernel rasterizer the README's main job (100
+# frames, 320x240) takes ~8 min on 2 CPU cores (benchmarks/RESULTS.md, "Gaussian field").
+# experiment=paper_replica / paper_scannet set every stage as the paper / official code does.
 name: incremental
 rasterizer: auto            # gsplat on CUDA, else the compiled CPU kernel, else the torch reference
 device: auto                # cuda when available
 sh_degree: 0                # paper: RGB colours
-init_scale_first: 0.2       # x voxel size; paper 0.2 (official code: voxel/5 on the first frame ...
-init_scale: 0.2             # ... and voxel/2 afterwards)
+init_scale_first: 0.5       # x voxel size; official voxel/2 (after its first frame's voxel/5); the
+init_scale: 0.5             # paper's text says 0.2, which leaves holes between Gaussians at 3 cm voxels
 init_opacity: 0.5           # paper
 surface_band: 0.5           # voxels: |sdf| <= half a voxel, about one lattice layer per surface (project choice)
 keyframe_threshold: 0.05    # paper / official: unregistered-voxel ratio tau >= 0.05
@@ -16,7 +18,8 @@ keyframe_pixel_stride: 2    # depth pixels sampled for tau (project choice)
 warmup_iters: 1000          # paper / official: 1000 on the first frame
 frame_iters: 1              # official frame_itr
 window_size: 19             # paper: 19 random keyframes with each frame
-post_iters: 0               # official post_itr 500 (final refinement)
+post_iters: 4000            # single-keyframe refinement iterations (official post_itr 500): measured
+                            # train PSNR 29.4 dB with 0, 29.7 with 500, 30.0 with 2000, 30.3 with 4000
 lr_means: 1.6e-4            # official learning rates (OmniMap / MonoGS)
 lr_colors: 2.5e-3
 lr_opacity: 0.05

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from pytorch_msssim import ssim
 
-from ..interfaces import Gaussians, Rasterizer, RenderCamera
+from ..interfaces import Gaussians, NovelView, Rasterizer, RenderCamera
 
 
 @dataclass
@@ -19,6 +19,14 @@ class ReferenceView:
     T_world_cam: np.ndarray
     rgb: np.ndarray  # float32 [H, W, 3]
     depth: np.ndarray  # float32 [H, W], 0 = invalid
+    #: optional bool [H, W] pixels to score (default: depth > 0)
+    valid: np.ndarray | None = None
+
+
+def novel_reference(name: str, view: NovelView) -> ReferenceView:
+    """A dataset's novel view, scored where its depth is valid and (if known) its surface was observed."""
+    valid = view.depth > 0 if view.observed is None else (view.depth > 0) & view.observed
+    return ReferenceView(name, view.K, view.T_world_cam, view.rgb, view.depth, valid)
 
 
 def psnr(prediction: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> float:
@@ -30,8 +38,9 @@ def psnr(prediction: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) ->
 @torch.no_grad()
 def render_quality(rasterizer: Rasterizer, gaussians: Gaussians, views: list[ReferenceView],
                    background: torch.Tensor) -> dict | None:
-    """Mean PSNR (valid-depth pixels), SSIM (whole image, 11x11 Gaussian window) and depth L1
-    (cm, pixels with valid reference depth and rendered alpha > 0.5, depth / alpha) over ``views``.
+    """Mean PSNR (valid pixels: reference depth > 0, or the view's own ``valid`` mask), SSIM
+    (whole image, 11x11 Gaussian window) and depth L1 (cm, valid pixels with rendered alpha > 0.5,
+    depth / alpha) over ``views``.
 
     The raw render C̄ is compared (no camera model), as the peers evaluate.
     """
@@ -44,7 +53,7 @@ def render_quality(rasterizer: Rasterizer, gaussians: Gaussians, views: list[Ref
         rgb = out.rgb.clamp(0, 1).cpu()
         target = torch.from_numpy(view.rgb)
         depth = torch.from_numpy(view.depth)
-        valid = depth > 0
+        valid = depth > 0 if view.valid is None else torch.from_numpy(view.valid)
         covered = valid & (out.alpha.cpu() > 0.5)
         rendered_depth = out.depth.cpu() / out.alpha.cpu().clamp_min(1e-6)
         rows.append({

@@ -156,12 +156,17 @@ class VoxelValues:
 
 @dataclass
 class NovelView:
-    """A clean view that was not part of the input stream, for evaluation."""
+    """A clean view that was not part of the input stream, for evaluation.
+
+    ``observed`` (optional bool [H, W]) marks the pixels whose surface point at least one
+    delivered frame saw; rendering metrics are taken over those (a map cannot know the rest).
+    """
 
     rgb: np.ndarray
     depth: np.ndarray
     K: np.ndarray
     T_world_cam: np.ndarray
+    observed: np.ndarray | None = None
 
 
 @dataclass

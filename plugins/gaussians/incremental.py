@@ -47,9 +47,10 @@ class IncrementalGaussiansConfig:
     #: spherical-harmonics degree of the colour (0 = view-independent RGB; the paper uses RGB)
     sh_degree: int = 0
     #: initial scale in voxel sizes: the paper says 0.2; the official code uses voxel/5 on the
-    #: first frame and voxel/2 afterwards (init_scale_first=0.2, init_scale=0.5)
-    init_scale_first: float = 0.2
-    init_scale: float = 0.2
+    #: first frame and voxel/2 afterwards (init_scale_first=0.2, init_scale=0.5). 0.2 leaves
+    #: holes between the Gaussians of 3 cm voxels (measured), so both default to voxel/2
+    init_scale_first: float = 0.5
+    init_scale: float = 0.5
     #: initial opacity (paper: 0.5)
     init_opacity: float = 0.5
     #: new voxels within this many voxel sizes of the surface (|sdf|) get a Gaussian: 0.5 keeps
@@ -68,8 +69,8 @@ class IncrementalGaussiansConfig:
     #: iterations per frame (official frame_itr 1), each over the frame + window_size keyframes (19)
     frame_iters: int = 1
     window_size: int = 19
-    #: final refinement iterations over random keyframe windows after the stream (official 500)
-    post_iters: int = 0
+    #: final refinement after the stream: iterations on one random keyframe each (official 500)
+    post_iters: int = 4000
     #: Adam learning rates (official OmniMap / MonoGS values)
     lr_means: float = 1.6e-4
     lr_colors: float = 2.5e-3
@@ -144,8 +145,9 @@ class IncrementalGaussians(GaussianOptimizer):
             self._iterate([view, *self._random_keyframes(self.config.window_size, exclude=frame.index)])
 
     def finish(self) -> None:
+        """Final refinement: ``post_iters`` iterations, each on one random keyframe (as 3DGS trains)."""
         for _ in range(self.config.post_iters):
-            self._iterate(self._random_keyframes(self.config.window_size + 1, exclude=None))
+            self._iterate(self._random_keyframes(1, exclude=None))
 
     def gaussians(self) -> Gaussians:
         return self._as_gaussians({k: v.detach() for k, v in self.params.items()})

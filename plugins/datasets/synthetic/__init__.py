@@ -123,15 +123,17 @@ class SyntheticSource(DatasetSource):
         points, normals, instance_ids = self.renderer.sample_surface(c.gt_point_density, seed=c.seed)
         class_of_instance = {o.instance_id: o.class_id for o in self.renderer.objects}
         class_ids = np.array([class_of_instance[i] for i in instance_ids], np.int32)
+        frame_depths = [(self.pose(frame_id), self._frame_depth(self.pose(frame_id))) for frame_id in self.frame_ids]
         visible = np.zeros(len(points), bool)
-        for frame_id in self.frame_ids:
-            visible |= self._visible_from(points, normals, self.pose(frame_id))
+        for T_frame, depth in frame_depths:
+            visible |= self._visible_from(points, normals, T_frame, depth)
         vertices, faces, _ = self.renderer.surface_mesh()
         novel = []
         for k in range(c.novel_views):
             T = self.pose((k + 0.5) * c.num_frames / max(c.novel_views, 1), height_offset=-0.25, pitch=0.3)
             view = self.renderer.render(self.K, T, c.width, c.height)
-            novel.append(NovelView(view["rgb"], view["depth"], self.K.copy(), T))
+            novel.append(NovelView(view["rgb"], view["depth"], self.K.copy(), T,
+                                   observed=self._observed_pixels(view["depth"], T, frame_depths)))
         return SceneGroundTruth(
             surface_points=points,
             surface_normals=normals,
@@ -144,12 +146,30 @@ class SyntheticSource(DatasetSource):
             novel_views=novel,
         )
 
-    def _visible_from(self, points: np.ndarray, normals: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
-        """Points in the view of ``T_world_cam``, facing it, and not occluded (within 3 cm of the rendered depth)."""
+    def _frame_depth(self, T_world_cam: np.ndarray) -> np.ndarray:
         c = self.config
         depth = self.renderer.render(self.K, T_world_cam, c.width, c.height)["depth"]
-        if c.depth_trunc is not None:
-            depth = np.where(depth > c.depth_trunc, 0, depth)
+        return np.where(depth > c.depth_trunc, 0, depth) if c.depth_trunc is not None else depth
+
+    def _observed_pixels(self, depth: np.ndarray, T_world_cam: np.ndarray, frame_depths) -> np.ndarray:
+        """bool [H, W]: pixels of a view whose surface point some delivered frame saw."""
+        v, u = np.nonzero(depth > 0)
+        z = depth[v, u].astype(np.float64)
+        cam = np.stack([(u - self.K[0, 2]) / self.K[0, 0] * z, (v - self.K[1, 2]) / self.K[1, 1] * z, z], axis=1)
+        points = cam @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
+        towards_view = T_world_cam[:3, 3] - points  # the surface faces this view: use it as the normal's side
+        towards_view /= np.linalg.norm(towards_view, axis=1, keepdims=True)
+        seen = np.zeros(len(points), bool)
+        for T_frame, frame_depth in frame_depths:
+            seen |= self._visible_from(points, towards_view, T_frame, frame_depth)
+        observed = np.zeros(depth.shape, bool)
+        observed[v, u] = seen
+        return observed
+
+    def _visible_from(self, points: np.ndarray, normals: np.ndarray, T_world_cam: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        """Points in the view of ``T_world_cam`` (rendered z-depth ``depth``), facing it, and not
+        occluded (within 3 cm of the rendered depth)."""
+        c = self.config
         cam = (points - T_world_cam[:3, 3]) @ T_world_cam[:3, :3]
         z = cam[:, 2]
         safe_z = np.where(z > 1e-6, z, 1.0)
