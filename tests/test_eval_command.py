@@ -84,7 +84,8 @@ def test_eval_options_thresholds_and_efficiency(compose_config, registry, tmp_pa
     assert "rendering" not in metrics  # no gaussians.ply
     speed = metrics["efficiency"]
     assert speed["frames"] == 6 and speed["gaussians"] is None and set(speed["stages"]) == {"dataset", "volumetric"}
-    assert speed["peak_rss_mb"] is None and "peak_memory" in speed["peak_memory_reason"]
+    # the run records its peak resident memory (this process's high-water mark, so at least this run's)
+    assert speed["peak_rss_mb"] == pytest.approx(run.timings["peak_memory"]["rss_mb"]) and speed["peak_rss_mb"] > 100
     table = format_table(metrics)
     assert "mesh F-score @ 2 cm (%)" in table and "frames/s (whole run)" in table and "peak memory RSS (MB)" in table
     with pytest.raises(ConfigError, match="unknown option.*eval.lpips_weight;"):

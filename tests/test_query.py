@@ -32,7 +32,7 @@ def semantic_map(tmp_path_factory):
     register_configs(registry)
     GlobalHydra.instance().clear()
     with initialize_config_module(config_module="omnimap_configs", version_base="1.3"):
-        cfg = compose(config_name="config", overrides=["experiment=clean_masks", "mapping.progress_bar=false", "eval.enabled=false"])
+        cfg = compose(config_name="config", overrides=["experiment=clean_masks", "gaussians=none", "mapping.progress_bar=false", "eval.enabled=false"])
     GlobalHydra.instance().clear()
     out = tmp_path_factory.mktemp("map")
     pipeline = MappingPipeline(cfg, registry)
