@@ -164,7 +164,7 @@ class MappingPipeline:
                     scene.masks_per_semantic_frame.append(self.fuse_semantics(frame, fusion, timer))
                 if self.gaussians is not None:
                     scene.cameras[frame.index] = RenderCamera.from_numpy(frame.K, frame.T_world_cam, frame.width, frame.height)
-                    if scene.frames_integrated % TRAIN_VIEW_STRIDE == 1 and self.cfg.eval.enabled:
+                    if (scene.frames_integrated - 1) % TRAIN_VIEW_STRIDE == 0 and self.cfg.eval.enabled:  # positions 0, 5, ...
                         train_views.append(ReferenceView(f"frame_{frame.index}", frame.K, frame.T_world_cam, frame.rgb, frame.depth))
                     with timer.frame("gaussians"):
                         self.gaussians.step(frame, update, self.volume)

@@ -50,6 +50,25 @@ def read_timestamped(path: Path, columns: int) -> list[tuple[float, list[str]]]:
     return rows
 
 
+def read_pose_lines(path: Path) -> list[tuple[int, np.ndarray]]:
+    """(line number, checked 4x4 camera-to-world) of a file with one row-major 4x4 pose per line
+    (NICE-SLAM / Replica ``traj.txt``); blank lines and ``#`` comments are skipped."""
+    if not path.is_file():
+        raise DatasetError(f"missing pose file {path}")
+    poses = []
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        try:
+            values = np.array(line.replace(",", " ").split(), dtype=np.float64)
+        except ValueError as exc:
+            raise DatasetError(f"{path} line {number}: not numeric ({exc})") from exc
+        if values.size != 16:
+            raise DatasetError(f"{path} line {number}: expected 16 numbers (a row-major 4x4 pose), got {values.size}")
+        poses.append((number, check_pose(values.reshape(4, 4), f"{path} line {number}")))
+    return poses
+
+
 def tum_pose(values: list[str], where: str) -> np.ndarray:
     """Camera-to-world 4x4 from TUM's "tx ty tz qx qy qz qw" fields, checked to be rigid."""
     try:

@@ -23,7 +23,7 @@ from .gaussians.rasterizers import AUTO, build_rasterizer
 from .geometry import resize_intrinsics
 from .interfaces.rasterizer import Gaussians, RenderCamera, RenderOutput
 from .io import atomic_write
-from .posefiles import check_pose, read_matrix, read_timestamped, tum_pose  # the dataset sources' own parsers
+from .posefiles import check_pose, read_matrix, read_pose_lines, read_timestamped, tum_pose  # the dataset sources' own parsers
 from .registry import PluginRegistry
 
 log = logging.getLogger(__name__)
@@ -61,7 +61,7 @@ def read_poses(path: str | Path) -> list[tuple[str, np.ndarray]]:
         raise DatasetError(f"{path}: no poses (the file is empty)")
     first_line, first = rows[0]
     if len(first) == 16:
-        return _read_matrix_lines(path, rows)
+        return [(f"{index:06d}", T) for index, (_, T) in enumerate(read_pose_lines(path))]
     if len(first) == 8:
         return _read_tum(path, rows)
     raise DatasetError(
@@ -87,19 +87,6 @@ def _read_pose_directory(directory: Path) -> list[tuple[str, np.ndarray]]:
                     len(skipped), directory, skipped[:5])
     if not poses:
         raise DatasetError(f"poses: every pose file in {directory} has non-finite entries")
-    return poses
-
-
-def _read_matrix_lines(path: Path, rows: list[tuple[int, list[str]]]) -> list[tuple[str, np.ndarray]]:
-    poses = []
-    for index, (number, fields) in enumerate(rows):
-        if len(fields) != 16:
-            raise DatasetError(f"{path} line {number}: expected 16 numbers (a row-major 4x4 pose), got {len(fields)}")
-        try:
-            T = np.array(fields, dtype=np.float64).reshape(4, 4)
-        except ValueError as exc:
-            raise DatasetError(f"{path} line {number}: not numeric ({exc})") from exc
-        poses.append((f"{index:06d}", check_pose(T, f"{path} line {number}")))
     return poses
 
 

@@ -18,7 +18,7 @@ from omegaconf import MISSING
 
 from omnimap_core.errors import DatasetError
 from omnimap_core.hookspecs import hookimpl
-from omnimap_core.posefiles import check_pose
+from omnimap_core.posefiles import read_pose_lines
 from omnimap_core.registry import PluginSpec
 
 from ._sequence import FileSequenceSource, FrameRecord, SequenceOptions
@@ -46,23 +46,17 @@ class ReplicaSource(FileSequenceSource):
         traj = self.root / "traj.txt"
         if not traj.is_file():
             raise DatasetError(f"replica: missing pose file {traj}")
-        lines = [line for line in traj.read_text().splitlines() if line.strip()]
-        if len(lines) < len(colours):
-            raise DatasetError(f"replica: {traj} has {len(lines)} poses for {len(colours)} frames in {results}")
+        poses = read_pose_lines(traj)
+        if len(poses) < len(colours):
+            raise DatasetError(f"replica: {traj} has {len(poses)} poses for {len(colours)} frames in {results}")
         records = []
         for i, rgb_path in enumerate(colours):
-            try:
-                T = np.array(lines[i].split(), dtype=np.float64)
-            except ValueError as exc:
-                raise DatasetError(f"{traj} line {i + 1}: not numeric ({exc})") from exc
-            if T.size != 16:
-                raise DatasetError(f"{traj} line {i + 1}: expected 16 numbers, got {T.size}")
             number = rgb_path.stem[len("frame"):]
             records.append(
                 FrameRecord(
                     rgb_path=rgb_path,
                     depth_path=results / f"depth{number}.png",
-                    T_world_cam=check_pose(T.reshape(4, 4), f"{traj} line {i + 1}"),
+                    T_world_cam=poses[i][1],
                     timestamp=float(i),
                 )
             )

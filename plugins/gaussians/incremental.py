@@ -123,8 +123,6 @@ class IncrementalGaussians(GaussianOptimizer):
         self._camera_frames: set[int] = set()
         self.source_keys = np.zeros((0, 3), dtype=np.int64)
         self.views: dict[int, TrainingView] = {}
-        self.iterations = 0
-        self.last_losses: dict[str, float] = {}
 
     # --- GaussianOptimizer ----------------------------------------------------------------
     def step(self, frame: Frame, update: VoxelUpdate, volume: VolumetricBackend) -> None:
@@ -260,8 +258,8 @@ class IncrementalGaussians(GaussianOptimizer):
         if self.camera_optimizer is not None:
             self.camera_optimizer.step()
             self.camera_optimizer.zero_grad(set_to_none=True)
-        self.iterations += 1
-        self.last_losses = totals
+        if log.isEnabledFor(logging.DEBUG):
+            log.debug("%d views: %s", len(views), ", ".join(f"{k} {v:.4f}" for k, v in totals.items()))
 
     @staticmethod
     def _as_gaussians(p: dict[str, torch.Tensor]) -> Gaussians:
