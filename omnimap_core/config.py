@@ -31,6 +31,10 @@ class MappingConfig:
     num_threads: int = 2
     #: show a tqdm progress bar with frames/s
     progress_bar: bool = True
+    #: freed heap memory the process keeps for reuse instead of returning it to the system at
+    #: once (glibc mallopt; 0 = the C library's defaults): fresh pages for every large temporary
+    #: cost ~25 % of the instance fusion's time here (omnimap_core/runtime.py)
+    retain_freed_memory_mb: int = 256
     #: TSDF voxels need an integration weight above this to be meshed. 3.0 is Open3D
     #: VoxelBlockGrid.extract_triangle_mesh's default.
     mesh_weight_threshold: float = 3.0

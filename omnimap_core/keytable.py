@@ -57,13 +57,15 @@ class KeyTable:
         missing = rows < 0
         n_new = int(missing.sum())
         if n_new:
-            first_new = len(self.keys)
-            new_rows = torch.arange(first_new, first_new + n_new)
-            rows[missing] = new_rows
-            new_keys = keys[missing].long()
-            self.keys = torch.cat([self.keys, new_keys])
-            self._merge(pack_keys(new_keys), new_rows)
+            rows[missing] = self.append_codes(pack_keys(keys[missing]))
         return rows, n_new
+
+    def append_codes(self, codes: torch.Tensor) -> torch.Tensor:
+        """Append packed codes [n] known to be absent and unique; returns their new rows."""
+        new_rows = torch.arange(len(self.keys), len(self.keys) + len(codes))
+        self.keys = torch.cat([self.keys, unpack_keys(codes)])
+        self._merge(codes, new_rows)
+        return new_rows
 
     def _merge(self, new_codes: torch.Tensor, new_rows: torch.Tensor) -> None:
         """Merge sorted new codes into the sorted index in O(N + n log n) (no full re-sort)."""

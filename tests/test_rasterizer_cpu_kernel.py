@@ -12,6 +12,7 @@ from omnimap_plugins.rasterizers import cpu_kernel
 from omnimap_plugins.rasterizers.cpu_kernel import CpuKernelRasterizer, CpuKernelRasterizerConfig
 from omnimap_plugins.rasterizers.torch_reference import TorchRasterizer
 
+from omnimap_core.gaussians.projection import project_gaussians
 from omnimap_core.gaussians.rasterizers import build_rasterizer
 from omnimap_core.interfaces import RenderCamera
 from omnimap_core.registry import PluginRegistry
@@ -71,6 +72,33 @@ def test_matches_torch_reference(seed, n, width, height, sh_degree, opacity, log
     for key, expected in ref_grads.items():
         rel = ((grads[key] - expected).norm() / expected.norm()).item()
         assert rel <= 1e-3, f"{key}: relative gradient error {rel}"
+
+
+@needs_kernel
+def test_compiled_projection_matches_the_torch_projection():
+    """Every Gaussian, culled ones included (behind the camera, beyond the Jacobian's clamp of
+    x/z and y/z, too faint), with gradients of random weights on all outputs."""
+    width, height = 96, 64
+    K = intrinsics(70.0, 72.0, 47.3, 31.6)
+    p = random_scene(6, 600, width, height, K, pose(6), sh_degree=1, log_scale=(-4.0, -1.0))
+    gaussians, leaves = to_gaussians(p, requires_grad=True)
+    camera = RenderCamera(K, pose(6), width, height)
+    ref = project_gaussians(gaussians, camera)
+    out = cpu_kernel.project_gaussians_compiled(gaussians, camera, threads=2)
+    x_over_z = (ref.means2d[:, 0] - K[0, 2]) / K[0, 0]
+    assert (x_over_z.abs() > 1.3 * 0.5 * width / K[0, 0]).sum() > 20  # the clamp is exercised
+    assert torch.equal(out.radii, ref.radii) and (ref.radii == 0).sum() > 6
+    gen = torch.Generator().manual_seed(0)
+    weights = [torch.randn(t.shape, generator=gen) for t in (ref.means2d, ref.depths, ref.conics)]
+    grads = []
+    for projected in (ref, out):
+        for key, w in zip(("means2d", "depths", "conics"), weights):
+            torch.testing.assert_close(getattr(projected, key), getattr(ref, key), rtol=1e-5, atol=1e-5)
+        loss = sum((getattr(projected, key) * w).sum() for key, w in zip(("means2d", "depths", "conics"), weights))
+        grads.append(torch.autograd.grad(loss, [leaves["means"], leaves["quats"], leaves["log_scales"]]))
+    for name, expected, got in zip(("means", "quats", "log_scales"), *grads):
+        rel = ((got - expected).norm() / expected.norm()).item()
+        assert rel <= 1e-5, f"{name}: relative gradient error {rel}"
 
 
 @needs_kernel

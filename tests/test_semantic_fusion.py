@@ -16,6 +16,7 @@ from omnimap_core.semantics.equations import (
     geometric_similarity,
     visibility_ratio,
 )
+from omnimap_core.keytable import pack_keys
 from omnimap_core.semantics.fusion import FusionConfig, InstanceFusion
 from omnimap_core.semantics.instance_voxels import InstanceVoxelMap
 
@@ -111,6 +112,49 @@ class TestCountingSensorModel:
 def unit(v):
     v = np.asarray(v, np.float32)
     return v / np.linalg.norm(v)
+
+
+def reference_region(frame, mask, voxel_size, sigmas=3.0, min_spread=0.05):
+    """V_m of one mask in float64, one pixel at a time: the independent reference of mask_regions."""
+    codes = set()
+    v, u = np.nonzero(mask & (frame.depth > 0))
+    if len(v) == 0:
+        return []
+    d = frame.depth[v, u].astype(np.float64)
+    median = np.median(d)
+    spread = max(sigmas * 1.4826 * np.median(np.abs(d - median)), min_spread)
+    K, T = frame.K, frame.T_world_cam
+    for ui, vi, di in zip(u, v, d):
+        if abs(di - median) > spread:
+            continue
+        camera = np.array([(ui - K[0, 2]) / K[0, 0] * di, (vi - K[1, 2]) / K[1, 1] * di, di])
+        key = np.floor((T[:3, :3] @ camera + T[:3, 3]) / voxel_size + 0.5).astype(np.int64)
+        codes.add(int(pack_keys(torch.from_numpy(key[None]))[0]))
+    return sorted(codes)
+
+
+def test_mask_regions_match_a_per_pixel_float64_reference(registry):
+    """Overlapping masks, holes in the depth and far outliers; the pose is a general rotation."""
+    volume = registry.build("volumetric", {"name": "open3d_tsdf"})
+    rng = np.random.default_rng(3)
+    frame = plane_frame()
+    frame.depth[:] = rng.uniform(1.5, 2.5, frame.depth.shape).astype(np.float32)
+    frame.depth[rng.random(frame.depth.shape) < 0.1] = 0.0  # no depth
+    frame.depth[rng.random(frame.depth.shape) < 0.05] = 9.0  # outliers
+    angle = 0.3
+    frame.T_world_cam[:3, :3] = [[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]]
+    frame.T_world_cam[:3, 3] = [0.4, -0.2, 1.0]
+    masks = [rng.random(frame.depth.shape) < 0.3 for _ in range(3)] + [np.zeros(frame.depth.shape, bool)]
+    masks[1][:20, :20] = masks[0][:20, :20] = True  # overlapping
+    fusion = InstanceFusion(FusionConfig(), embedding_dim=3)
+    codes, owner = fusion.mask_regions(frame, [InstanceMask(m, "x", embedding=unit([1, 0, 0])) for m in masks], volume)
+    for k, mask in enumerate(masks):
+        reference = reference_region(frame, mask, volume.voxel_size)
+        got = codes[owner == k].tolist()
+        assert got == sorted(got)
+        # float32 back-projection may round a point lying within 1e-6 of a voxel boundary the other way
+        assert len(set(got) ^ set(reference)) <= max(1, len(reference) // 500), k
+    assert (owner == 3).sum() == 0
 
 
 @pytest.mark.parametrize("strategy", ["probabilistic", "iou"])

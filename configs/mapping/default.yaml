@@ -1,5 +1,6 @@
 # How the pipeline runs (schema: omnimap_core.config.MappingConfig).
 num_threads: 2              # torch CPU threads (reference machine: 2 cores)
 progress_bar: true
+retain_freed_memory_mb: 256  # glibc mallopt trim threshold; 0 = C library defaults (omnimap_core/runtime.py)
 mesh_weight_threshold: 3.0  # Open3D extract_triangle_mesh default
 render_mesh_voxel_size: 0.01  # m; the paper's mesh protocol fuses rendered keyframe depth at 1 cm

@@ -94,6 +94,13 @@ def sh_to_rgb(sh: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
     return torch.clamp_min(rgb + 0.5, 0.0)
 
 
+def appearance(gaussians: Gaussians, camera: RenderCamera) -> tuple[torch.Tensor, torch.Tensor]:
+    """Peak opacities sigmoid(logit) [N] and the view-dependent colours [N, 3] seen from ``camera``."""
+    camera_centre = camera.T_world_cam[:3, 3].to(device=gaussians.means.device, dtype=gaussians.means.dtype)
+    colors = sh_to_rgb(gaussians.sh, F.normalize(gaussians.means - camera_centre, dim=-1))
+    return torch.sigmoid(gaussians.opacity_logits), colors
+
+
 def project_gaussians(gaussians: Gaussians, camera: RenderCamera) -> ProjectedGaussians:
     """EWA-project ``gaussians`` into ``camera``.
 
@@ -137,9 +144,7 @@ def project_gaussians(gaussians: Gaussians, camera: RenderCamera) -> ProjectedGa
     det = a * c - b * b  # >= 0.3² since cov2d is positive semi-definite
     conics = torch.stack([c / det, -b / det, a / det], dim=-1)
 
-    opacities = torch.sigmoid(gaussians.opacity_logits)
-    camera_centre = T_world_cam[:3, 3].to(dtype)
-    colors = sh_to_rgb(gaussians.sh, F.normalize(means - camera_centre, dim=-1))
+    opacities, colors = appearance(gaussians, camera)
 
     with torch.no_grad():
         visible = in_front & (opacities >= ALPHA_THRESHOLD)

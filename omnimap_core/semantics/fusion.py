@@ -14,14 +14,14 @@ Two association strategies share this frame loop:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 import torch
 
 from ..errors import ConfigError
 from ..interfaces import Frame, InstanceMask, VolumetricBackend
-from ..keytable import KeyTable, pack_keys, unpack_keys
+from ..keytable import KeyTable, pack_keys
 from .codebook import Codebook
 from .equations import association_score, credibility, embedding_similarity, visibility_ratio
 from .instance_voxels import InstanceVoxelMap
@@ -65,11 +65,10 @@ class HardLabelVoxelMap:
     def __len__(self) -> int:
         return len(self.table)
 
-    def reserve(self, keys: torch.Tensor) -> torch.Tensor:
-        """Rows of unique voxel keys [N, 3], allocating absent ones."""
-        rows, _ = self.table.insert(keys)
-        if len(self.table) > len(self.ids):
-            self.ids = torch.cat([self.ids, torch.full((len(self.table) - len(self.ids),), -1, dtype=torch.long)])
+    def append(self, codes: torch.Tensor) -> torch.Tensor:
+        """Rows for packed voxel codes [n] not in the map yet (unique)."""
+        rows = self.table.append_codes(codes)
+        self.ids = torch.cat([self.ids, torch.full((len(rows),), -1, dtype=torch.long)])
         return rows
 
     def observe_rows(self, rows: torch.Tensor, ids: torch.Tensor) -> None:
@@ -101,50 +100,84 @@ class HardLabelVoxelMap:
                 "slot_counts": (self.ids >= 0).long()[:, None].numpy(), "overflow_counts": np.zeros(len(self.ids), np.int64)}
 
 
+def _median(values: np.ndarray) -> float:
+    """np.median of a non-empty 1-D array through one np.partition (np.median's overhead is most of its cost here)."""
+    n = len(values)
+    lower, upper = np.partition(values, [(n - 1) // 2, n // 2])[[(n - 1) // 2, n // 2]]
+    return (float(lower) + float(upper)) / 2
+
+
 class InstanceFusion:
     def __init__(self, config: FusionConfig, embedding_dim: int):
         if config.strategy not in ("probabilistic", "iou"):
             raise ConfigError(f"fusion.strategy: must be 'probabilistic' or 'iou', got '{config.strategy}'")
         if config.slots < 1:
             raise ConfigError(f"fusion.slots: must be >= 1, got {config.slots}")
-        self.config = config
+        # a plain dataclass: attribute access on an OmegaConf node costs ~40 µs, ~2 ms a frame here
+        self.config = FusionConfig(**{f.name: getattr(config, f.name) for f in fields(FusionConfig)})
         self.codebook = Codebook(embedding_dim)
         self.voxels = InstanceVoxelMap(config.slots) if config.strategy == "probabilistic" else HardLabelVoxelMap()
         self._rays_key, self._rays = None, None
 
     # --- Eq. (pixel2voxel) ----------------------------------------------------------------
-    def pixel_voxel_codes(self, frame: Frame, volume: VolumetricBackend) -> np.ndarray:
-        """int64 [H * W] packed voxel key of every pixel's back-projected depth point; -1 where depth is 0.
+    def pixel_voxels(self, frame: Frame, volume: VolumetricBackend) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The voxel of every pixel's back-projected depth point, as a linear index int64 [H * W] into
+        the frame's voxel bounding box (-1 where depth is 0), with the box's lowest key and extent.
 
-        Computed once per frame (float32, with the camera rays cached per intrinsics); every mask's
-        region is then a lookup into it.
+        Computed for the whole frame once (float32, camera rays cached per intrinsics); a mask's
+        voxels are then a lookup, and (mask, voxel) pairs fit one int64 for a single unique.
         """
         height, width = frame.depth.shape
         cache_key = (height, width, frame.K.tobytes())
         if self._rays_key != cache_key:
             v, u = np.mgrid[0:height, 0:width].astype(np.float32)
             K = frame.K
-            self._rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1).reshape(-1, 3).astype(np.float32)
+            self._rays = (((u - K[0, 2]) / K[0, 0]).ravel(), ((v - K[1, 2]) / K[1, 1]).ravel())
             self._rays_key = cache_key
         depth = frame.depth.ravel()
+        valid = depth > 0
+        rx, ry = self._rays
         T = frame.T_world_cam.astype(np.float32)
-        points = (self._rays * depth[:, None]) @ T[:3, :3].T + T[:3, 3]  # all pixels: cheaper than gathering
-        codes = pack_keys(torch.from_numpy(volume.point_keys(points))).numpy()
-        return np.where(depth > 0, codes, -1)
+        points = np.empty((len(depth), 3), np.float32)
+        for axis in range(3):  # elementwise: a [N, 3] @ [3, 3] product is slower at this size
+            points[:, axis] = depth * (T[axis, 0] * rx + T[axis, 1] * ry + T[axis, 2]) + T[axis, 3]
+        keys = volume.point_keys(points)
+        if not valid.any():
+            return np.full(len(depth), -1, np.int64), np.zeros(3, np.int64), np.ones(3, np.int64)
+        columns = [np.ascontiguousarray(keys[:, axis]) for axis in range(3)]
+        low = np.array([c[valid].min() for c in columns])
+        extent = np.array([c[valid].max() for c in columns]) - low + 1
+        linear = ((columns[0] - low[0]) * extent[1] + columns[1] - low[1]) * extent[2] + columns[2] - low[2]
+        return np.where(valid, linear, -1), low, extent
 
-    def region(self, mask: np.ndarray, depth: np.ndarray, pixel_codes: np.ndarray) -> np.ndarray:
-        """V_m as sorted unique packed voxel keys int64 [N] of the mask's valid-depth pixels, depth outliers removed.
+    def mask_regions(self, frame: Frame, masks: list[InstanceMask], volume: VolumetricBackend) -> tuple[np.ndarray, np.ndarray]:
+        """V_m of every mask at once: packed voxel codes int64 [N] and the mask index of each int64 [N],
+        sorted by mask, unique within a mask.
 
-        ``depth`` and ``pixel_codes`` are the frame's, flattened; pixels without depth have code -1.
+        A mask's pixels with valid depth, less its depth outliers (further than ``outlier_sigmas``
+        robust standard deviations, 1.4826 MAD, from the mask's median depth, and further than
+        ``outlier_min_m``), back-projected into voxels. Masks may overlap.
         """
-        pixels = np.flatnonzero(mask.ravel())
-        pixels = pixels[pixel_codes[pixels] >= 0]
-        if len(pixels) == 0:
-            return np.zeros(0, np.int64)
-        d = depth[pixels]
-        median = np.median(d)
-        spread = max(self.config.outlier_sigmas * 1.4826 * np.median(np.abs(d - median)), self.config.outlier_min_m)
-        return np.unique(pixel_codes[pixels[np.abs(d - median) <= spread]])
+        linear, low, extent = self.pixel_voxels(frame, volume)
+        depth = frame.depth.ravel()
+        pixels = [np.flatnonzero(m.mask.ravel()) for m in masks]
+        pixels = [p[linear[p] >= 0] for p in pixels]
+        kept = []
+        for p in pixels:
+            d = depth[p]
+            if len(d):
+                deviation = np.abs(d - _median(d))
+                p = p[deviation <= max(self.config.outlier_sigmas * 1.4826 * _median(deviation), self.config.outlier_min_m)]
+            kept.append(p)
+        owner = np.repeat(np.arange(len(masks)), [len(p) for p in kept])
+        box_size = int(np.prod(extent))
+        pairs = owner * box_size + linear[np.concatenate(kept)]
+        # neighbouring pixels of a row mostly share a voxel: drop repeats before the unique (~4x fewer)
+        pairs = pairs[np.r_[True, pairs[1:] != pairs[:-1]]] if len(pairs) else pairs
+        pairs = np.sort(pairs)  # sort + neighbour test: twice as fast as np.unique's hashing here
+        owner, voxel = np.divmod(pairs[np.r_[True, pairs[1:] != pairs[:-1]]] if len(pairs) else pairs, box_size)
+        keys = np.stack(np.unravel_index(voxel, tuple(extent)), axis=1) + low
+        return pack_keys(torch.from_numpy(keys)).numpy(), owner
 
     # --- Algorithm 1 + Algorithm 2 --------------------------------------------------------
     def integrate(self, frame: Frame, masks: list[InstanceMask], volume: VolumetricBackend) -> list[Association]:
@@ -159,16 +192,18 @@ class InstanceFusion:
             torch.set_num_threads(threads)
 
     def _integrate(self, frame: Frame, masks: list[InstanceMask], volume: VolumetricBackend) -> list[Association]:
-        pixel_codes = self.pixel_voxel_codes(frame, volume)
-        depth = frame.depth.ravel()
-        regions = [self.region(m.mask, depth, pixel_codes) for m in masks]
-        used = [k for k, r in enumerate(regions) if len(r) >= self.config.min_region_voxels]
-        if not used:
+        if not masks:
             return []
+        codes, owner = self.mask_regions(frame, masks, volume)
+        region_voxels = np.bincount(owner, minlength=len(masks))
+        used = np.flatnonzero(region_voxels >= self.config.min_region_voxels)
+        if len(used) == 0:
+            return []
+        keep = region_voxels[owner] >= self.config.min_region_voxels
+        position = np.cumsum(region_voxels >= self.config.min_region_voxels) - 1  # mask index -> row among the used
+        codes, owner = torch.from_numpy(codes[keep]), torch.from_numpy(position[owner[keep]])
         n_instances = len(self.codebook)
         sizes = self.voxels.voxels_per_instance(n_instances)  # of M_{t-1}, for R and IoU
-        codes = torch.from_numpy(np.concatenate([regions[k] for k in used]))
-        owner = torch.repeat_interleave(torch.arange(len(used)), torch.tensor([len(regions[k]) for k in used]))
         rows = self.voxels.table.find_codes(codes)  # rows in M_{t-1}; -1 = voxel not yet in the map
         s_geo = self.voxels.region_scores(rows, owner, len(used), n_instances, sizes)
         embeddings = torch.from_numpy(np.stack([masks[k].embedding for k in used]))
@@ -177,22 +212,24 @@ class InstanceFusion:
         scores = association_score(s_geo, s_emb, self.config.w_geo, self.config.w_emb)
         scores[:, 0] = -np.inf
         best_score, best = scores.max(dim=1)
+        seen = (s_geo.max(dim=1).values > 0).tolist()
+        sizes_list, best_list, best_score_list = sizes.tolist(), best.tolist(), best_score.tolist()
         associations, assigned = [], []
-        for i, k in enumerate(used):  # live map evolution, mask by mask in the front end's order
-            mask, region_voxels = masks[k], len(regions[k])
-            known = n_instances > 0 and bool(s_geo[i].max() > 0) and float(best_score[i]) > self.config.threshold
+        for i, k in enumerate(used.tolist()):  # live map evolution, mask by mask in the front end's order
+            mask, voxels = masks[k], int(region_voxels[k])
+            known = n_instances > 0 and seen[i] and best_score_list[i] > self.config.threshold
             if known:
-                instance_id, score = int(best[i]), float(best_score[i])
-                ratio = visibility_ratio(region_voxels, int(sizes[instance_id]))
+                instance_id, score = best_list[i], best_score_list[i]
+                ratio = visibility_ratio(voxels, sizes_list[instance_id])
                 self.codebook.update(instance_id, embeddings[i], credibility(score, ratio), mask.caption)
             else:
                 instance_id, score = self.codebook.add(embeddings[i], mask.caption), 1.0
             assigned.append(instance_id)
-            associations.append(Association(instance_id, score, not known, region_voxels))
+            associations.append(Association(instance_id, score, not known, voxels))
         missing = rows < 0
         if missing.any():  # one index update per frame, for the voxels the map does not have yet
             new_codes = torch.unique(codes[missing])
-            new_rows = self.voxels.reserve(unpack_keys(new_codes))
+            new_rows = self.voxels.append(new_codes)
             rows[missing] = new_rows[torch.searchsorted(new_codes, codes[missing])]
         self.voxels.observe_rows(rows, torch.tensor(assigned)[owner])
         return associations

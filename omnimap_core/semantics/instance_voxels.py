@@ -43,9 +43,9 @@ class InstanceVoxelMap:
             self.counts = torch.cat([self.counts, torch.zeros((extra, self.slots), dtype=torch.long)])
             self.overflow = torch.cat([self.overflow, torch.zeros(extra, dtype=torch.long)])
 
-    def reserve(self, keys: torch.Tensor) -> torch.Tensor:
-        """Rows of unique voxel keys [N, 3], allocating absent ones (for :meth:`observe_rows`)."""
-        rows, _ = self.table.insert(keys)
+    def append(self, codes: torch.Tensor) -> torch.Tensor:
+        """Rows for packed voxel codes [n] not in the map yet (unique), for :meth:`observe_rows`."""
+        rows = self.table.append_codes(codes)
         self._grow()
         return rows
 
@@ -76,43 +76,39 @@ class InstanceVoxelMap:
             self._observe_unique(rows[sel], ids[sel])
 
     def _observe_unique(self, rows: torch.Tensor, instance_ids: torch.Tensor) -> None:
-        ids, counts = self.ids[rows], self.counts[rows]
-        before = self._argmax(ids, counts)
-        match = ids == instance_ids[:, None]
-        has = match.any(dim=1)
+        # numpy on the tensors' shared memory: these are many small gathers and scatters, about
+        # twice as fast as the same torch ops on one thread
+        all_ids, all_counts, all_overflow = self.ids.numpy(), self.counts.numpy(), self.overflow.numpy()
+        rows, instance_ids = rows.numpy(), instance_ids.numpy()
+        ids, counts, overflow = all_ids[rows], all_counts[rows], all_overflow[rows]
+        before = _argmax(ids, counts)
+        match = ids == instance_ids[:, None]  # at most one slot per row: a voxel's slot ids are distinct
+        has = match.any(axis=1)
         counts[match] += 1
         empty = ids < 0
-        to_empty = ~has & empty.any(dim=1)
-        first_empty = torch.argmax(empty.long(), dim=1)
-        r = torch.nonzero(to_empty).squeeze(1)
-        ids[r, first_empty[r]] = instance_ids[r]
-        counts[r, first_empty[r]] = 1
+        to_empty = ~has & empty.any(axis=1)
+        r = np.flatnonzero(to_empty)
+        first_empty = np.argmax(empty[r], axis=1)
+        ids[r, first_empty], counts[r, first_empty] = instance_ids[r], 1
         full = ~has & ~to_empty
-        weakest_count, weakest = counts.min(dim=1)
+        weakest = np.argmin(counts, axis=1)
+        weakest_count = counts[np.arange(len(rows)), weakest]
         replace = full & (weakest_count <= 1)
-        r = torch.nonzero(replace).squeeze(1)
-        overflow = self.overflow[rows]
-        overflow[r] += counts[r, weakest[r]]
-        ids[r, weakest[r]] = instance_ids[r]
-        counts[r, weakest[r]] = 1
+        r = np.flatnonzero(replace)
+        overflow[r] += weakest_count[r]
+        ids[r, weakest[r]], counts[r, weakest[r]] = instance_ids[r], 1
         overflow[full & ~replace] += 1
-        self.ids[rows], self.counts[rows], self.overflow[rows] = ids, counts, overflow
-        self._update_sizes(before, self._argmax(ids, counts), int(instance_ids.max()))
+        all_ids[rows], all_counts[rows], all_overflow[rows] = ids, counts, overflow
+        self._update_sizes(before, _argmax(ids, counts), int(instance_ids.max()))
 
-    @staticmethod
-    def _argmax(ids: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
-        """argmax_γ α^j of voxels' slots [N, S] (-1 where the voxel has no slot count)."""
-        best_count, slot = counts.max(dim=1)
-        best = ids.gather(1, slot[:, None]).squeeze(1)
-        return torch.where(best_count > 0, best, torch.full_like(best, -1))
-
-    def _update_sizes(self, before: torch.Tensor, after: torch.Tensor, instance_id: int) -> None:
+    def _update_sizes(self, before: np.ndarray, after: np.ndarray, instance_id: int) -> None:
         top = int(max(instance_id, int(after.max()) if len(after) else 0))
         if len(self.sizes) <= top:
             self.sizes = torch.cat([self.sizes, torch.zeros(top + 1 - len(self.sizes), dtype=torch.long)])
         n = len(self.sizes)
-        self.sizes -= torch.bincount(before[before >= 0], minlength=n)
-        self.sizes += torch.bincount(after[after >= 0], minlength=n)
+        sizes = self.sizes.numpy()
+        sizes -= np.bincount(before[before >= 0], minlength=n)
+        sizes += np.bincount(after[after >= 0], minlength=n)
 
     def theta(self, keys: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Slot ids int64 [N, S] (-1 empty) and θ float64 [N, S] of voxel keys (unknown voxels: empty)."""
@@ -166,3 +162,10 @@ class InstanceVoxelMap:
             "slot_counts": self.counts.numpy(),
             "overflow_counts": self.overflow.numpy(),
         }
+
+
+def _argmax(ids: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """argmax_γ α^j of voxels' slots [N, S] (-1 where the voxel has no slot count)."""
+    slot = np.argmax(counts, axis=1)
+    rows = np.arange(len(ids))
+    return np.where(counts[rows, slot] > 0, ids[rows, slot], -1)

@@ -1,10 +1,10 @@
-// cpu_kernel rasterizer: tile binning and alpha compositing of projected 3D Gaussians on the CPU,
-// forward and backward, with the exact rules of the torch reference (see
-// omnimap_core/interfaces/rasterizer.py). The projection stays in torch; this file sees only its
-// outputs. Plain C++ with an extern "C" interface called through ctypes: without torch headers
+// cpu_kernel rasterizer: EWA projection, tile binning and alpha compositing of 3D Gaussians on the
+// CPU, forward and backward, with the exact rules of the torch reference (see
+// omnimap_core/interfaces/rasterizer.py and omnimap_core/gaussians/projection.py); colours and
+// opacities come from torch. Plain C++ with an extern "C" interface called through ctypes: without torch headers
 // it compiles in about a second instead of most of a minute.
 //
-// Parallelism: OpenMP over tiles (binning: over tile rows). Inside a tile the innermost loop runs
+// Parallelism: OpenMP over tiles (binning: over tile rows; projection: over Gaussians). Inside a tile the innermost loop runs
 // over one row of the tile's pixels for one Gaussian at a time, so that it vectorises; every
 // per-pixel decision is a select, not a branch.
 //
@@ -413,6 +413,163 @@ void omnimap_backward(int64_t n, const float* means2d, const float* conics, cons
     grad_colors[3 * g + 1] = sum[7];
     grad_colors[3 * g + 2] = sum[8];
     grad_depths[g] = sum[9];
+  }
+}
+
+}  // extern "C"
+
+namespace {
+
+// ---- Projection (EWA, as omnimap_core/gaussians/projection.py) ----------------------------------
+// camera: R_cw (row-major 3x3), t_cw, fx, fy, cx, cy, near, lim_x, lim_y (the Jacobian's clamp of
+// x/z and y/z), width, height. Same expressions, in the same order, as the torch projection; the
+// colours and opacities stay in torch (elementwise, cheap there).
+struct Camera {
+  float R[9], t[3], fx, fy, cx, cy, near_plane, lim_x, lim_y;
+  int width, height;
+};
+
+inline float clampf(float x, float lo, float hi) { return x < lo ? lo : (x > hi ? hi : x); }
+
+// rotation of the normalised (w, x, y, z) quaternion, row-major
+inline void quat_rotation(const float* q, float* R, float* qn) {
+  const float norm = std::max(std::sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]), 1e-12f);
+  const float w = q[0] / norm, x = q[1] / norm, y = q[2] / norm, z = q[3] / norm;
+  qn[0] = w, qn[1] = x, qn[2] = y, qn[3] = z;
+  R[0] = 1 - 2 * (y * y + z * z), R[1] = 2 * (x * y - w * z), R[2] = 2 * (x * z + w * y);
+  R[3] = 2 * (x * y + w * z), R[4] = 1 - 2 * (x * x + z * z), R[5] = 2 * (y * z - w * x);
+  R[6] = 2 * (x * z - w * y), R[7] = 2 * (y * z + w * x), R[8] = 1 - 2 * (x * x + y * y);
+}
+
+// The per-Gaussian intermediates the backward needs again (recomputed there, not stored).
+struct Projection {
+  float p[3], zz, xz, yz, tx, ty, J[4];  // J: fx/zz, -fx tx/zz, fy/zz, -fy ty/zz
+  float JW[6], M[9], Rq[9], qn[4], s[3], A[6], a, b, c, det;
+  bool in_front;
+};
+
+inline void project_one(const Camera& cam, const float* m, const float* q, const float* log_s, Projection& P) {
+  for (int r = 0; r < 3; ++r) P.p[r] = cam.R[3 * r] * m[0] + cam.R[3 * r + 1] * m[1] + cam.R[3 * r + 2] * m[2] + cam.t[r];
+  P.in_front = P.p[2] > cam.near_plane;
+  P.zz = P.in_front ? P.p[2] : 1.0f;
+  P.xz = P.p[0] / P.zz, P.yz = P.p[1] / P.zz;
+  P.tx = clampf(P.xz, -cam.lim_x, cam.lim_x), P.ty = clampf(P.yz, -cam.lim_y, cam.lim_y);
+  P.J[0] = cam.fx / P.zz, P.J[1] = -cam.fx * P.tx / P.zz, P.J[2] = cam.fy / P.zz, P.J[3] = -cam.fy * P.ty / P.zz;
+  for (int k = 0; k < 3; ++k) {  // JW = J R_cw, J = [[J0, 0, J1], [0, J2, J3]]
+    P.JW[k] = P.J[0] * cam.R[k] + P.J[1] * cam.R[6 + k];
+    P.JW[3 + k] = P.J[2] * cam.R[3 + k] + P.J[3] * cam.R[6 + k];
+  }
+  quat_rotation(q, P.Rq, P.qn);
+  for (int k = 0; k < 3; ++k) P.s[k] = std::exp(log_s[k]);
+  for (int r = 0; r < 3; ++r)
+    for (int k = 0; k < 3; ++k) P.M[3 * r + k] = P.Rq[3 * r + k] * P.s[k];
+  for (int r = 0; r < 2; ++r)
+    for (int k = 0; k < 3; ++k)
+      P.A[3 * r + k] = P.JW[3 * r] * P.M[k] + P.JW[3 * r + 1] * P.M[3 + k] + P.JW[3 * r + 2] * P.M[6 + k];
+  P.a = P.A[0] * P.A[0] + P.A[1] * P.A[1] + P.A[2] * P.A[2] + 0.3f;
+  P.b = P.A[0] * P.A[3] + P.A[1] * P.A[4] + P.A[2] * P.A[5];
+  P.c = P.A[3] * P.A[3] + P.A[4] * P.A[4] + P.A[5] * P.A[5] + 0.3f;
+  P.det = P.a * P.c - P.b * P.b;
+}
+
+}  // namespace
+
+extern "C" {
+
+// Forward: means2d [N, 2], depths [N], conics [N, 3], radii [N] (0 = culled) of N Gaussians.
+void omnimap_project_forward(int64_t n, const float* means, const float* quats, const float* log_scales,
+                             const float* opacities, const float* camera, int width, int height, int threads,
+                             float* means2d, float* depths, float* conics, int32_t* radii) {
+  Camera cam;
+  std::memcpy(&cam, camera, 19 * sizeof(float));
+  cam.width = width, cam.height = height;
+#pragma omp parallel for num_threads(threads) schedule(static)
+  for (int64_t g = 0; g < n; ++g) {
+    Projection P;
+    project_one(cam, means + 3 * g, quats + 4 * g, log_scales + 3 * g, P);
+    const float u = cam.fx * P.xz + cam.cx, v = cam.fy * P.yz + cam.cy;
+    means2d[2 * g] = u, means2d[2 * g + 1] = v;
+    depths[g] = P.p[2];
+    conics[3 * g] = P.c / P.det, conics[3 * g + 1] = -P.b / P.det, conics[3 * g + 2] = P.a / P.det;
+    const float o = opacities[g];
+    const float extent = std::sqrt(2.0f * std::log(std::max(255.0f * o, 1.0f)));
+    const float mid = 0.5f * (P.a + P.c);
+    const float lambda_max = mid + std::sqrt(std::max(mid * mid - P.det, 0.0f));
+    const float radius = std::ceil(extent * std::sqrt(lambda_max));
+    bool visible = P.in_front && o >= kAlphaThreshold && radius > 0;
+    visible = visible && u + radius >= 0 && u - radius <= width - 1 && v + radius >= 0 && v - radius <= height - 1;
+    radii[g] = visible ? static_cast<int32_t>(std::min(radius, 1073741824.0f)) : 0;
+  }
+}
+
+// Backward: gradients of means [N, 3], quats [N, 4], log_scales [N, 3] from those of means2d,
+// depths and conics. Culled Gaussians (radius 0) get the incoming gradients' image, which the
+// compositor leaves at 0 for them.
+void omnimap_project_backward(int64_t n, const float* means, const float* quats, const float* log_scales,
+                              const float* camera, int threads, const float* grad_means2d,
+                              const float* grad_depths, const float* grad_conics, float* grad_means,
+                              float* grad_quats, float* grad_log_scales) {
+  Camera cam;
+  std::memcpy(&cam, camera, 19 * sizeof(float));
+#pragma omp parallel for num_threads(threads) schedule(static)
+  for (int64_t g = 0; g < n; ++g) {
+    Projection P;
+    project_one(cam, means + 3 * g, quats + 4 * g, log_scales + 3 * g, P);
+    const float gu = grad_means2d[2 * g], gv = grad_means2d[2 * g + 1];
+    const float g0 = grad_conics[3 * g], g1 = grad_conics[3 * g + 1], g2 = grad_conics[3 * g + 2];
+    // conic = (c, -b, a) / det, det = a c - b^2
+    const float a = P.a, b = P.b, c = P.c, inv = 1.0f / P.det, inv2 = inv * inv;
+    const float ga = -c * c * inv2 * g0 + b * c * inv2 * g1 - b * b * inv2 * g2;
+    const float gb = 2 * b * c * inv2 * g0 + (-inv - 2 * b * b * inv2) * g1 + 2 * a * b * inv2 * g2;
+    const float gc = -b * b * inv2 * g0 + a * b * inv2 * g1 - a * a * inv2 * g2;
+    float gA[6];
+    for (int k = 0; k < 3; ++k) {
+      gA[k] = 2 * ga * P.A[k] + gb * P.A[3 + k];
+      gA[3 + k] = 2 * gc * P.A[3 + k] + gb * P.A[k];
+    }
+    // A = JW M: dJW = dA M^T, dM = JW^T dA
+    float gJW[6], gM[9];
+    for (int r = 0; r < 2; ++r)
+      for (int k = 0; k < 3; ++k)
+        gJW[3 * r + k] = gA[3 * r] * P.M[3 * k] + gA[3 * r + 1] * P.M[3 * k + 1] + gA[3 * r + 2] * P.M[3 * k + 2];
+    for (int r = 0; r < 3; ++r)
+      for (int k = 0; k < 3; ++k) gM[3 * r + k] = P.JW[r] * gA[k] + P.JW[3 + r] * gA[3 + k];
+    // M = Rq diag(s), s = exp(log_s)
+    float gR[9];
+    for (int k = 0; k < 3; ++k) {
+      float gs = 0.0f;
+      for (int r = 0; r < 3; ++r) {
+        gR[3 * r + k] = gM[3 * r + k] * P.s[k];
+        gs += gM[3 * r + k] * P.Rq[3 * r + k];
+      }
+      grad_log_scales[3 * g + k] = gs * P.s[k];
+    }
+    const float w = P.qn[0], x = P.qn[1], y = P.qn[2], z = P.qn[3];
+    float gq[4];
+    gq[0] = 2 * (-z * gR[1] + y * gR[2] + z * gR[3] - x * gR[5] - y * gR[6] + x * gR[7]);
+    gq[1] = 2 * (y * gR[1] + z * gR[2] + y * gR[3] - 2 * x * gR[4] - w * gR[5] + z * gR[6] + w * gR[7] - 2 * x * gR[8]);
+    gq[2] = 2 * (-2 * y * gR[0] + x * gR[1] + w * gR[2] + x * gR[3] + z * gR[5] - w * gR[6] + z * gR[7] - 2 * y * gR[8]);
+    gq[3] = 2 * (-2 * z * gR[0] - w * gR[1] + x * gR[2] + w * gR[3] - 2 * z * gR[4] + y * gR[5] + x * gR[6] + y * gR[7]);
+    // through the normalisation qn = q / |q|
+    const float* q = quats + 4 * g;
+    const float norm = std::max(std::sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]), 1e-12f);
+    const float dot = w * gq[0] + x * gq[1] + y * gq[2] + z * gq[3];
+    for (int k = 0; k < 4; ++k) grad_quats[4 * g + k] = (gq[k] - P.qn[k] * dot) / norm;
+    // JW = J R_cw -> dJ; J = (fx/zz, -fx tx/zz, fy/zz, -fy ty/zz)
+    const float gJ0 = gJW[0] * cam.R[0] + gJW[1] * cam.R[1] + gJW[2] * cam.R[2];
+    const float gJ1 = gJW[0] * cam.R[6] + gJW[1] * cam.R[7] + gJW[2] * cam.R[8];
+    const float gJ2 = gJW[3] * cam.R[3] + gJW[4] * cam.R[4] + gJW[5] * cam.R[5];
+    const float gJ3 = gJW[3] * cam.R[6] + gJW[4] * cam.R[7] + gJW[5] * cam.R[8];
+    const float zz = P.zz, inv_z = 1.0f / zz, inv_z2 = inv_z * inv_z;
+    float gzz = -cam.fx * inv_z2 * gJ0 + cam.fx * P.tx * inv_z2 * gJ1 - cam.fy * inv_z2 * gJ2 + cam.fy * P.ty * inv_z2 * gJ3;
+    const float gtx = -cam.fx * inv_z * gJ1, gty = -cam.fy * inv_z * gJ3;
+    const bool x_inside = P.xz >= -cam.lim_x && P.xz <= cam.lim_x, y_inside = P.yz >= -cam.lim_y && P.yz <= cam.lim_y;
+    const float gxz = cam.fx * gu + (x_inside ? gtx : 0.0f), gyz = cam.fy * gv + (y_inside ? gty : 0.0f);
+    float gp[3];
+    gp[0] = gxz * inv_z, gp[1] = gyz * inv_z;
+    gzz += -P.p[0] * inv_z2 * gxz - P.p[1] * inv_z2 * gyz;
+    gp[2] = grad_depths[g] + (P.in_front ? gzz : 0.0f);
+    for (int k = 0; k < 3; ++k) grad_means[3 * g + k] = cam.R[k] * gp[0] + cam.R[3 + k] * gp[1] + cam.R[6 + k] * gp[2];
   }
 }
 

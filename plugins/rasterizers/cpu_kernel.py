@@ -1,10 +1,13 @@
-"""``cpu_kernel`` rasterizer: the torch reference's binning and compositing compiled for the CPU.
+"""``cpu_kernel`` rasterizer: the torch reference's projection, binning and compositing compiled for the CPU.
 
-Same outputs as the ``torch`` plugin (within float rounding; tested against it): the projection
-is the shared torch :func:`~omnimap_core.gaussians.projection.project_gaussians`, so torch
-autograd carries the gradients on to the Gaussian parameters; tile binning, front-to-back
-compositing and its backward are C++ (``cpu_kernel.cpp``), multi-threaded with OpenMP and
-vectorised over each tile row's pixels.
+Same outputs as the ``torch`` plugin (within float rounding; tested against it). C++
+(``cpu_kernel.cpp``), multi-threaded with OpenMP: the geometric half of the projection (centres,
+EWA conics, radii; forward and backward, the same expressions as the shared torch
+:func:`~omnimap_core.gaussians.projection.project_gaussians`), tile binning, and front-to-back
+compositing and its backward, vectorised over each tile row's pixels. Opacities and SH colours
+stay in torch (:func:`~omnimap_core.gaussians.projection.appearance`), whose autograd carries
+all gradients on to the Gaussian parameters. Measured here, the torch projection was half the
+kernel's time at 100k Gaussians and 160x120 (benchmarks/RESULTS.md).
 
 The C++ is compiled on first use with ``torch.utils.cpp_extension.load`` (needs a C++ compiler
 and ninja) into ``${XDG_CACHE_HOME:-~/.cache}/omnimap/torch_extensions/<torch>-<hash>``, the
@@ -31,7 +34,7 @@ import torch
 from torch.utils import cpp_extension
 
 from omnimap_core.gaussians.normals import normals_from_depth
-from omnimap_core.gaussians.projection import project_gaussians
+from omnimap_core.gaussians.projection import FOV_CLAMP, ProjectedGaussians, appearance
 from omnimap_core.hookspecs import hookimpl
 from omnimap_core.interfaces import Gaussians, Rasterizer, RenderCamera, RenderOutput
 from omnimap_core.registry import PluginSpec
@@ -53,6 +56,8 @@ SIGNATURES = {
                                _f32, _f32, _f32, _i32, _i32]),
     "omnimap_backward": (None, [_long, _f32, _f32, _f32, _f32, _f32, _i32, _i64, _i32, _int, _int, _int, _int,
                                 _f32, _i32, _f32, _f32, _f32, _f32, _f32, _f32, _f32, _f32]),
+    "omnimap_project_forward": (None, [_long, _f32, _f32, _f32, _f32, _f32, _int, _int, _int, _f32, _f32, _f32, _i32]),
+    "omnimap_project_backward": (None, [_long, _f32, _f32, _f32, _f32, _int, _f32, _f32, _f32, _f32, _f32, _f32]),
 }
 
 
@@ -124,6 +129,58 @@ def _ptr(tensor: torch.Tensor) -> int:
     return tensor.data_ptr()
 
 
+def _camera_parameters(camera: RenderCamera) -> torch.Tensor:
+    """float32 [19]: R_cw (row-major), t_cw, fx, fy, cx, cy, near, and the Jacobian's x/z, y/z clamps,
+    as the C++ projection reads them (the same quantities as :func:`project_gaussians`)."""
+    T_cam_world = torch.linalg.inv(camera.T_world_cam).to(torch.float32)
+    K = camera.K.to(torch.float32)
+    fx, fy = float(K[0, 0]), float(K[1, 1])
+    scalars = [fx, fy, float(K[0, 2]), float(K[1, 2]), float(camera.near),
+               FOV_CLAMP * 0.5 * camera.width / fx, FOV_CLAMP * 0.5 * camera.height / fy]
+    return torch.cat([T_cam_world[:3, :3].reshape(-1), T_cam_world[:3, 3], torch.tensor(scalars, dtype=torch.float32)])
+
+
+class _Project(torch.autograd.Function):
+    """(means2d [N, 2], depths [N], conics [N, 3], radii int32 [N]) of the Gaussians, as
+    :func:`project_gaussians` computes them; differentiable in means, quats and log_scales."""
+
+    @staticmethod
+    def forward(ctx, means, quats, log_scales, opacities, camera_parameters, width, height, threads):
+        library = _library()[0]
+        means, quats, log_scales, opacities = (t.detach().contiguous() for t in (means, quats, log_scales, opacities))
+        n = len(means)
+        means2d, depths, conics = torch.empty((n, 2)), torch.empty(n), torch.empty((n, 3))
+        radii = torch.empty(n, dtype=torch.int32)
+        library.omnimap_project_forward(n, _ptr(means), _ptr(quats), _ptr(log_scales), _ptr(opacities),
+                                        _ptr(camera_parameters), width, height, threads,
+                                        _ptr(means2d), _ptr(depths), _ptr(conics), _ptr(radii))
+        ctx.save_for_backward(means, quats, log_scales, camera_parameters)
+        ctx.threads = threads
+        ctx.mark_non_differentiable(radii)
+        return means2d, depths, conics, radii
+
+    @staticmethod
+    def backward(ctx, grad_means2d, grad_depths, grad_conics, _grad_radii):
+        library = _library()[0]
+        means, quats, log_scales, camera_parameters = ctx.saved_tensors
+        n = len(means)
+        incoming = [torch.zeros(shape) if g is None else g.contiguous().float()
+                    for g, shape in ((grad_means2d, (n, 2)), (grad_depths, (n,)), (grad_conics, (n, 3)))]
+        grads = [torch.empty_like(t) for t in (means, quats, log_scales)]
+        library.omnimap_project_backward(n, _ptr(means), _ptr(quats), _ptr(log_scales), _ptr(camera_parameters),
+                                         ctx.threads, *(_ptr(g) for g in incoming), *(_ptr(g) for g in grads))
+        return (*grads, None, None, None, None, None)
+
+
+def project_gaussians_compiled(gaussians: Gaussians, camera: RenderCamera, threads: int) -> ProjectedGaussians:
+    """:func:`project_gaussians` with its geometric part (centres, EWA conics, radii) in C++."""
+    opacities, colors = appearance(gaussians, camera)
+    means2d, depths, conics, radii = _Project.apply(gaussians.means, gaussians.quats, gaussians.log_scales,
+                                                    opacities, _camera_parameters(camera), camera.width,
+                                                    camera.height, threads)
+    return ProjectedGaussians(means2d, depths, conics, opacities, colors, radii)
+
+
 class _Composite(torch.autograd.Function):
     """(rgb Σ w c [H, W, 3], depth Σ w z [H, W], final T [H, W], best Gaussian [H, W] int64 or -1)
     of the projected Gaussians; differentiable in means2d, conics, opacities, colors, depths."""
@@ -183,7 +240,7 @@ class CpuKernelRasterizer(Rasterizer):
             raise ValueError("the cpu_kernel rasterizer renders float32 CPU tensors only")
         threads = self.config.threads or torch.get_num_threads()
         width, height = camera.width, camera.height
-        projected = project_gaussians(gaussians, camera)
+        projected = project_gaussians_compiled(gaussians, camera, threads)
         rgb, depth, T, best = _Composite.apply(projected.means2d, projected.conics, projected.opacities,
                                                projected.colors, projected.depths, projected.radii,
                                                width, height, self.config.tile_size, threads)

@@ -1,0 +1,51 @@
+"""Process-wide runtime settings."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from omnimap_core.runtime import retain_freed_memory
+
+# Frame-sized temporaries, as the per-frame numpy code makes them; prints the page faults they cause.
+WORKLOAD = """
+import resource, sys
+import numpy as np
+from omnimap_core.runtime import retain_freed_memory
+print(retain_freed_memory(int(sys.argv[1])), file=sys.stderr)
+depth = np.random.default_rng(0).random(240 * 320).astype(np.float32)
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(50):
+    a = depth * 2.0
+    b = np.sqrt(a) + depth
+    c = np.flatnonzero(b > 1)
+    d = np.sort(b.astype(np.float64))
+    del a, b, c, d
+print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+def page_faults(megabytes: int) -> int:
+    result = subprocess.run([sys.executable, "-c", WORKLOAD, str(megabytes)], capture_output=True, text=True, check=True)
+    return int(result.stdout.strip())
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="mallopt is glibc's")
+def test_retained_memory_is_reused_instead_of_page_faulting_anew():
+    default, retained = page_faults(0), page_faults(64)
+    assert default > 5000  # ~400 fresh pages per iteration with glibc's defaults
+    assert retained < default / 5
+
+
+def test_zero_keeps_the_defaults():
+    assert retain_freed_memory(0) is False
+
+
+def test_negative_retention_is_a_config_error(compose_config, registry):
+    from omnimap_core.errors import ConfigError
+    from omnimap_core.pipeline import MappingPipeline
+
+    with pytest.raises(ConfigError, match="mapping.retain_freed_memory_mb: must be >= 0"):
+        MappingPipeline(compose_config(["experiment=tiny", "mapping.retain_freed_memory_mb=-1"]), registry)
