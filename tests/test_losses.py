@@ -112,3 +112,20 @@ def test_ssim_window_shrinks_for_small_images_and_refuses_tiny_ones():
     assert float(ssim_rgb(image, 0.5 * image)) < 1.0
     with pytest.raises(ValueError, match="at least 3x3"):
         ssim_rgb(torch.rand(2, 9, 3), torch.rand(2, 9, 3))
+
+
+def test_normal_gradients_match_float64_and_stay_finite_at_holes():
+    """Rendered depth with holes (no Gaussian hit: depth 0, normal 0) gives finite gradients,
+    equal to float64 autograd of the same function."""
+    gen = torch.Generator().manual_seed(0)
+    K = torch.tensor([[30.0, 0, 15.5], [0, 30.0, 11.5], [0, 0, 1]], dtype=torch.float64)
+    depth = 1.5 + torch.rand(24, 32, generator=gen)
+    depth[5:9, 5:9] = 0.0
+    weights = torch.randn(24, 32, 3, generator=gen, dtype=torch.float64)
+    grads = []
+    for dtype in (torch.float32, torch.float64):
+        d = depth.to(dtype).clone().requires_grad_(True)
+        (normals_from_depth(d, K) * weights.to(dtype)).sum().backward()
+        grads.append(d.grad.double())
+    assert torch.isfinite(grads[0]).all()
+    assert ((grads[0] - grads[1]).norm() / grads[1].norm()).item() < 1e-5

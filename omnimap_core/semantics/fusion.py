@@ -142,11 +142,10 @@ class InstanceFusion:
         for axis in range(3):  # elementwise: a [N, 3] @ [3, 3] product is slower at this size
             points[:, axis] = depth * (T[axis, 0] * rx + T[axis, 1] * ry + T[axis, 2]) + T[axis, 3]
         keys = volume.point_keys(points)
-        if not valid.any():
-            return np.full(len(depth), -1, np.int64), np.zeros(3, np.int64), np.ones(3, np.int64)
+        # the box of all pixels' keys (those without depth sit at the camera centre): it holds the valid ones
         columns = [np.ascontiguousarray(keys[:, axis]) for axis in range(3)]
-        low = np.array([c[valid].min() for c in columns])
-        extent = np.array([c[valid].max() for c in columns]) - low + 1
+        low = np.array([c.min() for c in columns])
+        extent = np.array([c.max() for c in columns]) - low + 1
         linear = ((columns[0] - low[0]) * extent[1] + columns[1] - low[1]) * extent[2] + columns[2] - low[2]
         return np.where(valid, linear, -1), low, extent
 

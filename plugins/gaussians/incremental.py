@@ -24,6 +24,7 @@ from typing import List
 
 import numpy as np
 import torch
+from torch.profiler import record_function
 
 from omnimap_core.gaussians.keyframes import KeyframeSelector
 from omnimap_core.gaussians.losses import LossWeights, mapping_loss
@@ -126,11 +127,12 @@ class IncrementalGaussians(GaussianOptimizer):
 
     # --- GaussianOptimizer ----------------------------------------------------------------
     def step(self, frame: Frame, update: VoxelUpdate, volume: VolumetricBackend) -> None:
-        view = self._training_view(frame)
-        decision = self.keyframer.observe(frame.index, torch.from_numpy(self._observed_keys(frame, volume)))
-        first_frame = len(self.views) == 0 and decision.reason == "first"
-        self._add_gaussians(update.new_voxel_keys, volume,
-                            self.config.init_scale_first if first_frame else self.config.init_scale)
+        with record_function("gaussians.keyframes_and_insertion"):
+            view = self._training_view(frame)
+            decision = self.keyframer.observe(frame.index, torch.from_numpy(self._observed_keys(frame, volume)))
+            first_frame = len(self.views) == 0 and decision.reason == "first"
+            self._add_gaussians(update.new_voxel_keys, volume,
+                                self.config.init_scale_first if first_frame else self.config.init_scale)
         if decision.is_keyframe:
             self.views[frame.index] = view
             if self.config.prune_opacity > 0:
@@ -246,18 +248,23 @@ class IncrementalGaussians(GaussianOptimizer):
         self._camera_groups(views)
         totals: dict[str, float] = {}
         for view in views:  # backward per view: the sum's gradient without holding every graph
-            render = self.rasterizer.render(self._as_gaussians(self.params), view.camera, self.background)
-            sensor_rgb = self.camera.apply(render.rgb, view.frame_index)
-            loss, parts = mapping_loss(sensor_rgb, render.depth, render.normals, view.rgb, view.depth, view.normals,
-                                       self.loss_weights)
-            loss.backward()
+            with record_function("gaussians.render"):
+                render = self.rasterizer.render(self._as_gaussians(self.params), view.camera, self.background)
+            with record_function("gaussians.camera_model"):
+                sensor_rgb = self.camera.apply(render.rgb, view.frame_index)
+            with record_function("gaussians.loss"):
+                loss, parts = mapping_loss(sensor_rgb, render.depth, render.normals, view.rgb, view.depth, view.normals,
+                                           self.loss_weights)
+            with record_function("gaussians.backward"):
+                loss.backward()
             for k, v in parts.items():
                 totals[k] = totals.get(k, 0.0) + v / len(views)
-        self.optimizer.step()
-        self.optimizer.zero_grad(set_to_none=True)
-        if self.camera_optimizer is not None:
-            self.camera_optimizer.step()
-            self.camera_optimizer.zero_grad(set_to_none=True)
+        with record_function("gaussians.adam"):
+            self.optimizer.step()
+            self.optimizer.zero_grad(set_to_none=True)
+            if self.camera_optimizer is not None:
+                self.camera_optimizer.step()
+                self.camera_optimizer.zero_grad(set_to_none=True)
         if log.isEnabledFor(logging.DEBUG):
             log.debug("%d views: %s", len(views), ", ".join(f"{k} {v:.4f}" for k, v in totals.items()))
 
