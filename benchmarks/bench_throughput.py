@@ -91,7 +91,7 @@ def profile_table(profiler, frames: int) -> list[str]:
     total = sum(e.cpu_time_total for e in events if e.key == "gaussians.keyframes_and_insertion") + \
         sum(e.cpu_time_total for e in events if e.key in ("gaussians.render", "gaussians.camera_model", "gaussians.loss",
                                                           "gaussians.backward", "gaussians.adam"))
-    lines = [f"| scope / autograd node | ms per frame | share of the Gaussian stage |", "|---|---|---|"]
+    lines = ["| scope / autograd node | ms per frame | share of the Gaussian stage |", "|---|---|---|"]
     scopes = [e for e in events if e.key.startswith("gaussians.")]
     for e in sorted(scopes, key=lambda e: -e.cpu_time_total):
         lines.append(f"| `{e.key}` | {e.cpu_time_total / 1e3 / frames:.1f} | {100 * e.cpu_time_total / total:.0f} % |")
@@ -128,18 +128,19 @@ def main() -> None:
 
     gaussian_s = timings["per_frame"]["gaussians"]["per_frame_s"]
     bins = max(1, args.frames // 10)
-    lines += ["**Time per frame against frame index** (Gaussian stage; ms per view per 10k Gaussians shows that the "
-              "cost follows the Gaussian count):", "",
-              "| frames | Gaussian stage (ms / frame) | Gaussians (end of bin) | keyframes (end of bin) | ms per view per 10k Gaussians |",
-              "|---|---|---|---|---|"]
+    lines += ["**Time per frame against frame index** (Gaussian stage; a frame trains on itself and up to 19 "
+              "keyframes, so the time per frame grows until 19 keyframes exist, then stays flat):", "",
+              "| frames | Gaussian stage (ms / frame) | views per frame | ms per view | Gaussians (end of bin) | keyframes (end of bin) |",
+              "|---|---|---|---|---|---|"]
     for start in range(1, args.frames, bins):
         frames = [i for i in range(start, min(start + bins, args.frames)) if i not in profiled]
         if not frames:
             continue
         ms = 1e3 * statistics.mean(gaussian_s[i] for i in frames)
         count = counts[frames[-1]]
-        per_view = statistics.mean(1e3 * gaussian_s[i] / recorder.views[i] / (counts[i] / 1e4) for i in frames)
-        lines.append(f"| {start}-{frames[-1]} | {ms:.0f} | {count} | {recorder.keyframes[frames[-1]]} | {per_view:.1f} |")
+        per_view = statistics.mean(1e3 * gaussian_s[i] / recorder.views[i] for i in frames)
+        views = statistics.mean(recorder.views[i] for i in frames)
+        lines.append(f"| {start}-{frames[-1]} | {ms:.0f} | {views:.1f} | {per_view:.1f} | {count} | {recorder.keyframes[frames[-1]]} |")
     lines += ["", f"**Where the Gaussian stage's time goes** (torch.profiler over frames {profiled.start}-{profiled.stop - 1}, "
               f"{counts[profiled.start]} Gaussians, 20 views a frame; profiler overhead included, nested rows overlap):", "",
               *profile_table(recorder.profiler, len(profiled)), ""]

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from omnimap_core.interfaces import InstanceMask
+from omnimap_core.keytable import pack_keys
 from omnimap_core.semantics.codebook import Codebook
 from omnimap_core.semantics.equations import (
     association_score,
@@ -16,7 +17,6 @@ from omnimap_core.semantics.equations import (
     geometric_similarity,
     visibility_ratio,
 )
-from omnimap_core.keytable import pack_keys
 from omnimap_core.semantics.fusion import FusionConfig, InstanceFusion
 from omnimap_core.semantics.instance_voxels import InstanceVoxelMap
 
