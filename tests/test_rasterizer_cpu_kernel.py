@@ -12,6 +12,7 @@ from omnimap_plugins.rasterizers import cpu_kernel
 from omnimap_plugins.rasterizers.cpu_kernel import CpuKernelRasterizer, CpuKernelRasterizerConfig
 from omnimap_plugins.rasterizers.torch_reference import TorchRasterizer
 
+from omnimap_core import native
 from omnimap_core.gaussians.projection import project_gaussians
 from omnimap_core.gaussians.rasterizers import build_rasterizer
 from omnimap_core.interfaces import RenderCamera
@@ -138,7 +139,7 @@ def test_auto_falls_back_to_torch_when_the_build_fails(monkeypatch, caplog):
                            "cpu_kernel.cpp:3:10: fatal error: omp.h: No such file or directory\n"
                            "compilation terminated.\nninja: build stopped: subcommand failed.")
 
-    monkeypatch.setattr(cpu_kernel.cpp_extension, "load", failing_load)
+    monkeypatch.setattr(native.cpp_extension, "load", failing_load)
     cpu_kernel._library.cache_clear()
     try:
         with caplog.at_level(logging.INFO):

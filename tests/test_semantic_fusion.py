@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import pytest
 import torch
 
 from omnimap_core.interfaces import InstanceMask
 from omnimap_core.keytable import pack_keys
+from omnimap_core.semantics import fusion_kernel
 from omnimap_core.semantics.codebook import Codebook
 from omnimap_core.semantics.equations import (
     association_score,
@@ -21,6 +24,9 @@ from omnimap_core.semantics.fusion import FusionConfig, InstanceFusion
 from omnimap_core.semantics.instance_voxels import InstanceVoxelMap
 
 from .test_volumetric_backends import plane_frame
+
+KERNEL_REASON = fusion_kernel.library()[1]
+needs_kernel = pytest.mark.skipif(KERNEL_REASON is not None, reason=f"compiled fusion loops unavailable: {KERNEL_REASON}")
 
 
 def test_geometric_similarity_is_the_mean_theta_over_the_region():
@@ -133,10 +139,9 @@ def reference_region(frame, mask, voxel_size, sigmas=3.0, min_spread=0.05):
     return sorted(codes)
 
 
-def test_mask_regions_match_a_per_pixel_float64_reference(registry):
-    """Overlapping masks, holes in the depth and far outliers; the pose is a general rotation."""
-    volume = registry.build("volumetric", {"name": "open3d_tsdf"})
-    rng = np.random.default_rng(3)
+def noisy_frame_and_masks(seed: int):
+    """Depth with holes and far outliers, a general pose, overlapping random masks and an empty one."""
+    rng = np.random.default_rng(seed)
     frame = plane_frame()
     frame.depth[:] = rng.uniform(1.5, 2.5, frame.depth.shape).astype(np.float32)
     frame.depth[rng.random(frame.depth.shape) < 0.1] = 0.0  # no depth
@@ -146,7 +151,15 @@ def test_mask_regions_match_a_per_pixel_float64_reference(registry):
     frame.T_world_cam[:3, 3] = [0.4, -0.2, 1.0]
     masks = [rng.random(frame.depth.shape) < 0.3 for _ in range(3)] + [np.zeros(frame.depth.shape, bool)]
     masks[1][:20, :20] = masks[0][:20, :20] = True  # overlapping
-    fusion = InstanceFusion(FusionConfig(), embedding_dim=3)
+    return frame, masks
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_mask_regions_match_a_per_pixel_float64_reference(registry, compiled):
+    volume = registry.build("volumetric", {"name": "open3d_tsdf"})
+    frame, masks = noisy_frame_and_masks(3)
+    fusion = InstanceFusion(FusionConfig(compiled=compiled), embedding_dim=3)
+    assert (fusion.kernel is not None) == (compiled and KERNEL_REASON is None)
     codes, owner = fusion.mask_regions(frame, [InstanceMask(m, "x", embedding=unit([1, 0, 0])) for m in masks], volume)
     for k, mask in enumerate(masks):
         reference = reference_region(frame, mask, volume.voxel_size)
@@ -155,6 +168,50 @@ def test_mask_regions_match_a_per_pixel_float64_reference(registry):
         # float32 back-projection may round a point lying within 1e-6 of a voxel boundary the other way
         assert len(set(got) ^ set(reference)) <= max(1, len(reference) // 500), k
     assert (owner == 3).sum() == 0
+
+
+@needs_kernel
+def test_compiled_loops_equal_their_numpy_reference(registry):
+    volume = registry.build("volumetric", {"name": "open3d_tsdf"})
+    for seed in range(4):
+        frame, masks = noisy_frame_and_masks(seed)
+        instance_masks = [InstanceMask(m, "x", embedding=unit([1, 0, 0])) for m in masks]
+        compiled, reference = (InstanceFusion(FusionConfig(compiled=c), embedding_dim=3).mask_regions(frame, instance_masks, volume)
+                               for c in (True, False))
+        assert all(np.array_equal(a, b) for a, b in zip(compiled, reference))
+    # the counting update: rows repeated within a call, every slot-policy branch (slots 2 and 3)
+    g = torch.Generator().manual_seed(2)
+    for slots in (2, 3):
+        maps = [InstanceVoxelMap(slots, fusion_kernel.library()[0]), InstanceVoxelMap(slots)]
+        for _ in range(40):
+            rows = torch.randint(0, 30, (50,), generator=g)
+            ids = torch.randint(1, 7, (50,), generator=g)
+            for m in maps:
+                if len(m) < 30:
+                    m.append(torch.arange(30))
+                m.observe_rows(rows, ids)
+        (a, b) = maps
+        assert torch.equal(a.ids, b.ids) and torch.equal(a.counts, b.counts) and torch.equal(a.overflow, b.overflow)
+        assert torch.equal(a.voxels_per_instance(6), b.voxels_per_instance(6))
+        assert int(a.overflow.sum()) > 0  # the overflow branches ran
+
+
+def test_without_a_compiler_the_fusion_runs_its_numpy_reference(monkeypatch, registry, caplog):
+    monkeypatch.setenv("CXX", "no-such-compiler-omnimap")
+    fusion_kernel.library.cache_clear()
+    try:
+        with caplog.at_level(logging.WARNING):
+            fusion = InstanceFusion(FusionConfig(), embedding_dim=3)
+    finally:
+        monkeypatch.undo()
+        fusion_kernel.library.cache_clear()
+    assert fusion.kernel is None and fusion.voxels.kernel is None
+    assert "compiled loops unavailable (no C++ compiler found ('no-such-compiler-omnimap'" in caplog.text
+    volume = registry.build("volumetric", {"name": "open3d_tsdf"})
+    frame = plane_frame()
+    volume.integrate(frame)
+    (association,) = fusion.integrate(frame, [InstanceMask(np.ones((60, 80), bool), "a", embedding=unit([1, 0, 0]))], volume)
+    assert association.is_new and association.region_voxels > 0
 
 
 @pytest.mark.parametrize("strategy", ["probabilistic", "iou"])

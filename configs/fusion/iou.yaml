@@ -7,6 +7,7 @@ slots: 3                  # id slots per voxel + one overflow count (official 3 
 outlier_sigmas: 3.0       # depth outliers of a mask's back-projection, robust sigmas from the median
 outlier_min_m: 0.05
 min_region_voxels: 5
+compiled: true            # per-frame loops in C++ when a compiler is there (same results as numpy; project choice)
 instance_skip: 5          # official 20 for 2000-frame Replica; 5 for the 100-frame synthetic turn
 min_observations: 3       # official
 min_voxels: 15            # official

@@ -22,6 +22,7 @@ import torch
 from ..errors import ConfigError
 from ..interfaces import Frame, InstanceMask, VolumetricBackend
 from ..keytable import KeyTable, pack_keys
+from . import fusion_kernel
 from .codebook import Codebook
 from .equations import association_score, credibility, embedding_similarity, visibility_ratio
 from .instance_voxels import InstanceVoxelMap
@@ -45,6 +46,9 @@ class FusionConfig:
     outlier_min_m: float = 0.05
     #: masks whose region has fewer voxels are ignored
     min_region_voxels: int = 5
+    #: run the per-frame loops (mask regions, counting update) compiled when a C++ compiler is
+    #: there (fusion_kernel.py); false, or no compiler: their numpy reference, same results
+    compiled: bool = True
 
 
 @dataclass
@@ -116,7 +120,8 @@ class InstanceFusion:
         # a plain dataclass: attribute access on an OmegaConf node costs ~40 µs, ~2 ms a frame here
         self.config = FusionConfig(**{f.name: getattr(config, f.name) for f in fields(FusionConfig)})
         self.codebook = Codebook(embedding_dim)
-        self.voxels = InstanceVoxelMap(config.slots) if config.strategy == "probabilistic" else HardLabelVoxelMap()
+        self.kernel = fusion_kernel.library()[0] if self.config.compiled else None
+        self.voxels = InstanceVoxelMap(config.slots, self.kernel) if config.strategy == "probabilistic" else HardLabelVoxelMap()
         self._rays_key, self._rays = None, None
 
     # --- Eq. (pixel2voxel) ----------------------------------------------------------------
@@ -158,7 +163,18 @@ class InstanceFusion:
         ``outlier_min_m``), back-projected into voxels. Masks may overlap.
         """
         linear, low, extent = self.pixel_voxels(frame, volume)
-        depth = frame.depth.ravel()
+        box_size = int(np.prod(extent))
+        if self.kernel is not None:
+            pairs = fusion_kernel.mask_regions(self.kernel, [m.mask for m in masks], frame.depth, linear, box_size,
+                                               self.config.outlier_sigmas, self.config.outlier_min_m)
+        else:
+            pairs = self._mask_pairs(masks, frame.depth.ravel(), linear, box_size)
+        owner, voxel = np.divmod(pairs, box_size)
+        keys = np.stack(np.unravel_index(voxel, tuple(extent)), axis=1) + low
+        return pack_keys(torch.from_numpy(keys)).numpy(), owner
+
+    def _mask_pairs(self, masks: list[InstanceMask], depth: np.ndarray, linear: np.ndarray, box_size: int) -> np.ndarray:
+        """The numpy reference of fusion_kernel.mask_regions: sorted unique mask * box_size + voxel keys."""
         pixels = [np.flatnonzero(m.mask.ravel()) for m in masks]
         pixels = [p[linear[p] >= 0] for p in pixels]
         kept = []
@@ -169,20 +185,16 @@ class InstanceFusion:
                 p = p[deviation <= max(self.config.outlier_sigmas * 1.4826 * _median(deviation), self.config.outlier_min_m)]
             kept.append(p)
         owner = np.repeat(np.arange(len(masks)), [len(p) for p in kept])
-        box_size = int(np.prod(extent))
         pairs = owner * box_size + linear[np.concatenate(kept)]
-        # neighbouring pixels of a row mostly share a voxel: drop repeats before the unique (~4x fewer)
-        pairs = pairs[np.r_[True, pairs[1:] != pairs[:-1]]] if len(pairs) else pairs
-        pairs = np.sort(pairs)  # sort + neighbour test: twice as fast as np.unique's hashing here
-        owner, voxel = np.divmod(pairs[np.r_[True, pairs[1:] != pairs[:-1]]] if len(pairs) else pairs, box_size)
-        keys = np.stack(np.unravel_index(voxel, tuple(extent)), axis=1) + low
-        return pack_keys(torch.from_numpy(keys)).numpy(), owner
+        # neighbouring pixels of a row mostly share a voxel: drop repeats before sorting (~3x fewer)
+        pairs = np.sort(pairs[np.r_[True, pairs[1:] != pairs[:-1]]] if len(pairs) else pairs)
+        return pairs[np.r_[True, pairs[1:] != pairs[:-1]]] if len(pairs) else pairs
 
     # --- Algorithm 1 + Algorithm 2 --------------------------------------------------------
     def integrate(self, frame: Frame, masks: list[InstanceMask], volume: VolumetricBackend) -> list[Association]:
         """Associate all masks against M_{t-1} (batched over masks), then evolve the map."""
-        # Many small tensor ops: measured on 2 cores, 15 masks per frame take 21 ms on one torch
-        # thread and 33-60 ms on two (thread hand-off costs more than it saves at these sizes).
+        # Many small tensor ops: on 2 cores one torch thread is faster than two (the thread
+        # hand-off costs more than it saves at these sizes; benchmarks/RESULTS.md, notes).
         threads = torch.get_num_threads()
         torch.set_num_threads(1)
         try:

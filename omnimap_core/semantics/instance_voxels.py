@@ -18,14 +18,17 @@ import numpy as np
 import torch
 
 from ..keytable import KeyTable
+from . import fusion_kernel
 from .equations import geometric_similarity
 
 
 class InstanceVoxelMap:
-    def __init__(self, slots: int = 3):
+    def __init__(self, slots: int = 3, kernel=None):
+        """``kernel``: the compiled fusion loops (fusion_kernel.library()), or None for numpy."""
         if slots < 1:
             raise ValueError(f"slots must be >= 1, got {slots}")
         self.slots = slots
+        self.kernel = kernel
         self.table = KeyTable()
         self.ids = torch.full((0, slots), -1, dtype=torch.long)
         self.counts = torch.zeros((0, slots), dtype=torch.long)
@@ -65,6 +68,11 @@ class InstanceVoxelMap:
         """
         if len(rows) == 0:
             return
+        if self.kernel is not None:  # one pass in order, which the rounds below reproduce
+            self._grow_sizes(int(ids.max()))
+            fusion_kernel.observe(self.kernel, rows.numpy(), ids.numpy(), self.ids.numpy(), self.counts.numpy(),
+                                  self.overflow.numpy(), self.sizes.numpy())
+            return
         order = torch.argsort(rows, stable=True)
         rows, ids = rows[order], ids[order]
         starts = torch.ones(len(rows), dtype=torch.bool)
@@ -101,10 +109,12 @@ class InstanceVoxelMap:
         all_ids[rows], all_counts[rows], all_overflow[rows] = ids, counts, overflow
         self._update_sizes(before, _argmax(ids, counts), int(instance_ids.max()))
 
+    def _grow_sizes(self, top_id: int) -> None:
+        if len(self.sizes) <= top_id:
+            self.sizes = torch.cat([self.sizes, torch.zeros(top_id + 1 - len(self.sizes), dtype=torch.long)])
+
     def _update_sizes(self, before: np.ndarray, after: np.ndarray, instance_id: int) -> None:
-        top = int(max(instance_id, int(after.max()) if len(after) else 0))
-        if len(self.sizes) <= top:
-            self.sizes = torch.cat([self.sizes, torch.zeros(top + 1 - len(self.sizes), dtype=torch.long)])
+        self._grow_sizes(int(max(instance_id, int(after.max()) if len(after) else 0)))
         n = len(self.sizes)
         sizes = self.sizes.numpy()
         sizes -= np.bincount(before[before >= 0], minlength=n)

@@ -9,46 +9,30 @@ stay in torch (:func:`~omnimap_core.gaussians.projection.appearance`), whose aut
 all gradients on to the Gaussian parameters. Measured here, the torch projection was half the
 kernel's time at 100k Gaussians and 160x120 (benchmarks/RESULTS.md).
 
-The C++ is compiled on first use with ``torch.utils.cpp_extension.load`` (needs a C++ compiler
-and ninja) into ``${XDG_CACHE_HOME:-~/.cache}/omnimap/torch_extensions/<torch>-<hash>``, the
-hash covering the source, the flags and the CPU (it is built with ``-march=native``), so an
-edited source, another torch or another CPU rebuilds; cpp_extension's lock file there makes
-concurrent first uses safe. The source includes no torch headers (they take most of a minute to
-compile) and is called through ctypes on the tensors' memory.
+The C++ is compiled on first use (:mod:`omnimap_core.native`: a C++ compiler and ninja, cached
+per source, flags and CPU) and called through ctypes on the tensors' memory; without a compiler
+the plugin is unavailable with the reason, and ``auto`` falls back to the torch reference.
 """
 
 from __future__ import annotations
 
-import ctypes
-import functools
-import hashlib
-import logging
 import math
-import os
-import platform
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from torch.utils import cpp_extension
 
 from omnimap_core.gaussians.normals import normals_from_depth
 from omnimap_core.gaussians.projection import FOV_CLAMP, ProjectedGaussians, appearance
 from omnimap_core.hookspecs import hookimpl
 from omnimap_core.interfaces import Gaussians, Rasterizer, RenderCamera, RenderOutput
+from omnimap_core.native import INT, INT64, POINTER, cached_loader
 from omnimap_core.registry import PluginSpec
 
-log = logging.getLogger(__name__)
-
 SOURCE = Path(__file__).with_name("cpu_kernel.cpp")
-# no -ffast-math: forward and backward must round alike to take the same per-pixel decisions
-# (see the .cpp), and NaNs must compare as in the reference
-CFLAGS = ["-O3", "-march=native", "-fopenmp", "-fno-math-errno", "-fno-trapping-math", "-ffp-contract=off"]
-LDFLAGS = ["-fopenmp"]
 
-_f32, _i32, _i64 = ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p  # pointers, named for readability
-_int, _long = ctypes.c_int, ctypes.c_int64
+_f32, _i32, _i64 = POINTER, POINTER, POINTER  # pointers, named for readability
+_int, _long = INT, INT64
 SIGNATURES = {
     "omnimap_bin_prepare": (_long, [_long, _f32, _f32, _f32, _f32, _i32, _int, _int, _int, _int, _i32, _i32, _i64]),
     "omnimap_bin_fill": (None, [_long, _i32, _i32, _int, _int, _int, _i64, _i32]),
@@ -69,60 +53,8 @@ class CpuKernelRasterizerConfig:
     threads: int = 0
 
 
-def _build_directory(source: str) -> Path:
-    cpu = next((line for line in Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("model name")),
-               platform.processor()) if Path("/proc/cpuinfo").exists() else platform.processor()
-    digest = hashlib.sha256("\n".join([source, *CFLAGS, *LDFLAGS, cpu]).encode()).hexdigest()[:16]
-    cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
-    return cache / "omnimap" / "torch_extensions" / f"{torch.__version__}-{digest}"
-
-
-def _ninja_available() -> bool:
-    """Whether cpp_extension finds ninja; the pip package's binary (a dependency of omnimap) sits in
-    the environment's bin folder, which is not on PATH unless the environment is activated."""
-    if not cpp_extension.is_ninja_available():
-        try:
-            import ninja
-        except ImportError:
-            return False
-        os.environ["PATH"] = os.pathsep.join([ninja.BIN_DIR, os.environ.get("PATH", "")])
-    return cpp_extension.is_ninja_available()
-
-
-def _compiler_error(error: Exception) -> str:
-    """The first lines of the compiler's complaint inside cpp_extension's build error."""
-    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
-    errors = [line for line in lines if "error" in line.lower() and not line.startswith("Error building extension")]
-    return " | ".join((errors or lines)[:4])
-
-
-@functools.cache
-def _library() -> tuple[ctypes.CDLL | None, str | None]:
-    """(the compiled kernel, None), or (None, why it is unavailable); built at most once per process."""
-    compiler = cpp_extension.get_cxx_compiler()
-    if shutil.which(compiler) is None:
-        reason = f"no C++ compiler found ('{compiler}'; set CXX to use another)"
-    elif not _ninja_available():
-        reason = "ninja, which torch.utils.cpp_extension builds with, is not on PATH (pip install ninja)"
-    else:
-        source = SOURCE.read_text()
-        build_dir = _build_directory(source)
-        try:
-            build_dir.mkdir(parents=True, exist_ok=True)
-            path = cpp_extension.load(f"omnimap_cpu_kernel_{build_dir.name.rsplit('-', 1)[1]}", [str(SOURCE)],
-                                      extra_cflags=list(CFLAGS), extra_ldflags=list(LDFLAGS),  # (it appends to them)
-                                      build_directory=str(build_dir),
-                                      is_python_module=False)
-            library = ctypes.CDLL(path)
-        except Exception as error:  # noqa: BLE001 - any build or load failure makes it unavailable
-            reason = f"building the C++ kernel failed: {_compiler_error(error)}"
-        else:
-            for name, (restype, argtypes) in SIGNATURES.items():
-                function = getattr(library, name)
-                function.restype, function.argtypes = restype, argtypes
-            return library, None
-    log.warning("cpu_kernel rasterizer unavailable: %s", reason)
-    return None, reason
+#: () -> (the compiled kernel, None) or (None, why it is unavailable)
+_library = cached_loader("omnimap_cpu_kernel", SOURCE, SIGNATURES, "cpu_kernel rasterizer unavailable: %s")
 
 
 def _ptr(tensor: torch.Tensor) -> int:
