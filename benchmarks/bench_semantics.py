@@ -37,11 +37,14 @@ def main() -> None:
                 cost.setdefault(strategy, []).append(sample)
                 print(front_end, strategy, seed, {k: round(result.metrics["semantics"][k], 3) for k in ("mIoU", "fIoU", "mAcc", "fAcc")})
     for seed in args.seeds:  # fusion cost with many masks: every mask split in two (~15 per frame)
-        result = run_pipeline(registry, ["experiment=clean_masks", "segmenter.split_prob=1.0", f"segmenter.seed={seed}", "eval.enabled=false", "gaussians=none"])
-        t = result.timings["per_frame"]
-        sample = {k: statistics.mean(t[k]["per_frame_s"]) for k in ("volumetric", "segmenter", "encoder", "fusion")}
-        sample["masks"] = result.timings["semantic_frames"]["masks_mean"]
-        cost.setdefault("probabilistic, masks split in two", []).append(sample)
+        for label, extra in (("probabilistic, masks split in two", []),
+                             ("probabilistic, masks split in two, numpy loops (fusion.compiled=false)", ["fusion.compiled=false"])):
+            result = run_pipeline(registry, ["experiment=clean_masks", "segmenter.split_prob=1.0", f"segmenter.seed={seed}",
+                                             "eval.enabled=false", "gaussians=none", *extra])
+            t = result.timings["per_frame"]
+            sample = {k: statistics.mean(t[k]["per_frame_s"]) for k in ("volumetric", "segmenter", "encoder", "fusion")}
+            sample["masks"] = result.timings["semantic_frames"]["masks_mean"]
+            cost.setdefault(label, []).append(sample)
     lines = ["| front end | fusion | mIoU | fIoU | mAcc | fAcc | mIoU per seed |", "|---|---|---|---|---|---|---|"]
     for (front_end, strategy), metrics in rows.items():
         mean = {k: 100 * statistics.mean(m[k] for m in metrics) for k in ("mIoU", "fIoU", "mAcc", "fAcc")}
