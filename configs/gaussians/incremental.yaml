@@ -1,7 +1,7 @@
 # OmniMap's motion-robust incremental 3DGS (plugins/gaussians/incremental.py).
 # The paper's per-frame schedule (1000 warm-up iterations, then each frame with 19 random
 # keyframes) plus a final refinement; with the cpu_kernel rasterizer the README's main job (100
-# frames, 320x240) takes ~8 min on 2 CPU cores (benchmarks/RESULTS.md, "Gaussian field").
+# frames, 320x240) takes ~5 min on 2 CPU cores (measured at commit 4bee034: 4 min 56 s, train PSNR 30.24 dB).
 # experiment=paper_replica / paper_scannet set every stage as the paper / official code does.
 name: incremental
 rasterizer: auto            # gsplat on CUDA, else the compiled CPU kernel, else the torch reference
