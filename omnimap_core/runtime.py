@@ -11,6 +11,8 @@ log = logging.getLogger(__name__)
 # mallopt(3) parameter numbers (glibc malloc.h)
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
+#: mallopt takes a C int of bytes
+MAX_RETAINED_MB = (2**31 - 1) >> 20
 
 
 def retain_freed_memory(megabytes: int) -> bool:
@@ -20,10 +22,13 @@ def retain_freed_memory(megabytes: int) -> bool:
     heap top above 128 kB, so every large temporary (a 320x240 float image is 300 kB) page-faults
     anew. The per-frame numpy and torch code allocates many such temporaries; measured here, the
     instance fusion of a 320x240 frame with 12 masks took 13.3 ms with glibc's defaults and 9.6 ms
-    with a 32 MB mmap threshold and a ``megabytes`` trim threshold (benchmarks/RESULTS.md). Returns
-    False (and changes nothing) where the C library has no mallopt, e.g. not glibc; 0 keeps the defaults.
+    with a 32 MB mmap threshold and a ``megabytes`` trim threshold (benchmarks/RESULTS.md).
+    Returns whether both settings were taken: False where the C library has no mallopt (not
+    glibc) or refused one; 0 keeps the defaults and returns False.
     """
-    if megabytes <= 0:
+    if not 0 <= megabytes <= MAX_RETAINED_MB:
+        raise ValueError(f"retained memory must be 0..{MAX_RETAINED_MB} MB (mallopt takes an int of bytes), got {megabytes}")
+    if megabytes == 0:
         return False
     name = ctypes.util.find_library("c")
     try:
@@ -33,4 +38,5 @@ def retain_freed_memory(megabytes: int) -> bool:
         return False
     mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
     mmap_threshold = min(32, megabytes) << 20  # glibc's largest dynamic threshold on 64-bit systems
-    return bool(mallopt(_M_MMAP_THRESHOLD, mmap_threshold)) and bool(mallopt(_M_TRIM_THRESHOLD, megabytes << 20))
+    trimmed = bool(mallopt(_M_TRIM_THRESHOLD, megabytes << 20))
+    return bool(mallopt(_M_MMAP_THRESHOLD, mmap_threshold)) and trimmed

@@ -114,18 +114,36 @@ def test_ssim_window_shrinks_for_small_images_and_refuses_tiny_ones():
         ssim_rgb(torch.rand(2, 9, 3), torch.rand(2, 9, 3))
 
 
-def test_normal_gradients_match_float64_and_stay_finite_at_holes():
-    """Rendered depth with holes (no Gaussian hit: depth 0, normal 0) gives finite gradients,
-    equal to float64 autograd of the same function."""
+def reference_normals(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """The definition in float64 on [H, W, 3] points: -normalize((P(u+1) - P(u-1)) x (P(v+1) - P(v-1))),
+    zero on the border and next to pixels without depth."""
+    h, w = depth.shape
+    v, u = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij")
+    points = torch.stack([(u - K[0, 2]) / K[0, 0] * depth, (v - K[1, 2]) / K[1, 1] * depth, depth], dim=-1)
+    n = torch.cross(points[1:-1, 2:] - points[1:-1, :-2], points[2:, 1:-1] - points[:-2, 1:-1], dim=-1)
+    n = -n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    valid = depth > 0
+    inner = valid[1:-1, 1:-1] & valid[1:-1, 2:] & valid[1:-1, :-2] & valid[2:, 1:-1] & valid[:-2, 1:-1]
+    out = torch.zeros(h, w, 3, dtype=torch.float64)
+    out[1:-1, 1:-1] = n * inner[..., None]
+    return out
+
+
+def test_normals_and_their_gradients_match_the_float64_definition_and_stay_finite_at_holes():
+    """Rendered depth with holes (no Gaussian hit: depth 0, normal 0)."""
     gen = torch.Generator().manual_seed(0)
     K = torch.tensor([[30.0, 0, 15.5], [0, 30.0, 11.5], [0, 0, 1]], dtype=torch.float64)
-    depth = 1.5 + torch.rand(24, 32, generator=gen)
+    depth = 1.5 + torch.rand(24, 32, generator=gen, dtype=torch.float64)
     depth[5:9, 5:9] = 0.0
     weights = torch.randn(24, 32, 3, generator=gen, dtype=torch.float64)
-    grads = []
-    for dtype in (torch.float32, torch.float64):
-        d = depth.to(dtype).clone().requires_grad_(True)
-        (normals_from_depth(d, K) * weights.to(dtype)).sum().backward()
-        grads.append(d.grad.double())
-    assert torch.isfinite(grads[0]).all()
-    assert ((grads[0] - grads[1]).norm() / grads[1].norm()).item() < 1e-5
+    d32 = depth.float().requires_grad_(True)
+    normals = normals_from_depth(d32, K)
+    (normals * weights.float()).sum().backward()
+    d64 = depth.clone().requires_grad_(True)
+    expected = reference_normals(d64, K)
+    (expected * weights).sum().backward()
+    torch.testing.assert_close(normals.double(), expected.detach(), atol=2e-6, rtol=0)
+    assert torch.isfinite(d32.grad).all()
+    valid = torch.isfinite(d64.grad)  # the reference's own gradient is NaN next to the holes
+    assert valid.float().mean() > 0.8
+    assert ((d32.grad.double() - d64.grad)[valid].norm() / d64.grad[valid].norm()).item() < 1e-5

@@ -48,6 +48,14 @@ def render_and_backward(rasterizer, p, K, T_world_cam, width, height, ids):
     return out, {k: v.grad for k, v in leaves.items()}
 
 
+def radii_agree(radii: torch.Tensor, expected: torch.Tensor) -> bool:
+    """Equal but for rounding: ceil() of the radius (or the on-screen test) may flip for a Gaussian
+    whose value lands on an integer, since the C++ and torch projections round differently (BLAS
+    products in torch); here they are equal, elsewhere allow 1 px on 0.5 % of the Gaussians."""
+    differ = radii != expected
+    return bool((radii - expected).abs().max() <= 1) and differ.float().mean().item() <= 0.005
+
+
 def test_registered_as_cpu_kernel():
     plugin = PluginRegistry().get("rasterizer", "cpu_kernel")
     assert plugin.spec.factory is CpuKernelRasterizer and plugin.spec.config is CpuKernelRasterizerConfig
@@ -63,7 +71,7 @@ def test_matches_torch_reference(seed, n, width, height, sh_degree, opacity, log
     ref, ref_grads = render_and_backward(TorchRasterizer(), p, K, T_world_cam, width, height, ids)
     out, grads = render_and_backward(CpuKernelRasterizer(), p, K, T_world_cam, width, height, ids)
 
-    assert (ref.radii[:6] == 0).all() and torch.equal(out.radii, ref.radii)
+    assert (ref.radii[:6] == 0).all() and radii_agree(out.radii, ref.radii)
     if opacity[0] >= 0:  # the opaque scenes: transmittance near the 1e-4 stop at many pixels
         assert (ref.alpha > 0.999).float().mean() > 0.3
     for key in ("rgb", "depth", "alpha", "normals"):
@@ -88,7 +96,7 @@ def test_compiled_projection_matches_the_torch_projection():
     out = cpu_kernel.project_gaussians_compiled(gaussians, camera, threads=2)
     x_over_z = (ref.means2d[:, 0] - K[0, 2]) / K[0, 0]
     assert (x_over_z.abs() > 1.3 * 0.5 * width / K[0, 0]).sum() > 20  # the clamp is exercised
-    assert torch.equal(out.radii, ref.radii) and (ref.radii == 0).sum() > 6
+    assert radii_agree(out.radii, ref.radii) and (ref.radii == 0).sum() > 6
     gen = torch.Generator().manual_seed(0)
     weights = [torch.randn(t.shape, generator=gen) for t in (ref.means2d, ref.depths, ref.conics)]
     grads = []

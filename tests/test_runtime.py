@@ -39,13 +39,16 @@ def test_retained_memory_is_reused_instead_of_page_faulting_anew():
     assert retained < default / 5
 
 
-def test_zero_keeps_the_defaults():
-    assert retain_freed_memory(0) is False
+def test_settings_beyond_a_c_int_of_bytes_are_refused():
+    """mallopt takes an int: 4096 MB would wrap to a 0-byte threshold (trim on every free)."""
+    with pytest.raises(ValueError, match="retained memory must be 0..2047 MB"):
+        retain_freed_memory(4096)
 
 
-def test_negative_retention_is_a_config_error(compose_config, registry):
+@pytest.mark.parametrize("value", [-1, 2048])
+def test_out_of_range_retention_is_a_config_error(compose_config, registry, value):
     from omnimap_core.errors import ConfigError
     from omnimap_core.pipeline import MappingPipeline
 
-    with pytest.raises(ConfigError, match="mapping.retain_freed_memory_mb: must be >= 0"):
-        MappingPipeline(compose_config(["experiment=tiny", "mapping.retain_freed_memory_mb=-1"]), registry)
+    with pytest.raises(ConfigError, match=rf"mapping.retain_freed_memory_mb: must be 0..2047 .*got {value}"):
+        MappingPipeline(compose_config(["experiment=tiny", f"mapping.retain_freed_memory_mb={value}"]), registry)

@@ -173,12 +173,21 @@ def test_mask_regions_match_a_per_pixel_float64_reference(registry, compiled):
 @needs_kernel
 def test_compiled_loops_equal_their_numpy_reference(registry):
     volume = registry.build("volumetric", {"name": "open3d_tsdf"})
-    for seed in range(4):
-        frame, masks = noisy_frame_and_masks(seed)
+    # a plane: constant depth (median ties, MAD 0) and neighbouring pixels sharing voxels, with
+    # block masks on the first row and column, overlapping, and one beyond the plane's edge
+    plane = plane_frame()
+    plane.depth[:, 70:] = 0.0
+    blocks = [np.zeros((60, 80), bool) for _ in range(4)]
+    blocks[0][:30, :40] = blocks[1][20:, :] = blocks[2][:, 65:] = blocks[3][0, :] = True
+    cases = [noisy_frame_and_masks(seed) for seed in range(4)] + [(plane, blocks)]
+    for frame, masks in cases:
         instance_masks = [InstanceMask(m, "x", embedding=unit([1, 0, 0])) for m in masks]
         compiled, reference = (InstanceFusion(FusionConfig(compiled=c), embedding_dim=3).mask_regions(frame, instance_masks, volume)
                                for c in (True, False))
         assert all(np.array_equal(a, b) for a, b in zip(compiled, reference))
+    for compiled in (True, False):
+        codes, owner = InstanceFusion(FusionConfig(compiled=compiled), embedding_dim=3).mask_regions(plane, [], volume)
+        assert len(codes) == len(owner) == 0
     # the counting update: rows repeated within a call, every slot-policy branch (slots 2 and 3)
     g = torch.Generator().manual_seed(2)
     for slots in (2, 3):

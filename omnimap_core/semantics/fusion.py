@@ -162,6 +162,8 @@ class InstanceFusion:
         robust standard deviations, 1.4826 MAD, from the mask's median depth, and further than
         ``outlier_min_m``), back-projected into voxels. Masks may overlap.
         """
+        if not masks:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
         linear, low, extent = self.pixel_voxels(frame, volume)
         box_size = int(np.prod(extent))
         if self.kernel is not None:
