@@ -15,15 +15,12 @@ from __future__ import annotations
 
 import argparse
 import math
-import statistics
-import time
-
 import numba
 import numpy as np
 import torch
 from omnimap_plugins.rasterizers import cpu_kernel
 
-from omnimap_core.bench import random_scene
+from omnimap_core.bench import median_ms, random_scene
 from results import commit, machine, write_section
 
 ALPHA_THRESHOLD, MAX_ALPHA, TRANSMITTANCE_STOP = 1.0 / 255.0, 0.99, 1e-4
@@ -77,16 +74,6 @@ def binned(n: int, width: int, height: int, tile: int, threads: int):
     return library, (means2d, conics, opacities, colors, depths, boxes, offsets, ids)
 
 
-def median_ms(step, repeats: int = 5) -> float:
-    step()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        step()
-        times.append(time.perf_counter() - start)
-    return 1e3 * statistics.median(times)
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--write", action="store_true")
@@ -114,7 +101,8 @@ def main() -> None:
         def jit():
             composite(*arrays, width, height, tile, *out)
 
-        cpp_ms, numba_ms = median_ms(cpp), median_ms(jit)
+        cpp(), jit()  # warm-up (numba compiles here)
+        cpp_ms, numba_ms = median_ms(cpp, 5), median_ms(jit, 5)
         difference = float(np.abs(out[0] - rgb.numpy()).max())
         lines.append(f"| {n} | {width}x{height} | {cpp_ms:.1f} | {numba_ms:.1f} | {numba_ms / cpp_ms:.1f}x | {difference:.1e} |")
         print(lines[-1], flush=True)

@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import statistics
 
-import torch
 from omnimap_plugins.gaussians.incremental import IncrementalGaussians
 from torch.profiler import ProfilerActivity, profile
 
@@ -162,5 +161,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    torch.set_num_threads(2)
     main()

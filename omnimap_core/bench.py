@@ -43,7 +43,7 @@ def random_scene(n: int, width: int, height: int, seed: int = 0) -> tuple[Gaussi
     return gaussians, RenderCamera(K, torch.eye(4, dtype=torch.float64), width, height)
 
 
-def _median_ms(step, repeats: int, sync) -> float:
+def median_ms(step, repeats: int, sync=lambda: None) -> float:
     seconds = []
     for _ in range(repeats):
         sync()
@@ -75,7 +75,7 @@ def time_rasterizer(rasterizer: Rasterizer, gaussians: Gaussians, camera: Render
 
     forward()
     forward_backward()
-    return _median_ms(forward, repeats, sync), _median_ms(forward_backward, repeats, sync)
+    return median_ms(forward, repeats, sync), median_ms(forward_backward, repeats, sync)
 
 
 def available_rasterizers(registry: PluginRegistry) -> list[str]:

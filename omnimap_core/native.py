@@ -30,10 +30,10 @@ CFLAGS = ("-O3", "-march=native", "-fopenmp", "-fno-math-errno", "-fno-trapping-
 LDFLAGS = ("-fopenmp",)
 
 #: ctypes argument types, named for readability: every pointer is passed as an address
-POINTER, INT, INT64, FLOAT = ctypes.c_void_p, ctypes.c_int, ctypes.c_int64, ctypes.c_float
+POINTER, INT, INT64, DOUBLE = ctypes.c_void_p, ctypes.c_int, ctypes.c_int64, ctypes.c_double
 
 
-def build_directory(source: str) -> Path:
+def _build_directory(source: str) -> Path:
     cpu = next((line for line in Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("model name")),
                platform.processor()) if Path("/proc/cpuinfo").exists() else platform.processor()
     digest = hashlib.sha256("\n".join([source, *CFLAGS, *LDFLAGS, cpu]).encode()).hexdigest()[:16]
@@ -69,7 +69,7 @@ def compile_library(name: str, source: Path, signatures: dict[str, tuple]) -> tu
     if not _ninja_available():
         return None, "ninja, which torch.utils.cpp_extension builds with, is not on PATH (pip install ninja)"
     text = source.read_text()
-    directory = build_directory(text)
+    directory = _build_directory(text)
     try:
         directory.mkdir(parents=True, exist_ok=True)
         path = cpp_extension.load(f"{name}_{directory.name.rsplit('-', 1)[1]}", [str(source)],

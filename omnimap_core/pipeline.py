@@ -46,7 +46,7 @@ from .interfaces import DatasetSource, GaussianOptimizer, RenderCamera, SceneGro
 from .io import atomic_write, write_json, write_text
 from .metrics import evaluate_mesh
 from .registry import PluginRegistry
-from .runtime import MAX_RETAINED_MB, retain_freed_memory
+from .runtime import retain_freed_memory
 from .semantics.evaluation import semantic_metrics
 from .semantics.export import exported_instances, labelled_voxels, write_instance_map
 from .semantics.fusion import InstanceFusion
@@ -111,10 +111,10 @@ class MappingPipeline:
         self.registry = registry or PluginRegistry()
         self.plugins = validate(cfg, self.registry)  # every section checked before anything is built
         torch.set_num_threads(int(cfg.mapping.num_threads))
-        if not 0 <= cfg.mapping.retain_freed_memory_mb <= MAX_RETAINED_MB:
-            raise ConfigError(f"mapping.retain_freed_memory_mb: must be 0..{MAX_RETAINED_MB} (0 keeps the C library's defaults), "
-                              f"got {cfg.mapping.retain_freed_memory_mb}")
-        retain_freed_memory(int(cfg.mapping.retain_freed_memory_mb))
+        try:
+            retain_freed_memory(int(cfg.mapping.retain_freed_memory_mb))
+        except ValueError as error:
+            raise ConfigError(f"mapping.retain_freed_memory_mb: {error}") from None
         self.dataset: DatasetSource = self.registry.build("dataset", cfg.dataset)
         self.volume: VolumetricBackend = self.registry.build("volumetric", cfg.volumetric)
         self.camera = self.registry.build("camera", cfg.camera)

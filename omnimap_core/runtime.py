@@ -27,7 +27,7 @@ def retain_freed_memory(megabytes: int) -> bool:
     glibc) or refused one; 0 keeps the defaults and returns False.
     """
     if not 0 <= megabytes <= MAX_RETAINED_MB:
-        raise ValueError(f"retained memory must be 0..{MAX_RETAINED_MB} MB (mallopt takes an int of bytes), got {megabytes}")
+        raise ValueError(f"must be 0..{MAX_RETAINED_MB} MB (mallopt takes a C int of bytes; 0 keeps the defaults), got {megabytes}")
     if megabytes == 0:
         return False
     name = ctypes.util.find_library("c")

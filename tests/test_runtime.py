@@ -41,7 +41,7 @@ def test_retained_memory_is_reused_instead_of_page_faulting_anew():
 
 def test_settings_beyond_a_c_int_of_bytes_are_refused():
     """mallopt takes an int: 4096 MB would wrap to a 0-byte threshold (trim on every free)."""
-    with pytest.raises(ValueError, match="retained memory must be 0..2047 MB"):
+    with pytest.raises(ValueError, match="must be 0..2047 MB"):
         retain_freed_memory(4096)
 
 
@@ -50,5 +50,5 @@ def test_out_of_range_retention_is_a_config_error(compose_config, registry, valu
     from omnimap_core.errors import ConfigError
     from omnimap_core.pipeline import MappingPipeline
 
-    with pytest.raises(ConfigError, match=rf"mapping.retain_freed_memory_mb: must be 0..2047 .*got {value}"):
+    with pytest.raises(ConfigError, match=rf"mapping.retain_freed_memory_mb: must be 0..2047 MB .*got {value}"):
         MappingPipeline(compose_config(["experiment=tiny", f"mapping.retain_freed_memory_mb={value}"]), registry)

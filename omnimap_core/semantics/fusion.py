@@ -209,11 +209,12 @@ class InstanceFusion:
             return []
         codes, owner = self.mask_regions(frame, masks, volume)
         region_voxels = np.bincount(owner, minlength=len(masks))
-        used = np.flatnonzero(region_voxels >= self.config.min_region_voxels)
+        large = region_voxels >= self.config.min_region_voxels
+        used = np.flatnonzero(large)
         if len(used) == 0:
             return []
-        keep = region_voxels[owner] >= self.config.min_region_voxels
-        position = np.cumsum(region_voxels >= self.config.min_region_voxels) - 1  # mask index -> row among the used
+        keep = large[owner]
+        position = np.cumsum(large) - 1  # mask index -> row among the used
         codes, owner = torch.from_numpy(codes[keep]), torch.from_numpy(position[owner[keep]])
         n_instances = len(self.codebook)
         sizes = self.voxels.voxels_per_instance(n_instances)  # of M_{t-1}, for R and IoU

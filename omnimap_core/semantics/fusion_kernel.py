@@ -13,10 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..native import INT, INT64, POINTER, cached_loader
+from ..native import DOUBLE, INT, INT64, POINTER, cached_loader
 
 SOURCE = Path(__file__).with_name("fusion_kernel.cpp")
-DOUBLE = ctypes.c_double
 SIGNATURES = {
     "omnimap_mask_regions": (INT64, [INT64, POINTER, INT64, INT64, POINTER, POINTER, INT64, DOUBLE, DOUBLE, POINTER]),
     "omnimap_observe": (None, [INT64, POINTER, POINTER, INT, POINTER, POINTER, POINTER, POINTER]),
