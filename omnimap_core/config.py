@@ -41,6 +41,9 @@ class MappingConfig:
     #: with the Gaussian stage, mesh.ply fuses the keyframes' rendered depth into a TSDF of this
     #: voxel size (m): the paper's mesh protocol uses 1 cm
     render_mesh_voxel_size: float = 0.01
+    #: withhold every N-th frame of the stream from mapping (stream positions N-1, 2N-1, ...) and
+    #: score renders of it at the end (metrics.json ``rendering.heldout``); 0 = map every frame
+    holdout_every: int = 0
 
 
 @dataclass

@@ -17,7 +17,10 @@ Output directory (a public contract; see README "Outputs"):
                    against the GT surface seen by the cameras (null without GT); with a semantic
                    front end also zero-shot segmentation mIoU / fIoU / mAcc / fAcc; with the
                    Gaussian stage rendering PSNR / SSIM / depth L1 on training views (every 5th
-                   frame) and novel views, the Gaussian count and the model size
+                   frame; all pixels; raw renders and through the camera model), novel views
+                   and frames withheld from mapping (``mapping.holdout_every``, with the TSDF
+                   mesh's colours rendered at the same poses as the anchor), the Gaussian count,
+                   the model size and the surface coverage
     instances.ply, instances.npz, codebook.npz   the instance map (with a semantic front end)
 """
 
@@ -37,13 +40,15 @@ from tqdm import tqdm
 
 from .config import validate
 from .errors import ConfigError
-from .gaussians.evaluation import ReferenceView, novel_reference, render_quality
+from .gaussians.evaluation import ReferenceView, novel_reference, render_quality, score_views
 from .gaussians.labels import gaussian_instance_labels
 from .gaussians.mesh import rendered_depth_mesh
 from .gaussians.ply import write_gaussians_ply
 from .gaussians.rasterizers import build_rasterizer
 from .interfaces import DatasetSource, GaussianOptimizer, RenderCamera, SceneGroundTruth, VolumetricBackend
 from .io import atomic_write, write_json, write_text
+from .keytable import KeyTable
+from .mesh_render import MeshRenderer
 from .metrics import evaluate_mesh
 from .registry import PluginRegistry
 from .runtime import retain_freed_memory
@@ -110,6 +115,8 @@ class MappingPipeline:
         self.cfg = cfg
         self.registry = registry or PluginRegistry()
         self.plugins = validate(cfg, self.registry)  # every section checked before anything is built
+        if cfg.mapping.holdout_every < 0:
+            raise ConfigError(f"mapping.holdout_every: must be >= 0 (0 = map every frame), got {cfg.mapping.holdout_every}")
         torch.set_num_threads(int(cfg.mapping.num_threads))
         try:
             retain_freed_memory(int(cfg.mapping.retain_freed_memory_mb))
@@ -149,6 +156,8 @@ class MappingPipeline:
             fusion = InstanceFusion(self.cfg.fusion, self.encoder.dim)
         scene = SceneMap(volume=self.volume, instances=fusion, gaussians=self.gaussians)
         train_views: list[ReferenceView] = []
+        heldout_views: list[ReferenceView] = []
+        holdout_every = int(self.cfg.mapping.holdout_every)
         timer = StageTimer()
         dataset_stage = f"dataset:{self.plugins['dataset'][0]}"
         start = time.perf_counter()
@@ -161,6 +170,11 @@ class MappingPipeline:
                         timer.per_frame["dataset"].pop()  # the end-of-stream probe is not a frame
                         break
                     frame.validate(dataset_stage)
+                position = scene.frames_integrated + len(heldout_views)
+                if holdout_every and position % holdout_every == holdout_every - 1:
+                    heldout_views.append(ReferenceView(f"frame_{frame.index}", frame.K, frame.T_world_cam, frame.rgb, frame.depth))
+                    bar.update(1)
+                    continue
                 with timer.frame("volumetric"):
                     update = self.volume.integrate(frame)
                 scene.frames_integrated += 1
@@ -170,7 +184,8 @@ class MappingPipeline:
                 if self.gaussians is not None:
                     scene.cameras[frame.index] = RenderCamera.from_numpy(frame.K, frame.T_world_cam, frame.width, frame.height)
                     if (scene.frames_integrated - 1) % TRAIN_VIEW_STRIDE == 0 and self.cfg.eval.enabled:  # positions 0, 5, ...
-                        train_views.append(ReferenceView(f"frame_{frame.index}", frame.K, frame.T_world_cam, frame.rgb, frame.depth))
+                        train_views.append(ReferenceView(f"frame_{frame.index}", frame.K, frame.T_world_cam, frame.rgb, frame.depth,
+                                                         frame_index=frame.index))
                     with timer.frame("gaussians"):
                         self.gaussians.step(frame, update, self.volume)
                 bar.update(1)
@@ -198,11 +213,12 @@ class MappingPipeline:
             splats = self.labelled_gaussians(fusion, keep)
             write_gaussians_ply(output_dir / "gaussians.ply", splats)
             splat_stats = {"count": len(splats), "model_size_mb": (output_dir / "gaussians.ply").stat().st_size / 2**20,
-                           "keyframes": len(self.gaussians.keyframe_indices()), "rasterizer": self.rasterizer_name}
+                           "keyframes": len(self.gaussians.keyframe_indices()), "rasterizer": self.rasterizer_name,
+                           "surface_coverage": self.surface_coverage()}
             log.info("gaussians: %d in %.1f MB, %d keyframes -> %s", splat_stats["count"], splat_stats["model_size_mb"],
                      splat_stats["keyframes"], output_dir / "gaussians.ply")
             write_cameras(output_dir / "cameras.json", scene.cameras, self.gaussians.keyframe_indices())
-            if self.camera.state():
+            if self.camera.state():  # the frames the model was applied to in training
                 write_json(output_dir / "camera_model.json", {"model": self.plugins["camera"][0], "frames": self.camera.state()})
             with timer.run_once("rendered_mesh"):
                 mesh = rendered_depth_mesh(
@@ -221,7 +237,7 @@ class MappingPipeline:
                 metrics.update(self.evaluate(mesh, gt))
                 if self.gaussians is not None:
                     metrics["mesh_tsdf"] = self.evaluate(tsdf_mesh, gt)["mesh"]
-                    metrics["rendering"] = self.evaluate_rendering(splats, train_views, gt)
+                    metrics["rendering"] = self.evaluate_rendering(splats, train_views, heldout_views, tsdf_mesh, gt)
                 if fusion is not None:
                     metrics["semantics"] = self.evaluate_semantics(fusion, keep, gt)
         timings = timer.summary(scene.frames_integrated, mapping_seconds)
@@ -263,14 +279,36 @@ class MappingPipeline:
         splats.instance_ids = torch.from_numpy(ids).to(splats.means.device)
         return splats
 
-    def evaluate_rendering(self, splats, train_views: list[ReferenceView], gt: SceneGroundTruth | None) -> dict:
+    def surface_coverage(self) -> float | None:
+        """Fraction of the TSDF's surface voxels (|sdf| within the Gaussian stage's band, weight
+        above the mesh threshold) that hold a Gaussian; None where the stage seeds no voxels."""
+        band = self.gaussians.seeding_band(self.volume.voxel_size)
+        if band is None:
+            return None
+        threshold = float(self.cfg.mapping.mesh_weight_threshold)  # surface_voxel_keys takes weight >= its bound
+        surface = self.volume.surface_voxel_keys(band, float(np.nextafter(np.float32(threshold), np.float32(np.inf))))
+        if len(surface) == 0:
+            return None
+        seeded = KeyTable()
+        seeded.insert(torch.from_numpy(np.unique(self.gaussians.source_voxel_keys(), axis=0)))
+        return float((seeded.find(torch.from_numpy(surface)) >= 0).float().mean())
+
+    def evaluate_rendering(self, splats, train_views: list[ReferenceView], heldout_views: list[ReferenceView],
+                           tsdf_mesh, gt: SceneGroundTruth | None) -> dict:
         background = torch.zeros(3)
+        rasterizer = self.gaussians.rasterizer
         novel = [novel_reference(f"novel_{i}", v) for i, v in enumerate(gt.novel_views)] if gt else []
-        result = {"train": render_quality(self.gaussians.rasterizer, splats, train_views, background),
-                  "novel": render_quality(self.gaussians.rasterizer, splats, novel, background),
-                  "train_view_stride": TRAIN_VIEW_STRIDE}
-        for split in ("train", "novel"):
-            if result[split]:
+        result = {"train": render_quality(rasterizer, splats, train_views, background),
+                  "train_camera_model": render_quality(rasterizer, splats, train_views, background, sensor=self.camera),
+                  "novel": render_quality(rasterizer, splats, novel, background),
+                  "heldout": render_quality(rasterizer, splats, heldout_views, background),
+                  "train_view_stride": TRAIN_VIEW_STRIDE, "holdout_every": int(self.cfg.mapping.holdout_every)}
+        if heldout_views:
+            mesh_renderer = MeshRenderer(tsdf_mesh)
+            result["heldout_tsdf_mesh"] = score_views(
+                heldout_views, lambda view: mesh_renderer.render(view.K, view.T_world_cam, view.depth.shape[1], view.depth.shape[0]))
+        for split in ("train", "train_camera_model", "novel", "heldout", "heldout_tsdf_mesh"):
+            if result.get(split):
                 log.info("rendering (%s, %d views): PSNR %.2f dB, SSIM %.3f, depth L1 %.2f cm", split, result[split]["views"],
                          result[split]["psnr"], result[split]["ssim"], result[split]["depth_l1_cm"])
         return result

@@ -28,13 +28,28 @@ def texture(height=32, width=32, seed=3):
     return F.conv2d(noise, kernel, groups=3)[0].permute(1, 2, 0)
 
 
-def blur_camera(frame=0, values=None):
+def smooth_texture(height, width, sigma, seed=5):
+    """Noise smoothed by a Gaussian of ``sigma`` pixels, rescaled to [0.1, 0.9]: structure of
+    ~2 sigma, so the loss is smooth in a shift of up to about that many pixels."""
+    radius = int(3 * sigma)
+    noise = random_image(height + 2 * radius, width + 2 * radius, seed).permute(2, 0, 1)[None]
+    taps = torch.exp(-0.5 * (torch.arange(-radius, radius + 1.0) / sigma) ** 2)
+    taps /= taps.sum()
+    smooth = F.conv2d(F.conv2d(noise, taps.view(1, 1, 1, -1).expand(3, 1, 1, -1), groups=3),
+                      taps.view(1, 1, -1, 1).expand(3, 1, -1, 1), groups=3)[0].permute(1, 2, 0)
+    low, high = smooth.amin(dim=(0, 1)), smooth.amax(dim=(0, 1))
+    return 0.1 + 0.8 * (smooth - low) / (high - low)
+
+
+def blur_camera(frame=0, values=None, size=(16, 12)):
+    """A blur_exposure camera with ``values`` = [ω_raw, ω_trans, x px, y px] for images of
+    ``size`` = (width, height) (the plugin keeps the shift in half-image units)."""
     camera = BlurExposureCamera(BlurExposureCameraConfig())
     if values is not None:
         weights, shift = camera.param_groups(frame)[0]["params"][0], camera.param_groups(frame)[1]["params"][0]
         with torch.no_grad():
             weights.copy_(torch.tensor(values[:2]))
-            shift.copy_(torch.tensor(values[2:]))
+            shift.copy_(torch.tensor([values[2] / (size[0] / 2), values[3] / (size[1] / 2)]))
     return camera
 
 
@@ -42,6 +57,7 @@ def blur_camera(frame=0, values=None):
 def test_blur_exposure_starts_as_the_raw_image():
     image = random_image()
     camera = blur_camera()
+    assert camera.state() == {}  # created, never applied: nothing to report
     torch.testing.assert_close(camera.apply(image, 0), image)
     assert camera.state() == {"0": [0.5, 0.5, 0.0, 0.0]}
 
@@ -76,7 +92,7 @@ def test_gradients_reach_all_four_parameters_and_match_finite_differences():
     # float64 image: the difference quotients below are free of float32 rounding
     image = texture(16, 20).double().requires_grad_(True)
     probe = random_image(16, 20, seed=1).double()
-    camera = blur_camera(values=[0.4, 0.7, 0.3, -0.45])
+    camera = blur_camera(values=[0.4, 0.7, 0.3, -0.45], size=(20, 16))
     weights, shift = (group["params"][0] for group in camera.param_groups(0))
 
     def loss():
@@ -86,9 +102,10 @@ def test_gradients_reach_all_four_parameters_and_match_finite_differences():
     for grad in (weights.grad, shift.grad, image.grad):
         assert grad is not None and torch.all(grad != 0)
     # bilinear interpolation is linear in the shift inside a pixel cell: central differences
-    # that stay inside the cell are exact up to float rounding
-    eps = 0.05
-    for axis in range(2):
+    # of 0.05 px (in half-image units: / (W/2) and / (H/2)) stay inside the cell and are exact
+    # up to float rounding
+    for axis, half_extent in ((0, 10.0), (1, 8.0)):
+        eps = 0.05 / half_extent
         with torch.no_grad():
             shift[axis] += eps
             up = loss()
@@ -98,21 +115,41 @@ def test_gradients_reach_all_four_parameters_and_match_finite_differences():
         assert float(shift.grad[axis]) == pytest.approx(float(up - down) / (2 * eps), rel=1e-3)
 
 
-def test_adam_recovers_a_known_shift_and_exposure():
-    image = texture()
-    truth = [0.35, 0.85, 1.4, -0.7]
-    target = blur_camera(values=truth).apply(image, 0).detach()
-    camera = blur_camera()
-    # the plugin's groups, with larger steps than the mapping defaults to converge in 1000 steps
-    groups = camera.param_groups(0)
-    groups[0]["lr"], groups[1]["lr"] = 0.02, 0.05
-    optimiser = torch.optim.Adam(groups)
-    for _ in range(1000):
+#: camera steps of a keyframe in the default schedule: ~100 in the main job (median over its
+#: keyframes; more for early keyframes, which also train in the refinement)
+DEFAULT_CAMERA_STEPS = 100
+
+
+def fit(camera, image, target, steps=DEFAULT_CAMERA_STEPS):
+    """Adam at the plugin's own (default) learning rates on the L1 loss, as the mapping trains."""
+    optimiser = torch.optim.Adam(camera.param_groups(0))
+    for _ in range(steps):
         optimiser.zero_grad()
-        loss = ((camera.apply(image, 0) - target)[2:-2, 2:-2] ** 2).mean()
-        loss.backward()
+        (camera.apply(image, 0) - target).abs().mean().backward()
         optimiser.step()
-    assert camera.state()["0"] == pytest.approx(truth, abs=0.01)
+    return camera.state()["0"]
+
+
+@pytest.mark.parametrize("shift_px, gain", [((2.0, 0.0), 1.2), ((0.0, -5.0), 0.85), ((-8.0, 3.0), 1.05), ((4.0, 4.0), 0.9)])
+def test_default_learning_rates_recover_a_known_blur_shift_and_gain(shift_px, gain):
+    """The bug it catches: a shift learning rate in the wrong unit (1e-3 px a step moves 0.1 px
+    in 100 steps, far from a 2-8 px blur) or a shift that does not reach the loss."""
+    image = smooth_texture(240, 320, sigma=6.0)
+    target = (gain * blur_camera(values=[0.5, 0.5, *shift_px], size=(320, 240)).apply(image, 0)).detach()
+    w_raw, w_trans, x, y = fit(blur_camera(), image, target)
+    assert (x, y) == (pytest.approx(shift_px[0], abs=0.5), pytest.approx(shift_px[1], abs=0.5))
+    assert w_raw + w_trans == pytest.approx(gain, rel=0.02)
+
+
+def test_a_motion_blurred_image_is_fitted_with_a_shift_along_the_motion():
+    """Motion blur (the mean of the image moved 0..10 px to the right, as a camera panning
+    left smears it) is explained by a shift to the right, of a fraction of the blur length.
+    The bug it catches: a sign error between the shift and the image content."""
+    image = smooth_texture(240, 320, sigma=3.0, seed=8)
+    moved = [blur_camera(values=[0.0, 1.0, float(k), 0.0], size=(320, 240)).apply(image, 0) for k in range(11)]
+    target = torch.stack(moved).mean(0).detach()
+    _, _, x, y = fit(blur_camera(), image, target)
+    assert 2.5 < x < 7.5 and abs(y) < 0.5
 
 
 def test_parameters_are_per_frame_and_listed_once_with_their_learning_rates():
@@ -134,8 +171,9 @@ def test_parameters_are_per_frame_and_listed_once_with_their_learning_rates():
     assert all(group["params"][0].grad is None for group in groups5)
     with torch.no_grad():
         groups3[0]["params"][0].copy_(torch.tensor([1.0, 0.2]))
+        groups3[1]["params"][0].copy_(torch.tensor([0.25, -0.5]))  # half-image units: (2, -3) px on 16x12
     torch.testing.assert_close(camera.apply(image, 5), image)
-    assert camera.state() == {"3": pytest.approx([1.0, 0.2, 0.0, 0.0]), "5": [0.5, 0.5, 0.0, 0.0]}
+    assert camera.state() == {"3": pytest.approx([1.0, 0.2, 2.0, -3.0]), "5": [0.5, 0.5, 0.0, 0.0]}
 
 
 def test_apply_creates_a_frame_on_first_sight():

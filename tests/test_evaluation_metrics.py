@@ -46,7 +46,7 @@ def test_render_quality_applies_the_valid_pixel_and_alpha_rules():
     K = np.array([[20.0, 0, 7.5], [0, 20.0, 7.5], [0, 0, 1]])
     target_rgb = np.full((h, w, 3), 0.5, np.float32)
     target_depth = np.full((h, w), 2.0, np.float32)
-    target_depth[:4] = 0.0  # invalid reference depth: excluded from PSNR and depth L1
+    target_depth[:4] = 0.0  # invalid reference depth: in PSNR (all pixels), not in psnr_valid_depth or depth L1
     rgb = torch.full((h, w, 3), 0.6)
     rgb[:4] = 0.0
     alpha = torch.full((h, w), 0.8)
@@ -56,11 +56,61 @@ def test_render_quality_applies_the_valid_pixel_and_alpha_rules():
     view = ReferenceView("v", K, np.eye(4), target_rgb, target_depth)
     result = render_quality(FixedRender(rgb, depth, alpha), None, [view], torch.zeros(3))
     assert result["views"] == 1
-    assert result["psnr"] == pytest.approx(20.0, abs=1e-4)
+    # all pixels: 12 rows off by 0.1, 4 rows (black) off by 0.5 -> MSE (12 * 0.01 + 4 * 0.25) / 16
+    assert result["psnr"] == pytest.approx(-10 * math.log10((12 * 0.01 + 4 * 0.25) / 16), abs=1e-4)
+    assert result["psnr_valid_depth"] == pytest.approx(20.0, abs=1e-4)
     assert result["depth_l1_cm"] == pytest.approx(10.0, abs=1e-4)
     same = render_quality(FixedRender(torch.from_numpy(target_rgb), depth, alpha), None, [view], torch.zeros(3))
     assert same["ssim"] == pytest.approx(1.0, abs=1e-6) and same["psnr"] == math.inf
     assert render_quality(FixedRender(rgb, depth, alpha), None, [], torch.zeros(3)) is None
+    only_valid = ReferenceView("v", K, np.eye(4), target_rgb, target_depth, valid=target_depth > 0)
+    assert render_quality(FixedRender(rgb, depth, alpha), None, [only_valid], torch.zeros(3))["psnr"] == pytest.approx(20.0, abs=1e-4)
+
+
+def test_render_quality_scores_input_frames_through_their_fitted_camera_model():
+    """A training view of a frame the camera model was applied to is scored through it (the
+    paper's Ĉ); a view without a frame index, or of a frame the model never saw, raw."""
+    from omnimap_plugins.cameras.blur_exposure import BlurExposureCamera, BlurExposureCameraConfig
+
+    h, w = 8, 8
+    K = np.array([[10.0, 0, 3.5], [0, 10.0, 3.5], [0, 0, 1]])
+    rgb = torch.full((h, w, 3), 0.4)
+    camera = BlurExposureCamera(BlurExposureCameraConfig())
+    weights = camera.param_groups(3)[0]["params"][0]
+    with torch.no_grad():
+        weights.copy_(torch.tensor([0.75, 0.75]))  # gain 1.5: 0.4 -> 0.6
+    camera.apply(rgb, 3)
+    target = np.full((h, w, 3), 0.6, np.float32)
+    depth = np.ones((h, w), np.float32)
+    views = [ReferenceView("fitted", K, np.eye(4), target, depth, frame_index=3),
+             ReferenceView("unseen", K, np.eye(4), target, depth, frame_index=4),
+             ReferenceView("novel", K, np.eye(4), target, depth)]
+    result = render_quality(FixedRender(rgb, torch.ones(h, w), torch.ones(h, w)), None, views, torch.zeros(3), sensor=camera)
+    assert result["per_view"]["fitted"]["psnr"] == math.inf
+    assert result["per_view"]["unseen"]["psnr"] == pytest.approx(20 * math.log10(1 / 0.2), abs=1e-4)
+    assert result["per_view"]["novel"]["psnr"] == pytest.approx(20 * math.log10(1 / 0.2), abs=1e-4)
+
+
+def test_mesh_renderer_interpolates_vertex_colours_and_gives_depth():
+    """A plane at z = 2 facing the camera, red at x = -1 and green at x = +1: each pixel's colour
+    is the linear blend at the ray's hit point, depth 2 everywhere it hits, nothing outside."""
+    from omnimap_core.mesh_render import MeshRenderer
+
+    vertices = np.array([[-1, -1, 2], [1, -1, 2], [1, 1, 2], [-1, 1, 2]], np.float64)
+    colors = np.array([[255, 0, 0, 255], [0, 255, 0, 255], [0, 255, 0, 255], [255, 0, 0, 255]], np.uint8)
+    mesh = trimesh.Trimesh(vertices, np.array([[0, 1, 2], [0, 2, 3]]), vertex_colors=colors, process=False)
+    K = np.array([[4.0, 0, 4.0], [0, 4.0, 4.0], [0, 0, 1]])  # 9x9 image; x = (u - 4) / 4 * 2 m on the plane
+    rgb, depth, alpha = MeshRenderer(mesh).render(K, np.eye(4), 9, 9)
+    x = (np.arange(9) - 4) / 4 * 2  # world x (and y) of each column's (row's) hit
+    inside, outside = np.abs(x) < 1, np.abs(x) > 1  # rays exactly through the edge are left out
+    green = (x[inside] + 1) / 2
+    block = np.ix_(inside, inside)
+    assert torch.all(alpha[block] == 1) and torch.all(alpha[:, outside] == 0) and torch.all(alpha[outside] == 0)
+    np.testing.assert_allclose(depth[block].numpy(), 2.0, atol=1e-5)
+    np.testing.assert_allclose(rgb[block][..., 1].numpy(), np.broadcast_to(green, (3, 3)), atol=1e-5)
+    np.testing.assert_allclose(rgb[block][..., 0].numpy(), np.broadcast_to(1 - green, (3, 3)), atol=1e-5)
+    assert torch.all(depth[:, outside] == 0)
+    assert float(rgb[:, outside].abs().max()) == 0.0
 
 
 # --- mesh ------------------------------------------------------------------------------------

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -122,32 +123,77 @@ def test_instance_labels_follow_the_source_voxel_then_the_nearest_labelled_voxel
     assert gaussian_instance_labels(means, source, voxel, labelled, ids).tolist() == [4, 9, 0, 0]
 
 
-def test_voxel_initialisation_places_gaussians_on_new_surface_voxels(tiny_frames, registry):
-    from omnimap_plugins.gaussians.incremental import SH_C0, IncrementalGaussians, IncrementalGaussiansConfig
+def seeding_run(frames, registry, seed_scan):
+    """Integrate ``frames`` and seed Gaussians (no optimisation); yields after every frame."""
+    from omnimap_plugins.gaussians.incremental import IncrementalGaussians, IncrementalGaussiansConfig
     from omnimap_plugins.volumetric.open3d_tsdf import Open3DTSDF, Open3DTSDFConfig
 
-    source, frames = tiny_frames
     volume = Open3DTSDF(Open3DTSDFConfig(voxel_size=0.05))
-    optimizer = IncrementalGaussians(IncrementalGaussiansConfig(warmup_iters=0, frame_iters=0, device="cpu",
-                                                                init_scale_first=0.2, init_scale=0.2))  # the paper's 0.2
+    optimizer = IncrementalGaussians(IncrementalGaussiansConfig(warmup_iters=0, frame_iters=0, device="cpu", init_scale_first=0.2,
+                                                                init_scale=0.2, seed_scan_at_keyframes=seed_scan))  # the paper's 0.2
     optimizer.bind(registry.get("rasterizer", "torch").spec.factory(registry.get("rasterizer", "torch").spec.config()),
                    registry.get("camera", "identity").spec.factory(None))
-    total = 0
-    for frame in frames[:3]:
+    for frame in frames:
         update = volume.integrate(frame)
         optimizer.step(frame, update, volume)
+        yield frame, volume, optimizer, update
+
+
+def noisy(frames, std=0.01, seed=0):
+    """The frames with depth noise (std in metres): first-sight sdf values scatter around the band."""
+    rng = np.random.default_rng(seed)
+    return [dataclasses.replace(f, depth=np.where(f.depth > 0, f.depth + rng.normal(0, std, f.depth.shape), 0).astype(np.float32))
+            for f in frames]
+
+
+def test_voxel_initialisation_places_gaussians_at_surface_voxels_with_their_colour(tiny_frames, registry):
+    from omnimap_plugins.gaussians.incremental import SH_C0
+
+    _, frames = tiny_frames
+    for _, volume, optimizer, update in seeding_run(frames[:3], registry, seed_scan=False):
+        field, keys = optimizer.gaussians(), optimizer.source_voxel_keys()
+        assert len(field) == len(keys) and len(np.unique(keys, axis=0)) == len(keys)
+        # every voxel this frame first observed on the surface holds one
         values = volume.lookup_values(update.new_voxel_keys)
-        total += int((np.abs(values.sdf) <= 0.025).sum())
-        field = optimizer.gaussians()
-        keys = optimizer.source_voxel_keys()
-        assert len(field) == total == len(keys) and len(np.unique(keys, axis=0)) == len(keys)
-        # this frame's Gaussians (appended last) carry their voxel's fused colour
-        new = slice(total - int((np.abs(values.sdf) <= 0.025).sum()), total)
-        assert np.allclose((0.5 + SH_C0 * field.sh[new, 0]).numpy(), volume.lookup_values(keys[new]).color, atol=1e-5)
-    assert total > 500
+        first_sight = update.new_voxel_keys[np.abs(values.sdf) <= 0.025]
+        assert len(first_sight) and {tuple(k) for k in first_sight} <= {tuple(k) for k in keys}
+    assert len(field) > 500
+    # colours: the voxel's fused colour when the Gaussian was made (the last frame's Gaussians
+    # are appended last and no frame has fused into their voxels since)
+    assert np.allclose((0.5 + SH_C0 * field.sh[-len(first_sight):, 0]).numpy(), volume.lookup_values(keys[-len(first_sight):]).color, atol=1e-5)
     # positions at the voxel lattice points, paper's scale and opacity, identity rotation
     assert np.allclose(field.means.numpy(), keys * 0.05, atol=1e-6)
     assert torch.allclose(field.log_scales, torch.full_like(field.log_scales, math.log(0.2 * 0.05)))
     assert torch.allclose(torch.sigmoid(field.opacity_logits), torch.full((len(field),), 0.5))
     assert torch.equal(field.quats, torch.tensor([1.0, 0, 0, 0]).expand(len(field), 4))
     assert optimizer.keyframe_indices()[0] == 0
+
+
+def test_a_voxel_whose_fused_sdf_enters_the_band_later_gets_its_gaussian_then(tiny_frames, registry):
+    """With noisy depth many surface voxels are first seen outside the band. The bug it catches:
+    first-sight-only insertion (those voxels never get a Gaussian). With the keyframe scan, after
+    every keyframe each surface voxel of the map holds exactly one Gaussian."""
+    _, frames = tiny_frames
+    first_seen_outside, keyframes_checked = set(), 0
+    for frame, volume, optimizer, update in seeding_run(noisy(frames), registry, seed_scan=True):
+        values = volume.lookup_values(update.new_voxel_keys)
+        first_seen_outside |= {tuple(k) for k in update.new_voxel_keys[values.found & (np.abs(values.sdf) > 0.025)]}
+        keys = {tuple(k) for k in optimizer.source_voxel_keys()}
+        assert len(keys) == len(optimizer.source_voxel_keys())  # one Gaussian a voxel
+        if optimizer.keyframe_indices()[-1] == frame.index:
+            assert {tuple(k) for k in volume.surface_voxel_keys(0.025, min_weight=1e-6)} <= keys
+            keyframes_checked += 1
+    assert keyframes_checked >= 2
+    assert len(keys & first_seen_outside) > 50  # the scenario exercises the later entries
+
+
+def test_without_the_keyframe_scan_the_frames_depth_points_still_seed_late_entries(tiny_frames, registry):
+    """The per-frame check alone (the voxels of the frame's depth points) covers >= 95 % of the
+    surface voxels with noisy depth; first-sight-only insertion covers far fewer. The bug it
+    catches: the frame's observed voxels left out of the candidates."""
+    _, frames = tiny_frames
+    for _, volume, optimizer, _ in seeding_run(noisy(frames), registry, seed_scan=False):
+        pass
+    surface = {tuple(k) for k in volume.surface_voxel_keys(0.025, min_weight=1e-6)}
+    keys = {tuple(k) for k in optimizer.source_voxel_keys()}
+    assert len(surface & keys) >= 0.95 * len(surface)

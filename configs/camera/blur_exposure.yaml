@@ -2,4 +2,4 @@
 # with [ω_raw, ω_trans, x_trans, y_trans] optimised from [0.5, 0.5, 0, 0] (paper).
 name: blur_exposure
 lr_weights: 0.01   # Adam lr of ω_raw, ω_trans; official OmniMap implementation
-lr_shift: 0.001    # Adam lr of x_trans, y_trans (pixels); official OmniMap implementation
+lr_shift: 0.001    # Adam lr of x_trans, y_trans in half-image units (F.affine_grid translation); official OmniMap implementation

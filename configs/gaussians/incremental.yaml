@@ -14,7 +14,8 @@ surface_band: 0.5           # voxels: |sdf| <= half a voxel, about one lattice l
 keyframe_threshold: 0.05    # paper / official: unregistered-voxel ratio tau >= 0.05
 keyframe_max_gap: 20        # N_key; official 20 (Replica), 10 (ScanNet)
 keyframe_min_gap: 0
-keyframe_pixel_stride: 2    # depth pixels sampled for tau (project choice)
+keyframe_pixel_stride: 2    # depth pixels sampled for tau and for the voxels checked for a Gaussian (project choice)
+seed_scan_at_keyframes: true  # every surface voxel without a Gaussian gets one at each keyframe (project choice)
 warmup_iters: 1000          # paper / official: 1000 on the first frame
 frame_iters: 1              # official frame_itr
 window_size: 19             # paper: 19 random keyframes with each frame

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 import torch
 from pytorch_msssim import ssim
 
-from ..interfaces import Gaussians, NovelView, Rasterizer, RenderCamera
+from ..interfaces import CameraModel, Gaussians, NovelView, Rasterizer, RenderCamera
 
 
 @dataclass
@@ -19,8 +20,10 @@ class ReferenceView:
     T_world_cam: np.ndarray
     rgb: np.ndarray  # float32 [H, W, 3]
     depth: np.ndarray  # float32 [H, W], 0 = invalid
-    #: optional bool [H, W] pixels to score (default: depth > 0)
+    #: optional bool [H, W] pixels to score (default: every pixel, the full-image protocol)
     valid: np.ndarray | None = None
+    #: the stream's frame index where the view is an input frame (its camera-model parameters)
+    frame_index: int | None = None
 
 
 def novel_reference(name: str, view: NovelView) -> ReferenceView:
@@ -30,41 +33,63 @@ def novel_reference(name: str, view: NovelView) -> ReferenceView:
 
 
 def psnr(prediction: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> float:
-    """PSNR (dB, peak 1.0) over the valid pixels of [H, W, 3] images."""
+    """PSNR (dB, peak 1.0) over the valid pixels of [H, W, 3] images; NaN without any."""
+    if not bool(valid.any()):
+        return math.nan
     mse = float(((prediction - target) ** 2)[valid].mean())
     return math.inf if mse == 0 else -10.0 * math.log10(mse)
 
 
-@torch.no_grad()
-def render_quality(rasterizer: Rasterizer, gaussians: Gaussians, views: list[ReferenceView],
-                   background: torch.Tensor) -> dict | None:
-    """Mean PSNR (valid pixels: reference depth > 0, or the view's own ``valid`` mask), SSIM
-    (whole image, 11x11 Gaussian window) and depth L1 (cm, valid pixels with rendered alpha > 0.5,
-    depth / alpha) over ``views``.
+#: renders one reference view: -> (rgb [H, W, 3], expected depth Σ w z [H, W], alpha [H, W]), CPU tensors
+ViewRenderer = Callable[[ReferenceView], tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
 
-    The raw render C̄ is compared (no camera model), as the peers evaluate.
-    """
+
+@torch.no_grad()
+def score_views(views: list[ReferenceView], render: ViewRenderer) -> dict | None:
+    """Mean PSNR over the view's scored pixels (``valid``, default all), PSNR over the scored
+    pixels with reference depth (``psnr_valid_depth``), SSIM (whole image, 11x11 Gaussian window)
+    and depth L1 (cm, scored pixels with reference depth and rendered alpha > 0.5, depth / alpha)."""
     if not views:
         return None
     rows = []
     for view in views:
-        height, width = view.depth.shape
-        out = rasterizer.render(gaussians, RenderCamera.from_numpy(view.K, view.T_world_cam, width, height), background)
-        rgb = out.rgb.clamp(0, 1).cpu()
+        rendered_rgb, rendered_depth, alpha = render(view)
+        rgb = rendered_rgb.clamp(0, 1)
         target = torch.from_numpy(view.rgb)
         depth = torch.from_numpy(view.depth)
-        valid = depth > 0 if view.valid is None else torch.from_numpy(view.valid)
-        covered = valid & (out.alpha.cpu() > 0.5)
-        rendered_depth = out.depth.cpu() / out.alpha.cpu().clamp_min(1e-6)
+        scored = torch.ones_like(depth, dtype=torch.bool) if view.valid is None else torch.from_numpy(view.valid)
+        with_depth = scored & (depth > 0)
+        covered = with_depth & (alpha > 0.5)
+        depth_estimate = rendered_depth / alpha.clamp_min(1e-6)
         rows.append({
-            "psnr": psnr(rgb, target, valid),
+            "psnr": psnr(rgb, target, scored),
+            "psnr_valid_depth": psnr(rgb, target, with_depth),
             "ssim": float(ssim(rgb.permute(2, 0, 1)[None], target.permute(2, 0, 1)[None], data_range=1.0)),
-            "depth_l1_cm": 100.0 * float((rendered_depth - depth).abs()[covered].mean()) if covered.any() else math.nan,
+            "depth_l1_cm": 100.0 * float((depth_estimate - depth).abs()[covered].mean()) if covered.any() else math.nan,
         })
     return {
         "views": len(rows),
-        "psnr": float(np.mean([r["psnr"] for r in rows])),
-        "ssim": float(np.mean([r["ssim"] for r in rows])),
-        "depth_l1_cm": float(np.nanmean([r["depth_l1_cm"] for r in rows])),
+        **{key: float(np.nanmean([r[key] for r in rows])) for key in ("psnr", "psnr_valid_depth", "ssim", "depth_l1_cm")},
         "per_view": {view.name: row for view, row in zip(views, rows)},
     }
+
+
+def render_quality(rasterizer: Rasterizer, gaussians: Gaussians, views: list[ReferenceView],
+                   background: torch.Tensor, sensor: CameraModel | None = None) -> dict | None:
+    """:func:`score_views` of the Gaussian field's renders.
+
+    The raw render C̄ is compared, as the peers evaluate; with ``sensor``, views of input frames
+    for which the camera model holds parameters are compared through it (the image the map
+    predicts the sensor recorded: the paper's Ĉ).
+    """
+    fitted = set(sensor.state()) if sensor is not None else set()
+
+    def render(view: ReferenceView):
+        height, width = view.depth.shape
+        out = rasterizer.render(gaussians, RenderCamera.from_numpy(view.K, view.T_world_cam, width, height), background)
+        rgb = out.rgb
+        if view.frame_index is not None and str(view.frame_index) in fitted:
+            rgb = sensor.apply(rgb, view.frame_index)
+        return rgb.cpu(), out.depth.cpu(), out.alpha.cpu()
+
+    return score_views(views, render)

@@ -45,3 +45,9 @@ class GaussianOptimizer(ABC):
     @abstractmethod
     def keyframe_indices(self) -> list[int]:
         """Frame indices in the keyframe buffer, in insertion order."""
+
+    def seeding_band(self, voxel_size: float) -> float | None:
+        """The |sdf| band (metres) within which every observed voxel should hold a Gaussian (the
+        run reports the fraction that does, ``gaussians.surface_coverage``); None where the
+        optimiser does not seed Gaussians from voxels."""
+        return None

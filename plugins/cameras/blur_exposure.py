@@ -4,10 +4,18 @@ The sensor image is a weighted sum of the raw render and a translated copy of it
 
     Ĉ = ω_trans · T(x_trans, y_trans)(C̄) + ω_raw · C̄,
 
-where T moves the image content by (x_trans, y_trans) pixels (+x to the right, +y down) with
-bilinear interpolation. The translated copy stands for the latent sharp image at the start of
-the exposure (blur); ω_raw + ω_trans above / below 1 brightens / darkens (exposure). The four
-values [ω_raw, ω_trans, x_trans, y_trans] are optimised per frame from [0.5, 0.5, 0, 0].
+where T moves the image content by (x_trans, y_trans) with bilinear interpolation (+x to the
+right, +y down). The translated copy stands for the latent sharp image at the start of the
+exposure (blur); ω_raw + ω_trans above / below 1 brightens / darkens (exposure). The four values
+[ω_raw, ω_trans, x_trans, y_trans] are optimised per frame from [0.5, 0.5, 0, 0].
+
+Shift unit. The official implementation translates through ``F.affine_grid``, whose translation
+is in normalised image coordinates: one unit is half the image width (x) or height (y), so at
+320 px wide x_trans = 0.01 is 1.6 px. Its shift learning rate (1e-3) belongs to that unit, where
+Adam's ~lr-per-step moves a 320 px image ~0.16 px a step and reaches a blur of several pixels
+within the tens to hundreds of steps a keyframe gets; the same rate in pixels would need
+thousands of steps. The parameters are kept in that unit; :meth:`BlurExposureCamera.state`
+reports the shift in pixels.
 """
 
 from __future__ import annotations
@@ -30,7 +38,8 @@ INITIAL_SHIFT = (0.0, 0.0)
 class BlurExposureCameraConfig:
     #: Adam learning rate of ω_raw and ω_trans (official OmniMap implementation)
     lr_weights: float = 0.01
-    #: Adam learning rate of x_trans and y_trans, in pixels (official OmniMap implementation)
+    #: Adam learning rate of x_trans and y_trans, in half-image units (official OmniMap
+    #: implementation, where the shift is an ``F.affine_grid`` translation)
     lr_shift: float = 1e-3
 
 
@@ -59,12 +68,15 @@ class BlurExposureCamera(CameraModel):
     The weights are not clamped to the paper's [0, 1]: the optimiser sees them unconstrained.
     The parameters (four floats a frame) live on the CPU and are moved to the image's device in
     :meth:`apply` (a differentiable copy), so they can be created before any image is seen.
+    The shift is in half-image units (module docstring).
     """
 
     def __init__(self, config: BlurExposureCameraConfig):
         self.config = config
         #: frame index -> (weights [ω_raw, ω_trans], shift [x_trans, y_trans]), leaf tensors
         self._frames: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+        #: frame index -> (width, height) of the images the frame's model was applied to
+        self._image_sizes: dict[int, tuple[int, int]] = {}
 
     def _parameters(self, frame_index: int) -> tuple[torch.Tensor, torch.Tensor]:
         frame_index = int(frame_index)
@@ -76,8 +88,11 @@ class BlurExposureCamera(CameraModel):
 
     def apply(self, image: torch.Tensor, frame_index: int) -> torch.Tensor:
         weights, shift = self._parameters(frame_index)
+        height, width = image.shape[:2]
+        self._image_sizes[int(frame_index)] = (width, height)
         weights = weights.to(image)
-        return weights[1] * translate_image(image, shift) + weights[0] * image
+        shift_px = shift.to(image) * torch.tensor([width / 2.0, height / 2.0], dtype=image.dtype, device=image.device)
+        return weights[1] * translate_image(image, shift_px) + weights[0] * image
 
     def param_groups(self, frame_index: int) -> list[dict]:
         weights, shift = self._parameters(frame_index)
@@ -87,8 +102,16 @@ class BlurExposureCamera(CameraModel):
         ]
 
     def state(self) -> dict[str, list[float]]:
-        return {str(index): [float(x) for x in torch.cat([weights, shift]).detach()]
-                for index, (weights, shift) in sorted(self._frames.items())}
+        """[ω_raw, ω_trans, x_trans, y_trans] with the shift in pixels, for every frame the model
+        was applied to (frames whose parameters were only created are left out)."""
+        result = {}
+        for index, (weights, shift) in sorted(self._frames.items()):
+            if index not in self._image_sizes:
+                continue
+            width, height = self._image_sizes[index]
+            shift_px = shift.detach() * torch.tensor([width / 2.0, height / 2.0])
+            result[str(index)] = [float(x) for x in torch.cat([weights.detach(), shift_px])]
+        return result
 
 
 @hookimpl

@@ -3,11 +3,15 @@
 Per frame (after the TSDF integrated it):
 
 1. keyframe discrimination on the frame's observed voxels (:mod:`omnimap_core.gaussians.keyframes`);
-2. voxel-based initialisation: one Gaussian per voxel the frame first observed that lies on the
-   surface (|sdf| <= ``surface_band`` voxels), at the voxel's lattice point, with the voxel's
-   fused colour, isotropic scale ``init_scale`` x voxel size, opacity ``init_opacity`` and the
-   identity rotation; each Gaussian remembers its source voxel key (its instance label comes
-   from that voxel);
+2. voxel-based initialisation: one Gaussian per surface voxel (|fused sdf| <= ``surface_band``
+   voxels) that has none yet, at the voxel's lattice point, with the voxel's fused colour,
+   isotropic scale ``init_scale`` x voxel size, opacity ``init_opacity`` and the identity
+   rotation; each Gaussian remembers its source voxel key (its instance label comes from that
+   voxel). The voxels checked are the frame's first-observed voxels and the voxels of its depth
+   points, so a voxel whose fused sdf enters the band only after later frames (noisy depth) gets
+   its Gaussian then (a lookup of this frame's voxels). Zero crossings away from every depth
+   point (where the TSDF averages views of two surfaces) are found by a scan of the map's
+   surface voxels at each keyframe (``seed_scan_at_keyframes``; ~13 ms for a 0.9 M-voxel map);
 3. optimisation: on the first frame ``warmup_iters`` iterations on it; afterwards
    ``frame_iters`` iterations, each over the current frame plus ``window_size`` random
    keyframes (losses of the views summed, one Adam step), through the camera model.
@@ -31,6 +35,7 @@ from omnimap_core.gaussians.losses import LossWeights, mapping_loss
 from omnimap_core.gaussians.normals import normals_from_depth
 from omnimap_core.hookspecs import hookimpl
 from omnimap_core.interfaces import Frame, GaussianOptimizer, Gaussians, RenderCamera, VolumetricBackend, VoxelUpdate
+from omnimap_core.keytable import KeyTable, unique_keys
 from omnimap_core.registry import PluginSpec
 
 log = logging.getLogger(__name__)
@@ -54,7 +59,7 @@ class IncrementalGaussiansConfig:
     init_scale: float = 0.5
     #: initial opacity (paper: 0.5)
     init_opacity: float = 0.5
-    #: new voxels within this many voxel sizes of the surface (|sdf|) get a Gaussian: 0.5 keeps
+    #: voxels within this many voxel sizes of the surface (|sdf|) get a Gaussian: 0.5 keeps
     #: about one layer of lattice points per surface
     surface_band: float = 0.5
     #: keyframe when the unregistered-voxel ratio τ reaches this (paper / official: 0.05) ...
@@ -63,15 +68,24 @@ class IncrementalGaussiansConfig:
     keyframe_max_gap: int = 20
     #: and never sooner than this many frames after the previous keyframe
     keyframe_min_gap: int = 0
-    #: pixel stride of the depth samples whose voxels count as observed for τ
+    #: pixel stride of the depth samples whose voxels count as observed (for τ and for the
+    #: surface voxels checked for a Gaussian)
     keyframe_pixel_stride: int = 2
+    #: at each keyframe, give every surface voxel of the map that has none a Gaussian (without
+    #: it ~2.5 % of the TSDF's surface voxels, zero crossings that no depth point falls in, stay
+    #: empty on the synthetic room)
+    seed_scan_at_keyframes: bool = True
     #: iterations on the first frame (paper / official: 1000)
     warmup_iters: int = 1000
     #: iterations per frame (official frame_itr 1), each over the frame + window_size keyframes (19)
     frame_iters: int = 1
     window_size: int = 19
-    #: final refinement after the stream: iterations on one random keyframe each (official 500)
+    #: final refinement after the stream: ``post_iters`` iterations, each over ``post_views``
+    #: random keyframes (losses summed, one Adam step, camera model included). The official
+    #: refinement is 500 iterations of ``window_size`` (19) keyframes; 1 view an iteration is
+    #: how 3DGS trains
     post_iters: int = 4000
+    post_views: int = 1
     #: Adam learning rates (official OmniMap / MonoGS values)
     lr_means: float = 1.6e-4
     lr_colors: float = 2.5e-3
@@ -103,6 +117,8 @@ class TrainingView:
 class IncrementalGaussians(GaussianOptimizer):
     def __init__(self, config: IncrementalGaussiansConfig):
         self.config = config
+        if config.post_iters < 0 or config.post_views < 1:
+            raise ValueError(f"gaussians.post_iters >= 0 and gaussians.post_views >= 1 required, got {config.post_iters}, {config.post_views}")
         if config.sh_degree not in (0, 1, 2, 3):
             raise ValueError(f"gaussians.sh_degree: must be 0..3, got {config.sh_degree}")
         if len(config.background) != 3:
@@ -123,18 +139,26 @@ class IncrementalGaussians(GaussianOptimizer):
         self.camera_optimizer: torch.optim.Adam | None = None
         self._camera_frames: set[int] = set()
         self.source_keys = np.zeros((0, 3), dtype=np.int64)
+        #: voxels that received a Gaussian (kept when it is pruned: a voxel is seeded once)
+        self.seeded = KeyTable()
         self.views: dict[int, TrainingView] = {}
 
     # --- GaussianOptimizer ----------------------------------------------------------------
     def step(self, frame: Frame, update: VoxelUpdate, volume: VolumetricBackend) -> None:
         with record_function("gaussians.keyframes_and_insertion"):
             view = self._training_view(frame)
-            decision = self.keyframer.observe(frame.index, torch.from_numpy(self._observed_keys(frame, volume)))
+            observed = self._observed_keys(frame, volume)
+            decision = self.keyframer.observe(frame.index, observed)
             first_frame = len(self.views) == 0 and decision.reason == "first"
-            self._add_gaussians(update.new_voxel_keys, volume,
-                                self.config.init_scale_first if first_frame else self.config.init_scale)
+            candidates = unique_keys(torch.cat([torch.from_numpy(update.new_voxel_keys).long(), observed]))
+            unseeded = candidates[self.seeded.find(candidates) < 0].numpy()
+            self._add_gaussians(unseeded, volume, self.config.init_scale_first if first_frame else self.config.init_scale)
         if decision.is_keyframe:
             self.views[frame.index] = view
+            if self.config.seed_scan_at_keyframes:
+                with record_function("gaussians.keyframes_and_insertion"):
+                    surface = torch.from_numpy(volume.surface_voxel_keys(self.config.surface_band * volume.voxel_size, min_weight=1e-6))
+                    self._add_gaussians(surface[self.seeded.find(surface) < 0].numpy(), volume, self.config.init_scale)
             if self.config.prune_opacity > 0:
                 self._prune(torch.sigmoid(self.params["opacity_logits"].detach()) < self.config.prune_opacity)
         if first_frame:
@@ -145,9 +169,9 @@ class IncrementalGaussians(GaussianOptimizer):
             self._iterate([view, *self._random_keyframes(self.config.window_size, exclude=frame.index)])
 
     def finish(self) -> None:
-        """Final refinement: ``post_iters`` iterations, each on one random keyframe (as 3DGS trains)."""
+        """Final refinement: ``post_iters`` iterations, each on ``post_views`` random keyframes."""
         for _ in range(self.config.post_iters):
-            self._iterate(self._random_keyframes(1, exclude=None))
+            self._iterate(self._random_keyframes(self.config.post_views, exclude=None))
 
     def gaussians(self) -> Gaussians:
         return self._as_gaussians({k: v.detach() for k, v in self.params.items()})
@@ -158,6 +182,9 @@ class IncrementalGaussians(GaussianOptimizer):
     def keyframe_indices(self) -> list[int]:
         return list(self.views)
 
+    def seeding_band(self, voxel_size: float) -> float:
+        return self.config.surface_band * voxel_size
+
     # --- frames and keyframes -------------------------------------------------------------
     def _training_view(self, frame: Frame) -> TrainingView:
         camera = RenderCamera.from_numpy(frame.K, frame.T_world_cam, frame.width, frame.height)
@@ -165,7 +192,8 @@ class IncrementalGaussians(GaussianOptimizer):
         return TrainingView(frame.index, camera, torch.from_numpy(frame.rgb).to(self.device), depth,
                             normals_from_depth(depth, camera.K))
 
-    def _observed_keys(self, frame: Frame, volume: VolumetricBackend) -> np.ndarray:
+    def _observed_keys(self, frame: Frame, volume: VolumetricBackend) -> torch.Tensor:
+        """Unique int64 [M, 3] keys of the voxels of the frame's depth points (every stride-th pixel)."""
         s = self.config.keyframe_pixel_stride
         depth = frame.depth[::s, ::s]
         v, u = np.nonzero(depth > 0)
@@ -173,7 +201,7 @@ class IncrementalGaussians(GaussianOptimizer):
         K = frame.K
         points = np.stack([(u * s - K[0, 2]) / K[0, 0] * z, (v * s - K[1, 2]) / K[1, 1] * z, z], axis=1)
         points = points @ frame.T_world_cam[:3, :3].T + frame.T_world_cam[:3, 3]
-        return volume.point_keys(points)
+        return unique_keys(torch.from_numpy(volume.point_keys(points)))
 
     def _random_keyframes(self, count: int, exclude: int | None) -> list[TrainingView]:
         candidates = [i for i in self.views if i != exclude]
@@ -183,14 +211,16 @@ class IncrementalGaussians(GaussianOptimizer):
         return [self.views[candidates[i]] for i in picks]
 
     # --- Gaussians ------------------------------------------------------------------------
-    def _add_gaussians(self, new_keys: np.ndarray, volume: VolumetricBackend, scale_voxels: float) -> None:
-        if len(new_keys) == 0:
+    def _add_gaussians(self, candidate_keys: np.ndarray, volume: VolumetricBackend, scale_voxels: float) -> None:
+        """One Gaussian for each of the (unseeded) candidate voxels that lies on the surface."""
+        if len(candidate_keys) == 0:
             return
-        values = volume.lookup_values(new_keys)
+        values = volume.lookup_values(candidate_keys)
         on_surface = values.found & (values.weight > 0) & (np.abs(values.sdf) <= self.config.surface_band * volume.voxel_size)
-        keys = new_keys[on_surface]
+        keys = candidate_keys[on_surface]
         if len(keys) == 0:
             return
+        self.seeded.insert(torch.from_numpy(keys))
         n = len(keys)
         dev = self.device
         color = torch.from_numpy(values.color[on_surface]).float().to(dev)
