@@ -41,6 +41,13 @@ class MappingConfig:
     #: with the Gaussian stage, mesh.ply fuses the keyframes' rendered depth into a TSDF of this
     #: voxel size (m): the paper's mesh protocol uses 1 cm
     render_mesh_voxel_size: float = 0.01
+    #: ... dropping rendered pixels at depth edges: a 4-neighbour deeper or shallower by more
+    #: than this fraction of the pixel's depth, or without depth (null = keep every pixel, the
+    #: paper's protocol as written). 0.05 measured on the tiny room (benchmarks/RESULTS.md)
+    render_mesh_max_depth_jump: Optional[float] = 0.05
+    #: with the Gaussian stage, what mesh.ply is: "tsdf" (the TSDF map's mesh) or
+    #: "rendered_depth" (the paper's protocol); both are written (mesh_tsdf.ply, mesh_rendered.ply)
+    mesh_source: str = "rendered_depth"
     #: withhold every N-th frame of the stream from mapping (stream positions N-1, 2N-1, ...) and
     #: score renders of it at the end (metrics.json ``rendering.heldout``); 0 = map every frame
     holdout_every: int = 0

@@ -72,8 +72,9 @@ def evaluate_map(directory: str | Path, overrides: list[str] = (), registry: Plu
         if not mesh_file.is_file():
             raise OmniMapError(f"eval: {mesh_file} is missing")
         metrics["mesh"] = mesh_quality(mesh_file, gt, cfg.eval)
-        if (directory / "mesh_tsdf.ply").is_file():
-            metrics["mesh_tsdf"] = mesh_quality(directory / "mesh_tsdf.ply", gt, cfg.eval)
+        for name in ("mesh_tsdf", "mesh_rendered"):
+            if (directory / f"{name}.ply").is_file():
+                metrics[name] = mesh_quality(directory / f"{name}.ply", gt, cfg.eval)
         if (directory / "instances.npz").is_file():
             instances = load_instance_map(directory)
             metrics["semantics"] = semantic_metrics(
@@ -82,7 +83,8 @@ def evaluate_map(directory: str | Path, overrides: list[str] = (), registry: Plu
     splats = None
     if (directory / "gaussians.ply").is_file():
         splats = read_gaussians_ply(directory / "gaussians.ply")
-        metrics["rendering"] = evaluate_rendering(directory, splats, dataset, gt, lpips, str(cfg.eval.rasterizer), registry)
+        metrics["rendering"] = evaluate_rendering(directory, splats, dataset, gt, lpips, str(cfg.eval.rasterizer), registry,
+                                                  int(OmegaConf.select(cfg, "mapping.holdout_every", default=0) or 0))
     metrics["efficiency"] = efficiency(directory, splats)
     write_json(metrics_path, metrics)
     return metrics
@@ -144,27 +146,35 @@ class _ScoreLPIPS(Rasterizer):
         return out
 
 
-def training_views(dataset: DatasetSource, cameras: dict) -> list[ReferenceView]:
-    """The pipeline's training views: stream positions 0, TRAIN_VIEW_STRIDE, 2 TRAIN_VIEW_STRIDE, ...
-    against the input images (the sensor's, blur and exposure included), each at the pose the map
-    recorded in ``cameras.json`` and the frame's own intrinsics (as the pipeline renders them)."""
+def stream_views(dataset: DatasetSource, cameras: dict, holdout_every: int) -> tuple[list[ReferenceView], list[ReferenceView]]:
+    """The pipeline's training views and held-out frames, against the input images (the
+    sensor's, blur and exposure included). Training views: mapped stream positions 0,
+    TRAIN_VIEW_STRIDE, 2 TRAIN_VIEW_STRIDE, ... at the pose the map recorded in ``cameras.json``;
+    held-out frames (``holdout_every`` N > 0: stream positions N-1, 2N-1, ...) at the dataset's
+    pose; each with the frame's own intrinsics (as the pipeline renders them)."""
     poses = cameras["frames"]
-    if len(dataset) != len(poses):
-        raise OmniMapError(f"eval: the dataset delivers {len(dataset)} frames but cameras.json has {len(poses)}; "
-                           "evaluate with the dataset settings the map was built with")
-    views = []
+    withheld = len(dataset) // holdout_every if holdout_every else 0
+    if len(dataset) - withheld != len(poses):
+        raise OmniMapError(f"eval: the dataset delivers {len(dataset)} frames ({withheld} withheld) but cameras.json has "
+                           f"{len(poses)}; evaluate with the dataset settings the map was built with")
+    train, heldout = [], []
+    mapped = 0
     for position, frame in enumerate(dataset):
-        if position % TRAIN_VIEW_STRIDE:
+        if holdout_every and position % holdout_every == holdout_every - 1:
+            heldout.append(ReferenceView(f"frame_{frame.index}", frame.K, frame.T_world_cam, frame.rgb, frame.depth))
+            continue
+        mapped += 1
+        if (mapped - 1) % TRAIN_VIEW_STRIDE:
             continue
         if str(frame.index) not in poses:
             raise OmniMapError(f"eval: cameras.json has no pose for frame {frame.index}")
-        views.append(ReferenceView(f"frame_{frame.index}", frame.K, np.asarray(poses[str(frame.index)], np.float64),
+        train.append(ReferenceView(f"frame_{frame.index}", frame.K, np.asarray(poses[str(frame.index)], np.float64),
                                    frame.rgb, frame.depth))
-    return views
+    return train, heldout
 
 
 def evaluate_rendering(directory: Path, splats: Gaussians, dataset: DatasetSource, gt: SceneGroundTruth | None,
-                       lpips: AlexLPIPS | None, rasterizer_name: str, registry: PluginRegistry) -> dict:
+                       lpips: AlexLPIPS | None, rasterizer_name: str, registry: PluginRegistry, holdout_every: int = 0) -> dict:
     """``render_quality`` of the saved field on the training and novel views, plus LPIPS where given."""
     cameras_path = directory / "cameras.json"
     if not cameras_path.is_file():
@@ -176,7 +186,8 @@ def evaluate_rendering(directory: Path, splats: Gaussians, dataset: DatasetSourc
     background = torch.zeros(3, device=device)  # the pipeline evaluates over black too
     novel = [novel_reference(f"novel_{i}", v) for i, v in enumerate(gt.novel_views)] if gt else []
     result = {}
-    for split, views in (("train", training_views(dataset, cameras)), ("novel", novel)):
+    train, heldout = stream_views(dataset, cameras, holdout_every)
+    for split, views in (("train", train), ("novel", novel), ("heldout", heldout)):
         scorer = _ScoreLPIPS(rasterizer, lpips, views) if lpips else None
         quality = render_quality(scorer or rasterizer, splats, views, background)
         if quality is not None:
@@ -184,7 +195,7 @@ def evaluate_rendering(directory: Path, splats: Gaussians, dataset: DatasetSourc
             for view, score in zip(views, scorer.scores if scorer else []):
                 quality["per_view"][view.name]["lpips"] = score
         result[split] = quality
-    result.update(train_view_stride=TRAIN_VIEW_STRIDE, rasterizer=name)
+    result.update(train_view_stride=TRAIN_VIEW_STRIDE, holdout_every=holdout_every, rasterizer=name)
     if lpips is None:
         result["lpips_reason"] = f"no LPIPS weights: {LPIPS_HINT}"
     return result
@@ -231,7 +242,7 @@ def format_table(metrics: dict) -> str:
     missing (n/a) and why."""
     blocks: list[list[tuple[str, str]]] = []
     notes: list[str] = []
-    for key, prefix in (("mesh", "mesh"), ("mesh_tsdf", "TSDF mesh")):
+    for key, prefix in (("mesh", "mesh"), ("mesh_tsdf", "TSDF mesh"), ("mesh_rendered", "rendered-depth mesh")):
         mesh = metrics.get(key)
         if not mesh:
             continue

@@ -5,9 +5,11 @@ save. Each frame is delivered once, in order, and validated at the dataset bound
 
 Output directory (a public contract; see README "Outputs"):
     config.yaml    the resolved run configuration
-    mesh.ply       mesh with vertex colours: the TSDF mesh, or with the Gaussian stage the paper's
-                   protocol (rendered keyframe depth fused at ``mapping.render_mesh_voxel_size``)
+    mesh.ply       mesh with vertex colours: the TSDF mesh, or with the Gaussian stage the one
+                   ``mapping.mesh_source`` names
     mesh_tsdf.ply  with the Gaussian stage: the TSDF-only mesh
+    mesh_rendered.ply  with the Gaussian stage: the paper's protocol (rendered keyframe depth
+                   fused at ``mapping.render_mesh_voxel_size``)
     gaussians.ply  with the Gaussian stage: the splat field, standard 3DGS layout + ``instance``
     cameras.json   with the Gaussian stage: image size, intrinsics K of the first frame, every
                    frame's camera-to-world pose and the keyframe indices (``omnimap render`` reads it)
@@ -26,6 +28,7 @@ Output directory (a public contract; see README "Outputs"):
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import resource
 import time
@@ -62,6 +65,8 @@ log = logging.getLogger(__name__)
 
 #: training views are evaluated on every N-th frame, as the peers (SplaTAM, MonoGS) do
 TRAIN_VIEW_STRIDE = 5
+#: what mesh.ply can be with the Gaussian stage (mapping.mesh_source)
+MESH_SOURCES = ("tsdf", "rendered_depth")
 
 
 @dataclass
@@ -115,6 +120,10 @@ class MappingPipeline:
         self.cfg = cfg
         self.registry = registry or PluginRegistry()
         self.plugins = validate(cfg, self.registry)  # every section checked before anything is built
+        if cfg.mapping.mesh_source not in MESH_SOURCES:
+            raise ConfigError(f"mapping.mesh_source: one of {', '.join(MESH_SOURCES)}, got {cfg.mapping.mesh_source!r}")
+        if cfg.mapping.render_mesh_max_depth_jump is not None and not cfg.mapping.render_mesh_max_depth_jump > 0:
+            raise ConfigError(f"mapping.render_mesh_max_depth_jump: must be > 0 or null, got {cfg.mapping.render_mesh_max_depth_jump}")
         if cfg.mapping.holdout_every < 0:
             raise ConfigError(f"mapping.holdout_every: must be >= 0 (0 = map every frame), got {cfg.mapping.holdout_every}")
         torch.set_num_threads(int(cfg.mapping.num_threads))
@@ -221,22 +230,26 @@ class MappingPipeline:
             if self.camera.state():  # the frames the model was applied to in training
                 write_json(output_dir / "camera_model.json", {"model": self.plugins["camera"][0], "frames": self.camera.state()})
             with timer.run_once("rendered_mesh"):
-                mesh = rendered_depth_mesh(
+                rendered_mesh = rendered_depth_mesh(
                     self.gaussians.rasterizer, splats, [scene.cameras[i] for i in self.gaussians.keyframe_indices()],
                     self.registry.build("volumetric", {**OmegaConf.to_container(self.cfg.volumetric, resolve=True),
                                                        "voxel_size": self.cfg.mapping.render_mesh_voxel_size}),
-                    background=torch.zeros(3), weight_threshold=0.0)
+                    background=torch.zeros(3), weight_threshold=0.0, max_depth_jump=self.cfg.mapping.render_mesh_max_depth_jump)
+            write_mesh(output_dir / "mesh_rendered.ply", rendered_mesh)
+            mesh = rendered_mesh if self.cfg.mapping.mesh_source == "rendered_depth" else tsdf_mesh
             write_mesh(output_dir / "mesh.ply", mesh)
 
         metrics = {"dataset": self.plugins["dataset"][0], "frames": scene.frames_integrated, "mesh": None}
         if splat_stats is not None:
             metrics["gaussians"] = splat_stats
+            metrics["mesh_source"] = self.cfg.mapping.mesh_source
         if self.cfg.eval.enabled:
             with timer.run_once("evaluation"):
                 gt = self.dataset.ground_truth()
                 metrics.update(self.evaluate(mesh, gt))
                 if self.gaussians is not None:
                     metrics["mesh_tsdf"] = self.evaluate(tsdf_mesh, gt)["mesh"]
+                    metrics["mesh_rendered"] = self.evaluate(rendered_mesh, gt)["mesh"]
                     metrics["rendering"] = self.evaluate_rendering(splats, train_views, heldout_views, tsdf_mesh, gt)
                 if fusion is not None:
                     metrics["semantics"] = self.evaluate_semantics(fusion, keep, gt)
@@ -307,6 +320,12 @@ class MappingPipeline:
             mesh_renderer = MeshRenderer(tsdf_mesh)
             result["heldout_tsdf_mesh"] = score_views(
                 heldout_views, lambda view: mesh_renderer.render(view.K, view.T_world_cam, view.depth.shape[1], view.depth.shape[0]))
+            if gt is not None and gt.surface_vertices is not None:
+                # the sensor depth of a held-out frame carries the sensor's noise: also score against the GT surface's depth
+                gt_renderer = MeshRenderer(trimesh.Trimesh(gt.surface_vertices, gt.surface_faces, process=False))
+                exact = [dataclasses.replace(view, depth=gt_renderer.render(view.K, view.T_world_cam, view.depth.shape[1],
+                                                                             view.depth.shape[0])[1].numpy()) for view in heldout_views]
+                result["heldout"]["depth_l1_gt_cm"] = render_quality(rasterizer, splats, exact, background)["depth_l1_cm"]
         for split in ("train", "train_camera_model", "novel", "heldout", "heldout_tsdf_mesh"):
             if result.get(split):
                 log.info("rendering (%s, %d views): PSNR %.2f dB, SSIM %.3f, depth L1 %.2f cm", split, result[split]["views"],

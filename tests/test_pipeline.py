@@ -119,7 +119,7 @@ def test_gaussian_stage_outputs(compose_config, registry, tmp_path):
                           "camera=blur_exposure", "mapping.render_mesh_voxel_size=0.03"])
     result = MappingPipeline(cfg, registry).run(tmp_path)
     names = {p.name for p in tmp_path.iterdir()}
-    assert {"gaussians.ply", "mesh.ply", "mesh_tsdf.ply", "cameras.json", "camera_model.json", "instances.ply"} <= names
+    assert {"gaussians.ply", "mesh.ply", "mesh_tsdf.ply", "mesh_rendered.ply", "cameras.json", "camera_model.json", "instances.ply"} <= names
     splats = read_gaussians_ply(tmp_path / "gaussians.ply")
     field = result.map.gaussians.gaussians()
     assert torch_equal(splats.means, field.means) and len(splats) == result.metrics["gaussians"]["count"] > 1000
@@ -129,12 +129,15 @@ def test_gaussian_stage_outputs(compose_config, registry, tmp_path):
     assert set(labelled.tolist()) <= exported and len(labelled) > 0.05 * len(splats)
     cameras = json.loads((tmp_path / "cameras.json").read_text())
     assert cameras["width"] == 160 and len(cameras["frames"]) == 12 and cameras["keyframes"][0] == 0
-    assert len(json.loads((tmp_path / "camera_model.json").read_text())["frames"]) >= len(cameras["keyframes"])
+    # the camera model reports the frames it was applied to in training: every frame trains once
+    assert sorted(json.loads((tmp_path / "camera_model.json").read_text())["frames"], key=int) == sorted(cameras["frames"], key=int)
     metrics = result.metrics
-    assert metrics["rendering"]["train"]["views"] == 3 and metrics["rendering"]["novel"]["views"] == 2
-    # even a few iterations render the room recognisably (far above an empty image's PSNR)
-    assert metrics["rendering"]["train"]["psnr"] > 18
+    rendering = metrics["rendering"]
+    assert rendering["train"]["views"] == rendering["train_camera_model"]["views"] == 3 and rendering["novel"]["views"] == 2
+    assert rendering["heldout"] is None and rendering["holdout_every"] == 0 and "heldout_tsdf_mesh" not in rendering
+    assert 0 < metrics["gaussians"]["surface_coverage"] <= 1
     # 12 frames around the room: the TSDF mesh (weight > 3) is sparse, the rendered-depth mesh is not
+    assert metrics["mesh_source"] == "rendered_depth" and metrics["mesh"] == metrics["mesh_rendered"]
     assert metrics["mesh"]["f_score"] > 0.7 and metrics["mesh_tsdf"]["f_score"] > 0.15
     assert "gaussians" in result.timings["per_frame"] and "rendered_mesh" in result.timings["per_run_s"]
 

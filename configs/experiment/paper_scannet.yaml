@@ -12,7 +12,10 @@ gaussians:
   warmup_iters: 1000        # paper: 1000 warm-up iterations on the first frame
   frame_iters: 1            # paper: each input frame once ...
   window_size: 19           # ... with 19 random keyframes
-  post_iters: 500           # official post_itr
+  post_iters: 500           # official refinement: post_itr 500 iterations, each over window_size (19)
+  post_views: 19            # random keyframes, camera model trained too (the default's 1 view an
+                            # iteration is better per rendered view: benchmarks/RESULTS.md "Refinement")
+  keyframe_min_gap: 3       # official: no keyframe within 3 frames of the previous one
   keyframe_threshold: 0.05  # official
   keyframe_max_gap: 10      # official N_key on ScanNet
   init_scale_first: 0.2     # official: voxel/5 on the first frame, voxel/2 afterwards (the paper's

@@ -19,8 +19,9 @@ seed_scan_at_keyframes: true  # every surface voxel without a Gaussian gets one 
 warmup_iters: 1000          # paper / official: 1000 on the first frame
 frame_iters: 1              # official frame_itr
 window_size: 19             # paper: 19 random keyframes with each frame
-post_iters: 4000            # single-keyframe refinement iterations (official post_itr 500): measured
-                            # train PSNR 29.4 dB with 0, 29.7 with 500, 30.0 with 2000, 30.3 with 4000
+post_iters: 4000            # final refinement iterations, each over post_views random keyframes; chosen
+post_views: 1               # on views it never trains on (benchmarks/RESULTS.md "Refinement"); the official
+                            # form (500 x 19 views) is in the paper_* presets
 lr_means: 1.6e-4            # official learning rates (OmniMap / MonoGS)
 lr_colors: 2.5e-3
 lr_opacity: 0.05

@@ -12,15 +12,30 @@ from ..interfaces import Frame, Gaussians, Rasterizer, RenderCamera, VolumetricB
 MIN_ALPHA = 0.5
 
 
+def drop_depth_edges(depth: torch.Tensor, max_jump: float) -> torch.Tensor:
+    """Zero the pixels of a depth image [H, W] (0 = none) next to a depth discontinuity: a
+    4-neighbour without depth, or one whose depth differs by more than ``max_jump`` x the pixel's
+    own. Across an occlusion edge the blended depth Σwz / α lies between the two surfaces, which
+    fused from several views makes surface that is in neither."""
+    padded = torch.nn.functional.pad(depth[None, None], (1, 1, 1, 1), mode="replicate")[0, 0]
+    neighbours = torch.stack([padded[:-2, 1:-1], padded[2:, 1:-1], padded[1:-1, :-2], padded[1:-1, 2:]])
+    edge = ((neighbours - depth).abs() > max_jump * depth).any(dim=0) | (neighbours == 0).any(dim=0)
+    return torch.where(edge, torch.zeros_like(depth), depth)
+
+
 @torch.no_grad()
 def rendered_depth_mesh(rasterizer: Rasterizer, gaussians: Gaussians, cameras: list[RenderCamera],
-                        backend: VolumetricBackend, background: torch.Tensor, weight_threshold: float) -> trimesh.Trimesh:
-    """Render each camera's colour and depth (Σwz / α where α >= 0.5), integrate into ``backend``
-    (a fresh TSDF, e.g. at 1 cm) and extract its mesh."""
+                        backend: VolumetricBackend, background: torch.Tensor, weight_threshold: float,
+                        max_depth_jump: float | None = None) -> trimesh.Trimesh:
+    """Render each camera's colour and depth (Σwz / α where α >= 0.5; with ``max_depth_jump``,
+    pixels at depth edges dropped, :func:`drop_depth_edges`), integrate into ``backend`` (a fresh
+    TSDF, e.g. at 1 cm) and extract its mesh."""
     for index, camera in enumerate(cameras):
         out = rasterizer.render(gaussians, camera, background)
         alpha = out.alpha.cpu()
         depth = torch.where(alpha >= MIN_ALPHA, out.depth.cpu() / alpha.clamp_min(1e-6), torch.zeros_like(alpha))
+        if max_depth_jump is not None:
+            depth = drop_depth_edges(depth, max_depth_jump)
         backend.integrate(Frame(
             index=index, timestamp=float(index), rgb=np.ascontiguousarray(out.rgb.clamp(0, 1).cpu().numpy(), dtype=np.float32),
             depth=np.ascontiguousarray(depth.numpy(), dtype=np.float32), K=camera.K.cpu().numpy().astype(np.float64),

@@ -1,0 +1,74 @@
+"""The Gaussian field on real Kinect v1 frames: 7-Scenes redkitchen, frames 0-399 (../shared/data).
+
+    .venv/bin/python benchmarks/bench_sevenscenes.py [--stride 2] [--resize 320 240] [--extra key=value ...]
+        [--out runs.jsonl] [--write]
+
+Maps every ``stride``-th frame with the default Gaussian preset (``gaussians=incremental``, the
+default camera model), withholding every 10th of them from mapping (``mapping.holdout_every=10``),
+and scores the withheld frames' renders (all pixels; depth L1 where the sensor has depth) against
+the anchor a user has without the field: the TSDF mesh's voxel colours rendered at the same poses.
+Also train-view PSNR (every 5th mapped frame, all pixels, raw and through the camera model) and the
+run's wall time. ``--write`` replaces this benchmark's section of RESULTS.md with the runs in
+``--out`` (one row each).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from results import commit, machine, run_pipeline, write_section
+
+from omnimap_core.config import register_configs
+from omnimap_core.registry import PluginRegistry
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "7scenes-redkitchen-0-399"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--stride", type=int, default=2)
+    parser.add_argument("--resize", type=int, nargs=2, default=[320, 240], metavar=("W", "H"))
+    parser.add_argument("--extra", nargs="*", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--out", default=None)
+    parser.add_argument("--write", action="store_true")
+    args = parser.parse_args()
+    if not DATA.is_dir():
+        raise SystemExit(f"{DATA} is not present (the shared real data lives in ../shared/data beside the checkout)")
+    registry = PluginRegistry()
+    register_configs(registry)
+    overrides = ["dataset=sevenscenes", f"dataset.root={DATA}", f"dataset.stride={args.stride}",
+                 f"dataset.resize=[{args.resize[0]},{args.resize[1]}]", "gaussians=incremental", "mapping.holdout_every=10",
+                 *args.extra]
+    start = time.perf_counter()
+    result = run_pipeline(registry, overrides)
+    seconds = time.perf_counter() - start
+    r = result.metrics["rendering"]
+    row = {"overrides": overrides, "seconds": seconds, "frames": result.metrics["frames"], "commit": commit(), "machine": machine(),
+           **{f"{split}_{key}": (r[split] or {}).get(key) for split in ("heldout", "heldout_tsdf_mesh", "train", "train_camera_model")
+              for key in ("views", "psnr", "psnr_valid_depth", "ssim", "depth_l1_cm")},
+           "gaussians": result.metrics["gaussians"]["count"], "coverage": result.metrics["gaussians"]["surface_coverage"]}
+    print(json.dumps(row), flush=True)
+    if args.out:
+        with open(args.out, "a") as f:
+            f.write(json.dumps(row) + "\n")
+    if args.write:
+        rows = [json.loads(line) for line in open(args.out)] if args.out else [row]
+        lines = ["| run (overrides beyond `dataset=sevenscenes gaussians=incremental mapping.holdout_every=10`) | mapped / held-out frames "
+                 "| held-out PSNR | held-out PSNR, TSDF colours | gain dB | held-out SSIM (field / TSDF) | held-out depth L1 cm (field / TSDF) "
+                 "| train PSNR raw / Ĉ | minutes | commit |", "|---|---|---|---|---|---|---|---|---|---|"]
+        for x in rows:
+            extra = " ".join(o for o in x["overrides"] if not o.startswith(("dataset=", "dataset.root", "gaussians=", "mapping.holdout")))
+            lines.append(f"| `{extra}` | {x['frames']} / {x['heldout_views']} | {x['heldout_psnr']:.2f} | {x['heldout_tsdf_mesh_psnr']:.2f} | "
+                         f"{x['heldout_psnr'] - x['heldout_tsdf_mesh_psnr']:+.2f} | {x['heldout_ssim']:.3f} / {x['heldout_tsdf_mesh_ssim']:.3f} | "
+                         f"{x['heldout_depth_l1_cm']:.2f} / {x['heldout_tsdf_mesh_depth_l1_cm']:.2f} | "
+                         f"{x['train_psnr']:.2f} / {x['train_camera_model_psnr']:.2f} | {x['seconds'] / 60:.1f} | {x['commit']} |")
+        lines.append(f"\nMachine: {rows[-1]['machine']}. PSNR on all pixels of the withheld frames (black where nothing is "
+                     "mapped, e.g. the sensor's depth holes); depth L1 where the sensor has depth and the render covers the pixel.")
+        write_section("bench_sevenscenes", "Real data: 7-Scenes redkitchen 0-399", "\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
