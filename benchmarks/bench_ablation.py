@@ -9,8 +9,9 @@ one component removed per ablation: the camera model (``camera=identity``), the 
 (``gaussians.loss_normal=0``), the keyframe buffer (``gaussians.window_size=0``: only the current
 frame is optimised) and the probabilistic fusion (``fusion=iou``). Every row keeps the schedule of
 ``configs/gaussians/incremental.yaml``. Reported: PSNR on the training views (every 5th frame,
-against the blurred / exposure-varying inputs) and on the clean novel views, mesh F-score at
-5 cm (mesh.ply: the rendered-depth protocol), foreground mIoU and frames/s of the whole run.
+all pixels, through the frame's camera model, against the blurred / exposure-varying inputs) and
+on the clean novel views, mesh F-score at 5 cm (mesh.ply), foreground mIoU and frames/s of the
+whole run.
 
 On 2 CPU cores with the torch rasterizer the full schedule takes long (the README's Gaussian
 field section gives the cost per view); ``--extra`` overrides, e.g. ``dataset.max_frames=30``, are
@@ -43,7 +44,7 @@ def _number(value, spec: str, scale: float = 1.0) -> str:
 
 def row(label: str, metrics: dict, timings: dict, seconds: float) -> str:
     rendering = metrics.get("rendering") or {}
-    train, novel = rendering.get("train") or {}, rendering.get("novel") or {}
+    train, novel = rendering.get("train_camera_model") or {}, rendering.get("novel") or {}
     semantics = metrics.get("semantics") or {}
     mesh = metrics.get("mesh") or {}
     return (f"| {label} | {_number(train.get('psnr'), '.2f')} | {_number(novel.get('psnr'), '.2f')} | "
@@ -59,7 +60,7 @@ def main() -> None:
     args = parser.parse_args()
     registry = PluginRegistry()
     register_configs(registry)
-    lines = ["| model | train PSNR (dB) | novel PSNR (dB) | mesh F-score @ 5 cm (%) | mIoU (%) | frames/s | wall (min) |",
+    lines = ["| model | train PSNR, Ĉ (dB) | novel PSNR (dB) | mesh F-score @ 5 cm (%) | mIoU (%) | frames/s | wall (min) |",
              "|---|---|---|---|---|---|---|"]
     for name in args.rows:
         start = time.perf_counter()

@@ -67,3 +67,29 @@ def resize_intrinsics(K: np.ndarray, scale_x: float, scale_y: float) -> np.ndarr
     K2[0, 2] = (K[0, 2] + 0.5) * scale_x - 0.5
     K2[1, 2] = (K[1, 2] + 0.5) * scale_y - 0.5
     return K2
+
+
+def register_depth(depth: np.ndarray, K_depth: np.ndarray, K_color: np.ndarray, T_color_depth: np.ndarray,
+                   color_shape: tuple[int, int]) -> np.ndarray:
+    """Depth image of an unregistered RGB-D sensor re-expressed in its colour camera.
+
+    Every valid depth pixel is back-projected with ``K_depth``, moved into the colour camera by
+    ``T_color_depth`` (4x4, depth-camera to colour-camera coordinates), and written at its
+    nearest colour pixel (``color_shape`` = (H, W), intrinsics ``K_color``) as its colour-camera
+    z; where several land on one pixel the nearest wins. Pixels that no depth pixel reaches are 0.
+    """
+    height, width = color_shape
+    v, u = np.nonzero(depth > 0)
+    z = depth[v, u].astype(np.float64)
+    points = np.stack([(u - K_depth[0, 2]) / K_depth[0, 0] * z, (v - K_depth[1, 2]) / K_depth[1, 1] * z, z], axis=1)
+    points = points @ T_color_depth[:3, :3].T + T_color_depth[:3, 3]
+    in_front = points[:, 2] > 0
+    points = points[in_front]
+    uc = np.floor(K_color[0, 0] * points[:, 0] / points[:, 2] + K_color[0, 2] + 0.5).astype(np.int64)
+    vc = np.floor(K_color[1, 1] * points[:, 1] / points[:, 2] + K_color[1, 2] + 0.5).astype(np.int64)
+    inside = (uc >= 0) & (uc < width) & (vc >= 0) & (vc < height)
+    uc, vc, zc = uc[inside], vc[inside], points[inside, 2]
+    order = np.argsort(-zc, kind="stable")  # far first: a nearer point written later overwrites it
+    registered = np.zeros((height, width), np.float32)
+    registered[vc[order], uc[order]] = zc[order]
+    return registered

@@ -105,3 +105,43 @@ class TestFrameValidation:
     def test_rejects_with_stage_and_field(self, changes, message):
         with pytest.raises(StageInputError, match=message):
             self.make(**changes).validate("dataset:x")
+
+
+def test_register_depth_reprojects_a_tilted_plane_into_the_colour_camera():
+    """z_d = 2 + 0.1 x_d in the depth camera; the colour camera sits at t = (-0.05, 0, 0.01) in
+    depth coordinates with another focal length, so there z_c = 2.015 / (1 - 0.1 (u - cx) / fx)
+    (hand-derived). Registered values agree up to the half-pixel rounding of the target pixel."""
+    from omnimap_core.geometry import register_depth
+
+    K_depth = np.array([[120.0, 0, 39.5], [0, 120.0, 29.5], [0, 0, 1]])
+    K_color = np.array([[100.0, 0, 40.0], [0, 100.0, 30.0], [0, 0, 1]])
+    v, u = np.mgrid[0:60, 0:80].astype(np.float64)
+    a = (u - K_depth[0, 2]) / K_depth[0, 0]
+    depth = (2.0 / (1 - 0.1 * a)).astype(np.float32)  # ray x = a z meets z = 2 + 0.1 x
+    T = np.eye(4)
+    T[:3, 3] = [-0.05, 0.0, 0.01]
+    registered = register_depth(depth, K_depth, K_color, T, (60, 80))
+    covered = registered > 0
+    assert covered.mean() > 0.5
+    uc = np.mgrid[0:60, 0:80][1].astype(np.float64)
+    expected = 2.015 / (1 - 0.1 * (uc - K_color[0, 2]) / K_color[0, 0])
+    slope = np.abs(np.gradient(expected, axis=1))
+    assert np.all(np.abs(registered[covered] - expected[covered]) <= 0.5 * slope[covered] + 1e-5)
+    # the colour camera's wider view (focal 100 vs 120) reaches beyond the depth image on both sides
+    assert not covered[:, 0].any() and not covered[:, -1].any() and covered[8:52, 8:68].all()
+
+
+def test_register_depth_keeps_the_nearest_surface_where_two_land_on_one_pixel():
+    from omnimap_core.geometry import register_depth
+
+    K = np.array([[50.0, 0, 19.5], [0, 50.0, 19.5], [0, 0, 1]])
+    depth = np.full((40, 40), 3.0, np.float32)
+    depth[:, 18:22] = 1.0  # a near post in front of a far wall
+    T = np.eye(4)
+    T[0, 3] = 0.1  # the colour camera 10 cm to the right: the post moves 5 px, the wall 1.7 px
+    registered = register_depth(depth, K, K, T, (40, 40))
+    post_columns = np.nonzero((np.abs(registered - 1.0) < 1e-6).all(axis=0))[0]
+    assert len(post_columns) >= 3 and set(post_columns) <= set(range(22, 28))
+    assert np.all(registered[registered > 0] >= 1.0 - 1e-6)
+    # the wall is only seen where the post does not cover it (the post wins its pixels)
+    assert np.all(np.isin(np.unique(registered[registered > 0].round(4)), [1.0, 3.0]))

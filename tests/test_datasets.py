@@ -112,7 +112,7 @@ def test_replica_layout(tmp_path, tiny_frames):
 
 def test_sevenscenes_layout(tmp_path, tiny_frames):
     _, frames = tiny_frames
-    source = SevenScenesSource(SevenScenesConfig(root=str(write_sevenscenes(tmp_path / "seq", frames))))
+    source = SevenScenesSource(SevenScenesConfig(root=str(write_sevenscenes(tmp_path / "seq", frames)), color_intrinsics=None))
     assert_frames_match(list(source), frames, 1000.0, rgb_tol=1.0 / 255)  # PNG colour: quantisation only
 
 
@@ -152,7 +152,7 @@ def test_common_options_stride_start_max_resize_trunc(tmp_path, tiny_frames):
     _, frames = tiny_frames
     root = write_sevenscenes(tmp_path / "seq", frames)
     source = SevenScenesSource(
-        SevenScenesConfig(root=str(root), start=1, stride=2, max_frames=3, resize=[80, 60], depth_trunc=2.0)
+        SevenScenesConfig(root=str(root), start=1, stride=2, max_frames=3, resize=[80, 60], depth_trunc=2.0, color_intrinsics=None)
     )
     loaded = list(source)
     assert [f.timestamp for f in loaded] == [1.0, 3.0, 5.0]
@@ -169,10 +169,23 @@ def test_real_sevenscenes_subset():
     assert len(source) == 40
     frame = next(iter(source))
     frame.validate("test")
-    np.testing.assert_allclose(frame.K, [[585, 0, 320], [0, 585, 240], [0, 0, 1]])
+    # by default the frame is the colour camera's: its K, its pose, the depth re-projected into it
+    np.testing.assert_allclose(frame.K, [[525, 0, 320], [0, 525, 240], [0, 0, 1]])
+    T_color_depth = np.asarray(SevenScenesConfig.__dataclass_fields__["depth_to_color"].default_factory())
+    np.testing.assert_allclose(frame.T_world_cam, source.records[0].T_world_cam @ np.linalg.inv(T_color_depth))
     valid = frame.depth[frame.depth > 0]
     assert frame.depth.shape == (480, 640) and 0.3 < np.median(valid) < 4.0
     assert frame.timestamp == 0.0 and list(source)[-1].timestamp == 390.0
+    # as delivered: the depth camera's K and pose
+    raw = next(iter(SevenScenesSource(SevenScenesConfig(root=str(root), color_intrinsics=None))))
+    np.testing.assert_allclose(raw.K, [[585, 0, 320], [0, 585, 240], [0, 0, 1]])
+    np.testing.assert_allclose(raw.T_world_cam, source.records[0].T_world_cam)
+    # the same surface point: a raw depth pixel lands in the registered image at its projection
+    v, u = 240, 320
+    z = float(raw.depth[v, u])
+    point = T_color_depth[:3, :3] @ np.array([0.0, 0.0, z]) + T_color_depth[:3, 3]
+    uc, vc = (np.floor(525 * point[:2] / point[2] + [320, 240] + 0.5)).astype(int)
+    assert abs(frame.depth[vc, uc] - point[2]) < 0.02
 
 
 def test_real_tum_subset_matches_its_association_file():
@@ -195,7 +208,7 @@ def seven(tmp_path, tiny_frames):
 
 
 def load_all(root):
-    return list(SevenScenesSource(SevenScenesConfig(root=str(root))))
+    return list(SevenScenesSource(SevenScenesConfig(root=str(root), color_intrinsics=None)))
 
 
 def test_missing_image(seven):

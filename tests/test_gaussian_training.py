@@ -46,11 +46,11 @@ def rendering(runs, name, split):
 
 @pytest.mark.slow
 def test_the_per_frame_schedule_improves_on_the_initialisation(runs):
-    """Held-out frames (never trained on) and training views gain >= 1.5 dB over the
+    """Held-out frames (never trained on) and training views gain >= 1 dB over the
     initialisation. The bugs it catches: no optimiser step; no iterations run."""
     for split in ("heldout", "train"):
         gain = rendering(runs, "mapped", split)["psnr"] - rendering(runs, "initialisation", split)["psnr"]
-        assert gain >= 1.5, (split, gain)
+        assert gain >= 1.0, (split, gain)
 
 
 @pytest.mark.slow

@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from omnimap_core.errors import DatasetError
-from omnimap_core.geometry import resize_intrinsics
+from omnimap_core.geometry import register_depth, resize_intrinsics
 from omnimap_core.interfaces import DatasetSource, Frame
 
 log = logging.getLogger(__name__)
@@ -159,6 +159,12 @@ class FileSequenceSource(DatasetSource):
     def intrinsics(self, depth_shape: tuple[int, int]) -> np.ndarray:
         """float64 [3, 3] intrinsics of the depth image (native resolution ``depth_shape``)."""
 
+    def depth_registration(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(K_color [3, 3] at the colour image's native resolution, T_color_depth [4, 4]) for a
+        sensor whose colour and depth cameras are not registered; None (the default) where the
+        depth image is already in the colour camera."""
+        return None
+
     @property
     def depth_scale(self) -> float:
         """Raw 16-bit depth units per metre (every file source's config has ``depth_scale``)."""
@@ -186,6 +192,12 @@ class FileSequenceSource(DatasetSource):
             for p in (record.instance_path, record.class_path)
         ]
         K = self.intrinsics(depth.shape)
+        T_world_cam = record.T_world_cam
+        registration = self.depth_registration()
+        if registration is not None:  # the frame becomes the colour camera's: its K, pose and a re-projected depth
+            K_color, T_color_depth = registration
+            depth = register_depth(depth, K, K_color, T_color_depth, rgb.shape[:2])
+            K, T_world_cam = K_color, T_world_cam @ np.linalg.inv(T_color_depth)
         rgb, depth, K, masks = apply_resize_and_trunc(rgb, depth, K, self.config, masks)
         return Frame(
             index=index,
@@ -193,7 +205,7 @@ class FileSequenceSource(DatasetSource):
             rgb=np.clip(rgb, 0.0, 1.0).astype(np.float32),
             depth=depth.astype(np.float32),
             K=K,
-            T_world_cam=record.T_world_cam,
+            T_world_cam=T_world_cam,
             gt_instance_mask=masks[0],
             gt_class_mask=masks[1],
         )
