@@ -11,7 +11,8 @@ Per frame (after the TSDF integrated it):
    points, so a voxel whose fused sdf enters the band only after later frames (noisy depth) gets
    its Gaussian then (a lookup of this frame's voxels). Zero crossings away from every depth
    point (where the TSDF averages views of two surfaces) are found by a scan of the map's
-   surface voxels at each keyframe (``seed_scan_at_keyframes``; ~13 ms for a 0.9 M-voxel map);
+   surface voxels at each keyframe (``seed_scan_at_keyframes``; it reads every voxel block, so
+   its cost grows with the map: benchmarks/RESULTS.md);
 3. optimisation: on the first frame ``warmup_iters`` iterations on it; afterwards
    ``frame_iters`` iterations, each over the current frame plus ``window_size`` random
    keyframes (losses of the views summed, one Adam step), through the camera model.
@@ -71,9 +72,8 @@ class IncrementalGaussiansConfig:
     #: pixel stride of the depth samples whose voxels count as observed (for τ and for the
     #: surface voxels checked for a Gaussian)
     keyframe_pixel_stride: int = 2
-    #: at each keyframe, give every surface voxel of the map that has none a Gaussian (without
-    #: it ~2.5 % of the TSDF's surface voxels, zero crossings that no depth point falls in, stay
-    #: empty on the synthetic room)
+    #: at each keyframe, give every surface voxel of the map that has none a Gaussian (the TSDF's
+    #: zero crossings that no depth point falls in are found no other way)
     seed_scan_at_keyframes: bool = True
     #: iterations on the first frame (paper / official: 1000)
     warmup_iters: int = 1000
