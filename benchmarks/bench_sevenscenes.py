@@ -57,16 +57,21 @@ def main() -> None:
     if args.write:
         rows = [json.loads(line) for line in open(args.out)] if args.out else [row]
         lines = ["| run (overrides beyond `dataset=sevenscenes gaussians=incremental mapping.holdout_every=10`) | mapped / held-out frames "
-                 "| held-out PSNR | held-out PSNR, TSDF colours | gain dB | held-out SSIM (field / TSDF) | held-out depth L1 cm (field / TSDF) "
-                 "| train PSNR raw / Ĉ | minutes | commit |", "|---|---|---|---|---|---|---|---|---|---|"]
+                 "| held-out PSNR | held-out PSNR, TSDF colours | gain dB | held-out PSNR on pixels with sensor depth (field / TSDF) "
+                 "| held-out SSIM (field / TSDF) | held-out depth L1 cm (field / TSDF) | train PSNR raw / Ĉ | minutes | commit |",
+                 "|---|---|---|---|---|---|---|---|---|---|---|"]
         for x in rows:
             extra = " ".join(o for o in x["overrides"] if not o.startswith(("dataset=", "dataset.root", "gaussians=", "mapping.holdout")))
             lines.append(f"| `{extra}` | {x['frames']} / {x['heldout_views']} | {x['heldout_psnr']:.2f} | {x['heldout_tsdf_mesh_psnr']:.2f} | "
-                         f"{x['heldout_psnr'] - x['heldout_tsdf_mesh_psnr']:+.2f} | {x['heldout_ssim']:.3f} / {x['heldout_tsdf_mesh_ssim']:.3f} | "
+                         f"{x['heldout_psnr'] - x['heldout_tsdf_mesh_psnr']:+.2f} | "
+                         f"{x['heldout_psnr_valid_depth']:.2f} / {x['heldout_tsdf_mesh_psnr_valid_depth']:.2f} | "
+                         f"{x['heldout_ssim']:.3f} / {x['heldout_tsdf_mesh_ssim']:.3f} | "
                          f"{x['heldout_depth_l1_cm']:.2f} / {x['heldout_tsdf_mesh_depth_l1_cm']:.2f} | "
                          f"{x['train_psnr']:.2f} / {x['train_camera_model_psnr']:.2f} | {x['seconds'] / 60:.1f} | {x['commit']} |")
-        lines.append(f"\nMachine: {rows[-1]['machine']}. PSNR on all pixels of the withheld frames (black where nothing is "
-                     "mapped, e.g. the sensor's depth holes); depth L1 where the sensor has depth and the render covers the pixel.")
+        lines.append(f"\nMachine: {rows[-1]['machine']}. Every 10th mapped frame withheld. PSNR on all pixels of the withheld "
+                     "frames (black where nothing is mapped: the sensor's depth holes, and once registered the ring of the colour "
+                     "image the depth camera does not see) and on the pixels with sensor depth; depth L1 where the sensor has "
+                     "depth and the render covers the pixel.")
         write_section("bench_sevenscenes", "Real data: 7-Scenes redkitchen 0-399", "\n".join(lines))
 
 
