@@ -97,12 +97,25 @@ def test_compiled_projection_matches_the_torch_projection():
     x_over_z = (ref.means2d[:, 0] - K[0, 2]) / K[0, 0]
     assert (x_over_z.abs() > 1.3 * 0.5 * width / K[0, 0]).sum() > 20  # the clamp is exercised
     assert radii_agree(out.radii, ref.radii) and (ref.radii == 0).sum() > 6
+    # float32 rounding bounds (the kernel is built with -march=native: other CPUs fuse and order
+    # the operations differently). Camera coordinates come from R (mu - t): an error of a few ulp
+    # of |mu| + |t|; u = fx x / z + cx then carries that, scaled by fx / z, plus a few ulp of the
+    # terms |fx x / z| and |cx| (they cancel near the left edge, so the result's own size is no bound)
+    T = pose(6)
+    extent = p["means"].abs().sum(dim=1) + T[:3, 3].abs().sum()
+    z = ((p["means"] - T[:3, 3]) @ T[:3, :3])[:, 2].abs().clamp_min(1e-3)
+    eps = torch.finfo(torch.float32).eps
+    pixel_scale = torch.stack([K[0, 0] * extent / z + (ref.means2d[:, 0].double() - K[0, 2]).abs() + K[0, 2],
+                               K[1, 1] * extent / z + (ref.means2d[:, 1].double() - K[1, 2]).abs() + K[1, 2]], dim=1)
+    tolerance = {"means2d": 16 * eps * pixel_scale, "depths": 16 * eps * extent}
     gen = torch.Generator().manual_seed(0)
     weights = [torch.randn(t.shape, generator=gen) for t in (ref.means2d, ref.depths, ref.conics)]
     grads = []
     for projected in (ref, out):
-        for key, w in zip(("means2d", "depths", "conics"), weights):
-            torch.testing.assert_close(getattr(projected, key), getattr(ref, key), rtol=1e-5, atol=1e-5)
+        for key in ("means2d", "depths"):
+            error = (getattr(projected, key).double() - getattr(ref, key).double()).abs()
+            assert torch.all(error <= tolerance[key]), (key, float((error / tolerance[key]).max()))
+        torch.testing.assert_close(projected.conics, ref.conics, rtol=1e-5, atol=1e-5)
         loss = sum((getattr(projected, key) * w).sum() for key, w in zip(("means2d", "depths", "conics"), weights))
         grads.append(torch.autograd.grad(loss, [leaves["means"], leaves["quats"], leaves["log_scales"]]))
     for name, expected, got in zip(("means", "quats", "log_scales"), *grads):
