@@ -37,7 +37,7 @@ def main() -> None:
 
     from hydra import compose, initialize_config_module
 
-    from omnimap_core.pipeline import MappingPipeline
+    from omnimap_core.pipeline import MappingPipeline, is_withheld
 
     registry = PluginRegistry()
     register_configs(registry)
@@ -52,7 +52,7 @@ def main() -> None:
     mapping_seconds = time.perf_counter() - start
     every = int(cfg.mapping.holdout_every)
     heldout = [ReferenceView(f"frame_{f.index}", f.K, f.T_world_cam, f.rgb, f.depth)
-               for position, f in enumerate(pipeline.dataset) if position % every == every - 1]
+               for position, f in enumerate(pipeline.dataset) if is_withheld(position, every)]
     novel = [novel_reference(f"novel_{i}", v) for i, v in enumerate(pipeline.dataset.ground_truth().novel_views)]
     optimizer = pipeline.gaussians
     optimizer.config.post_views = args.post_views

@@ -42,7 +42,7 @@ from .gaussians.rasterizers import AUTO, build_rasterizer
 from .interfaces import DatasetSource, Gaussians, Rasterizer, RenderCamera, RenderOutput, SceneGroundTruth
 from .io import write_json
 from .metrics import evaluate_mesh
-from .pipeline import TRAIN_VIEW_STRIDE
+from .pipeline import TRAIN_VIEW_STRIDE, is_withheld
 from .query import build_encoder, load_instance_map
 from .registry import PluginRegistry
 from .semantics.evaluation import semantic_metrics
@@ -160,7 +160,7 @@ def stream_views(dataset: DatasetSource, cameras: dict, holdout_every: int) -> t
     train, heldout = [], []
     mapped = 0
     for position, frame in enumerate(dataset):
-        if holdout_every and position % holdout_every == holdout_every - 1:
+        if is_withheld(position, holdout_every):
             heldout.append(ReferenceView(f"frame_{frame.index}", frame.K, frame.T_world_cam, frame.rgb, frame.depth))
             continue
         mapped += 1

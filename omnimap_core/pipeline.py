@@ -50,7 +50,7 @@ from .gaussians.ply import write_gaussians_ply
 from .gaussians.rasterizers import build_rasterizer
 from .interfaces import DatasetSource, GaussianOptimizer, RenderCamera, SceneGroundTruth, VolumetricBackend
 from .io import atomic_write, write_json, write_text
-from .keytable import KeyTable
+from .keytable import KeyTable, unique_keys
 from .mesh_render import MeshRenderer
 from .metrics import evaluate_mesh
 from .registry import PluginRegistry
@@ -67,6 +67,12 @@ log = logging.getLogger(__name__)
 TRAIN_VIEW_STRIDE = 5
 #: what mesh.ply can be with the Gaussian stage (mapping.mesh_source)
 MESH_SOURCES = ("tsdf", "rendered_depth")
+
+
+def is_withheld(position: int, holdout_every: int) -> bool:
+    """Whether stream position ``position`` is withheld from mapping (``mapping.holdout_every``
+    N > 0: positions N-1, 2N-1, ...; frame 0 is always mapped)."""
+    return holdout_every > 0 and position % holdout_every == holdout_every - 1
 
 
 @dataclass
@@ -167,6 +173,7 @@ class MappingPipeline:
         train_views: list[ReferenceView] = []
         heldout_views: list[ReferenceView] = []
         holdout_every = int(self.cfg.mapping.holdout_every)
+        position = 0  # in the stream, withheld frames included
         timer = StageTimer()
         dataset_stage = f"dataset:{self.plugins['dataset'][0]}"
         start = time.perf_counter()
@@ -179,9 +186,10 @@ class MappingPipeline:
                         timer.per_frame["dataset"].pop()  # the end-of-stream probe is not a frame
                         break
                     frame.validate(dataset_stage)
-                position = scene.frames_integrated + len(heldout_views)
-                if holdout_every and position % holdout_every == holdout_every - 1:
-                    heldout_views.append(ReferenceView(f"frame_{frame.index}", frame.K, frame.T_world_cam, frame.rgb, frame.depth))
+                position += 1
+                if is_withheld(position - 1, holdout_every):
+                    if self.cfg.eval.enabled:
+                        heldout_views.append(ReferenceView(f"frame_{frame.index}", frame.K, frame.T_world_cam, frame.rgb, frame.depth))
                     bar.update(1)
                     continue
                 with timer.frame("volumetric"):
@@ -303,7 +311,7 @@ class MappingPipeline:
         if len(surface) == 0:
             return None
         seeded = KeyTable()
-        seeded.insert(torch.from_numpy(np.unique(self.gaussians.source_voxel_keys(), axis=0)))
+        seeded.insert(unique_keys(torch.from_numpy(self.gaussians.source_voxel_keys())))
         return float((seeded.find(torch.from_numpy(surface)) >= 0).float().mean())
 
     def evaluate_rendering(self, splats, train_views: list[ReferenceView], heldout_views: list[ReferenceView],
