@@ -37,7 +37,8 @@ def main() -> None:
 
     from hydra import compose, initialize_config_module
 
-    from omnimap_core.pipeline import MappingPipeline, is_withheld
+    from omnimap_core.gaussians.evaluation import is_withheld
+    from omnimap_core.pipeline import MappingPipeline
 
     registry = PluginRegistry()
     register_configs(registry)
@@ -54,7 +55,7 @@ def main() -> None:
     heldout = [ReferenceView(f"frame_{f.index}", f.K, f.T_world_cam, f.rgb, f.depth)
                for position, f in enumerate(pipeline.dataset) if is_withheld(position, every)]
     novel = [novel_reference(f"novel_{i}", v) for i, v in enumerate(pipeline.dataset.ground_truth().novel_views)]
-    optimizer = pipeline.gaussians
+    optimizer = pipeline.mapper.gaussians
     optimizer.config.post_views = args.post_views
     rows, done = [], 0
     for budget in args.renders:

@@ -14,6 +14,7 @@ Commands:
     render    render a saved Gaussian map from poses (ScanNet pose/ dir, NICE-SLAM traj.txt or TUM file):
                 omnimap render map=DIR poses=P out=OUT [depth=true] [normal=true] [instance=true]
                     [video=true] [fps=10] [width=W height=H] [fx= fy= cx= cy=] [rasterizer=auto]
+                    [overwrite=true: replace a non-empty OUT]
                     -> OUT/rgb/<name>.png (+ depth/ mm, normal/, instance/ PNGs, video.mp4); JSON summary
     bench     time components on random data:
                 omnimap bench rasterizer [sizes=20000x160x120,100000x320x240] [repeats=5]
@@ -27,17 +28,23 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import sys
+from pathlib import Path
 
 import hydra
+import yaml
 from hydra import compose, initialize_config_module
 from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 
 from .config import register_configs
 from .errors import ConfigError, OmniMapError
 from .pipeline import MappingPipeline
 from .registry import DISABLED, STAGES, PluginRegistry
+from . import rundir
+from .rundir import check_output_dir, publish, staging_dir, warn_if_unfinished
 
 log = logging.getLogger("omnimap")
 
@@ -45,26 +52,92 @@ CONFIG_MODULE = "omnimap_configs"
 USAGE = __doc__.split("\n", 2)[2]
 
 
+#: (staging directory, output_dir) when a run replaces the map in its output_dir: Hydra writes its
+#: log and .hydra/ into the staging directory too, and the whole of it replaces output_dir at the end
+_staged: tuple[Path, Path] | None = None
+
+
 @hydra.main(config_path=f"pkg://{CONFIG_MODULE}", config_name="config", version_base="1.3")
 def run_app(cfg: DictConfig) -> None:
-    output_dir = cfg.output_dir or HydraConfig.get().runtime.output_dir
+    limit_threads_per_job(cfg)
     try:
-        MappingPipeline(cfg).run(output_dir)
+        pipeline = MappingPipeline(cfg)
+        if cfg.resume:
+            pipeline.run(cfg.resume, resume=True)
+        elif _staged is not None:
+            pipeline.run(_staged[0])
+            publish(*_staged)
+        else:
+            pipeline.run(cfg.output_dir or HydraConfig.get().runtime.output_dir, overwrite=cfg.overwrite)
     except OmniMapError as exc:
         log.error("%s", exc)
         raise SystemExit(1) from None
+    except KeyboardInterrupt:
+        log.error("interrupted (Ctrl-C); run.json records how far the run got")
+        raise SystemExit(130) from None
+
+
+def limit_threads_per_job(cfg: DictConfig) -> None:
+    """In a multirun whose launcher runs jobs in parallel (``n_jobs``), give each job at most its
+    share of the cores, so that the jobs' thread pools do not oversubscribe the machine."""
+    hydra_cfg = HydraConfig.get()
+    n_jobs = OmegaConf.select(hydra_cfg, "launcher.n_jobs")
+    if hydra_cfg.mode != RunMode.MULTIRUN or not isinstance(n_jobs, int) or n_jobs == 1:
+        return
+    cores = len(os.sched_getaffinity(0))
+    parallel = max(1, cores + 1 + n_jobs) if n_jobs < 0 else n_jobs  # joblib: -1 = one job per core
+    share = max(1, cores // parallel)
+    if cfg.mapping.num_threads > share:
+        log.info("multirun: %d parallel jobs on %d cores: mapping.num_threads %d -> %d", parallel, cores, cfg.mapping.num_threads, share)
+        cfg.mapping.num_threads = share
+
+
+def _override_value(overrides: list[str], key: str) -> str | None:
+    values = [o.split("=", 1)[1] for o in overrides if o.split("=", 1)[0].lstrip("+~") == key and "=" in o]
+    return values[-1] if values else None
+
+
+def resume_overrides(overrides: list[str]) -> list[str]:
+    """``resume=DIR``: the saved run's own overrides (``DIR/.hydra/overrides.yaml``), then the ones
+    given now (e.g. ``mapping.num_threads=1``), with Hydra's files in DIR."""
+    directory = Path(_override_value(overrides, "resume"))
+    if "-m" in overrides or "--multirun" in overrides:
+        raise ConfigError("resume: continues one run; it cannot be part of a multirun")
+    saved_path = directory / ".hydra" / "overrides.yaml"
+    if not saved_path.is_file():
+        raise ConfigError(f"resume: {saved_path} is missing (resume=DIR takes the directory of an `omnimap run`)")
+    try:
+        saved = yaml.safe_load(saved_path.read_text()) or []
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"resume: {saved_path} is not readable YAML ({exc})") from None
+    if not isinstance(saved, list) or not all(isinstance(o, str) for o in saved):
+        raise ConfigError(f"resume: {saved_path} is not a list of overrides")
+    dropped = ("output_dir", "overwrite", "resume", "hydra.run.dir")
+    given = [o for o in overrides if o.split("=", 1)[0].lstrip("+~") not in dropped]
+    kept = [o for o in saved if o.split("=", 1)[0].lstrip("+~") not in dropped]
+    return [*kept, *given, f"resume={directory}", f"hydra.run.dir={directory}"]
 
 
 def route_output_dir(overrides: list[str]) -> list[str]:
-    """Send Hydra's own files (log, .hydra/) to ``output_dir`` too when the user names one."""
-    given = [o.split("=", 1)[1] for o in overrides if o.startswith("output_dir=")]
-    if not given or given[-1] in ("null", ""):
+    """Send Hydra's own files (log, .hydra/) to ``output_dir`` too when the user names one; where
+    the directory holds a map to be replaced (``overwrite=true``), to a staging sibling instead."""
+    global _staged
+    _staged = None
+    if _override_value(overrides, "resume") not in (None, "null", ""):
+        return resume_overrides(overrides)
+    given = _override_value(overrides, "output_dir")
+    if given in (None, "null", ""):
         return overrides
     if "-m" in overrides or "--multirun" in overrides:
         raise ConfigError("output_dir: every job of a multirun needs its own directory; set hydra.sweep.dir instead")
-    if any(o.startswith("hydra.run.dir=") for o in overrides):
+    if _override_value(overrides, "hydra.run.dir") is not None:
         return overrides
-    return [*overrides, f"hydra.run.dir={given[-1]}"]
+    target = Path(given)
+    run_dir = target
+    if check_output_dir(target, yaml.safe_load(_override_value(overrides, "overwrite") or "false") is True):
+        run_dir = staging_dir(target)
+        _staged = (run_dir, target)
+    return [*overrides, f"hydra.run.dir={run_dir}"]
 
 
 def plugins_command(overrides: list[str]) -> int:
@@ -110,6 +183,7 @@ def query_command(args: list[str]) -> int:
         raise ConfigError(f"query: unknown option(s) {sorted(unknown)}; options: map, text, top_k, labels, out")
     if "map" not in options or ("text" in options) == ("labels" in options):
         raise ConfigError("query: give map=DIR and either text=\"...\" or labels=[a,b,...] out=FILE.ply")
+    warn_if_unfinished(str(options.map), "query")
     instances = load_instance_map(str(options.map))
     encoder = build_encoder(instances)
     if "text" in options:
@@ -133,14 +207,14 @@ def render_command(args: list[str]) -> int:
         options = OmegaConf.from_dotlist(args)
     except Exception as exc:
         raise ConfigError(f"render: cannot parse {args} as key=value ({exc})") from exc
-    known = ["map", "poses", "out", *MODALITIES, "video", "fps", "rasterizer", *INTRINSIC_KEYS]
+    known = ["map", "poses", "out", *MODALITIES, "video", "overwrite", "fps", "rasterizer", *INTRINSIC_KEYS]
     unknown = set(options) - set(known)
     if unknown:
         raise ConfigError(f"render: unknown option(s) {sorted(unknown)}; options: {', '.join(known)}")
     missing = [key for key in ("map", "poses", "out") if options.get(key) in (None, "")]
     if missing:
         raise ConfigError(f"render: give map=DIR poses=FILE_OR_DIR out=DIR (missing: {', '.join(missing)})")
-    for flag in (*MODALITIES, "video"):
+    for flag in (*MODALITIES, "video", "overwrite"):
         if not isinstance(options.get(flag, False), bool):
             raise ConfigError(f"render: {flag} must be true or false, got {options.get(flag)!r}")
     summary = render_views(
@@ -148,7 +222,7 @@ def render_command(args: list[str]) -> int:
         modalities=[m for m in MODALITIES if options.get(m, False)],
         intrinsics={key: options.get(key) for key in INTRINSIC_KEYS},
         rasterizer=str(options.get("rasterizer", "auto")),
-        video=options.get("video", False), fps=options.get("fps", 10),
+        video=options.get("video", False), fps=options.get("fps", 10), overwrite=options.get("overwrite", False),
     )
     print(json.dumps(summary, indent=2))
     return 0
@@ -199,6 +273,7 @@ def main(argv: list[str] | None = None) -> int:
 
             return report_command(rest)
         if command == "run":
+            rundir.command_line = ["omnimap", *argv]
             register_configs(PluginRegistry())
             sys.argv = ["omnimap run", *route_output_dir(rest)]
             run_app()

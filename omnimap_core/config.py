@@ -51,6 +51,9 @@ class MappingConfig:
     #: withhold every N-th frame of the stream from mapping (stream positions N-1, 2N-1, ...) and
     #: score renders of it at the end (metrics.json ``rendering.heldout``); 0 = map every frame
     holdout_every: int = 0
+    #: save the whole map state (``state/``) every N mapped frames, so that ``omnimap run
+    #: resume=DIR`` continues a killed run from there; 0 = only at the end
+    checkpoint_every: int = 0
 
 
 @dataclass
@@ -102,6 +105,11 @@ class OmniMapConfig:
     eval: EvalConfig = field(default_factory=EvalConfig)
     #: where outputs go; null = Hydra's run directory (outputs/<date>/<time>)
     output_dir: Optional[str] = None
+    #: replace the map already in output_dir once this run completes (without it such a run is refused)
+    overwrite: bool = False
+    #: continue the run in this directory from its last checkpoint (``state/``), with the frames
+    #: not yet integrated (the command line's overrides are the saved run's, plus any given)
+    resume: Optional[str] = None
 
 
 SCHEMA_NAME = "omnimap_schema"

@@ -23,7 +23,6 @@ and ``eval.rasterizer`` (``auto`` by default). The entries above replace those o
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import fields
 from pathlib import Path
@@ -35,16 +34,16 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from .config import EvalConfig, validate
 from .errors import ConfigError, OmniMapError
-from .gaussians.evaluation import ReferenceView, novel_reference, render_quality
+from .gaussians.evaluation import TRAIN_VIEW_STRIDE, ReferenceView, novel_reference, render_quality, stream_views
 from .gaussians.lpips import AlexLPIPS
 from .gaussians.ply import read_gaussians_ply
 from .gaussians.rasterizers import AUTO, build_rasterizer
 from .interfaces import DatasetSource, Gaussians, Rasterizer, RenderCamera, RenderOutput, SceneGroundTruth
-from .io import write_json
+from .io import read_json, write_json
 from .metrics import evaluate_mesh
-from .pipeline import TRAIN_VIEW_STRIDE, is_withheld
 from .query import build_encoder, load_instance_map
 from .registry import PluginRegistry
+from .rundir import warn_if_unfinished
 from .semantics.evaluation import semantic_metrics
 
 #: ``eval.*`` options only ``omnimap eval`` reads, with their defaults
@@ -57,13 +56,14 @@ PEAK_MEMORY_HINT = "timings.json does not record peak memory (peak_memory.rss_mb
 def evaluate_map(directory: str | Path, overrides: list[str] = (), registry: PluginRegistry | None = None) -> dict:
     directory = Path(directory)
     cfg = load_run_config(directory, overrides)
+    warn_if_unfinished(directory, "eval")
     lpips = AlexLPIPS.from_files(_paths(cfg.eval.lpips_weights)) if cfg.eval.lpips_weights else None  # fail before any work
     registry = registry or PluginRegistry()
     validate(cfg, registry)
     dataset = registry.build("dataset", cfg.dataset)
     gt = dataset.ground_truth()
     metrics_path = directory / "metrics.json"
-    metrics = json.loads(metrics_path.read_text()) if metrics_path.is_file() else {}
+    metrics = read_json(metrics_path) if metrics_path.is_file() else {}
     if gt is None:
         metrics.update(mesh=None, mesh_reason="the dataset provides no ground truth")
     else:
@@ -146,40 +146,13 @@ class _ScoreLPIPS(Rasterizer):
         return out
 
 
-def stream_views(dataset: DatasetSource, cameras: dict, holdout_every: int) -> tuple[list[ReferenceView], list[ReferenceView]]:
-    """The pipeline's training views and held-out frames, against the input images (the
-    sensor's, blur and exposure included). Training views: mapped stream positions 0,
-    TRAIN_VIEW_STRIDE, 2 TRAIN_VIEW_STRIDE, ... at the pose the map recorded in ``cameras.json``;
-    held-out frames (``holdout_every`` N > 0: stream positions N-1, 2N-1, ...) at the dataset's
-    pose; each with the frame's own intrinsics (as the pipeline renders them)."""
-    poses = cameras["frames"]
-    withheld = len(dataset) // holdout_every if holdout_every else 0
-    if len(dataset) - withheld != len(poses):
-        raise OmniMapError(f"eval: the dataset delivers {len(dataset)} frames ({withheld} withheld) but cameras.json has "
-                           f"{len(poses)}; evaluate with the dataset settings the map was built with")
-    train, heldout = [], []
-    mapped = 0
-    for position, frame in enumerate(dataset):
-        if is_withheld(position, holdout_every):
-            heldout.append(ReferenceView(f"frame_{frame.index}", frame.K, frame.T_world_cam, frame.rgb, frame.depth))
-            continue
-        mapped += 1
-        if (mapped - 1) % TRAIN_VIEW_STRIDE:
-            continue
-        if str(frame.index) not in poses:
-            raise OmniMapError(f"eval: cameras.json has no pose for frame {frame.index}")
-        train.append(ReferenceView(f"frame_{frame.index}", frame.K, np.asarray(poses[str(frame.index)], np.float64),
-                                   frame.rgb, frame.depth))
-    return train, heldout
-
-
 def evaluate_rendering(directory: Path, splats: Gaussians, dataset: DatasetSource, gt: SceneGroundTruth | None,
                        lpips: AlexLPIPS | None, rasterizer_name: str, registry: PluginRegistry, holdout_every: int = 0) -> dict:
     """``render_quality`` of the saved field on the training and novel views, plus LPIPS where given."""
     cameras_path = directory / "cameras.json"
     if not cameras_path.is_file():
         raise OmniMapError(f"eval: {cameras_path} is missing (a Gaussian map needs the poses it was built from)")
-    cameras = json.loads(cameras_path.read_text())
+    cameras = read_json(cameras_path)
     name, rasterizer = build_rasterizer(registry, rasterizer_name)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")  # as `omnimap render`
     splats = Gaussians(**{k: None if v is None else v.to(device) for k, v in vars(splats).items()})
@@ -209,7 +182,7 @@ def efficiency(directory: Path, splats: Gaussians | None) -> dict:
     """Frames/s of the whole run and of each stage (``timings.json``), the Gaussian field's count and
     file size, the voxel backend's memory, and peak memory where ``timings.json`` records it."""
     timings_path = directory / "timings.json"
-    timings = json.loads(timings_path.read_text()) if timings_path.is_file() else {}
+    timings = read_json(timings_path) if timings_path.is_file() else {}
     stages = {}
     for stage, t in timings.get("per_frame", {}).items():
         stages[stage] = {"frames": len(t["per_frame_s"]), "mean_ms": 1000.0 * t["mean_s"],

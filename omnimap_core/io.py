@@ -10,6 +10,8 @@ from typing import Callable
 
 import numpy as np
 
+from .errors import OmniMapError
+
 
 def atomic_write(path: Path, write: Callable[[Path], None]) -> Path:
     """Call ``write(tmp_path)`` for a temporary file next to ``path``, then rename it into place.
@@ -34,6 +36,17 @@ def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+def read_json(path: Path):
+    """The JSON document in ``path``; OmniMapError naming the file when it is missing or not JSON."""
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise OmniMapError(f"{path}: file is missing") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise OmniMapError(f"{path}: not a readable JSON file ({exc})") from None
 
 
 def write_json(path: Path, data) -> Path:

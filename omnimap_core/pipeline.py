@@ -1,7 +1,7 @@
-"""The mapping pipeline: build the configured stages, consume the stream online, write the map.
+"""``omnimap run``: a dataset source streamed into a :class:`~omnimap_core.mapper.Mapper`.
 
-Reads like Open3D's integrate.py: build the stages, loop over frames with one call per stage,
-save. Each frame is delivered once, in order, and validated at the dataset boundary.
+Build the dataset and the mapper, hand it every frame (withheld ones skipped, a checkpoint every
+``mapping.checkpoint_every`` frames), finish, save the state and the map's files, evaluate.
 
 Output directory (a public contract; see README "Outputs"):
     config.yaml    the resolved run configuration
@@ -24,6 +24,8 @@ Output directory (a public contract; see README "Outputs"):
                    mesh's colours rendered at the same poses as the anchor), the Gaussian count,
                    the model size and the surface coverage
     instances.ply, instances.npz, codebook.npz   the instance map (with a semantic front end)
+    run.json       written first and last: status (running, finished, failed, interrupted), start
+                   and end, version, commit, command line (omnimap_core/rundir.py)
 """
 
 from __future__ import annotations
@@ -32,8 +34,10 @@ import dataclasses
 import logging
 import resource
 import time
-from dataclasses import dataclass, field
+from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 import torch
@@ -42,56 +46,34 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from .config import validate
-from .errors import ConfigError
-from .gaussians.evaluation import ReferenceView, novel_reference, render_quality, score_views
-from .gaussians.labels import gaussian_instance_labels
-from .gaussians.mesh import rendered_depth_mesh
-from .gaussians.ply import write_gaussians_ply
-from .gaussians.rasterizers import build_rasterizer
-from .interfaces import DatasetSource, GaussianOptimizer, RenderCamera, SceneGroundTruth, VolumetricBackend
-from .io import atomic_write, write_json, write_text
-from .keytable import KeyTable, unique_keys
+from .gaussians.evaluation import TRAIN_VIEW_STRIDE, ReferenceView, is_withheld, novel_reference, render_quality, score_views, stream_views
+from .interfaces import DatasetSource, SceneGroundTruth
+from .io import write_json, write_text
+from .mapper import MapState, Mapper, Products
 from .mesh_render import MeshRenderer
 from .metrics import evaluate_mesh
 from .registry import PluginRegistry
-from .runtime import retain_freed_memory
+from .rundir import FAILED, FINISHED, INTERRUPTED, RunMarker, check_output_dir, publish, staging_dir
 from .semantics.evaluation import semantic_metrics
-from .semantics.export import exported_instances, labelled_voxels, write_instance_map
+from .semantics.export import labelled_voxels
 from .semantics.fusion import InstanceFusion
-from .semantics.masks import postprocess_masks
 from .timing import StageTimer
 
 log = logging.getLogger(__name__)
 
-#: training views are evaluated on every N-th frame, as the peers (SplaTAM, MonoGS) do
-TRAIN_VIEW_STRIDE = 5
-#: what mesh.ply can be with the Gaussian stage (mapping.mesh_source)
-MESH_SOURCES = ("tsdf", "rendered_depth")
-
-
-def is_withheld(position: int, holdout_every: int) -> bool:
-    """Whether stream position ``position`` is withheld from mapping (``mapping.holdout_every``
-    N > 0: positions N-1, 2N-1, ...; frame 0 is always mapped)."""
-    return holdout_every > 0 and position % holdout_every == holdout_every - 1
-
-
-@dataclass
-class SceneMap:
-    """The map state, addressable by component; grows with the Gaussian stage."""
-
-    volume: VolumetricBackend
-    instances: InstanceFusion | None = None  # voxel instance tuples + codebook
-    gaussians: GaussianOptimizer | None = None  # the 3DGS field and its keyframes
-    cameras: dict[int, RenderCamera] = field(default_factory=dict)  # frame index -> pose and intrinsics
-    frames_integrated: int = 0
-    new_voxels_per_frame: list[int] = field(default_factory=list)
-    masks_per_semantic_frame: list[int] = field(default_factory=list)
+@contextmanager
+def progress(cfg: DictConfig, phase: str):
+    """Log the start and the duration of a long phase (beside the frame bar)."""
+    log.info("%s ...", phase)
+    start = time.perf_counter()
+    yield
+    log.info("%s: %.1f s", phase, time.perf_counter() - start)
 
 
 @dataclass
 class RunResult:
     output_dir: Path
-    map: SceneMap
+    map: MapState
     timings: dict
     metrics: dict
 
@@ -104,223 +86,143 @@ def peak_memory() -> dict:
     }
 
 
-def write_mesh(path: Path, mesh) -> None:
-    if len(mesh.faces) == 0:  # trimesh cannot export empty vertex colours; keep the file in the contract
-        log.warning("mesh %s is empty (no voxel reached the weight threshold): writing a PLY without faces", path.name)
-        mesh = trimesh.Trimesh(vertices=np.zeros((0, 3)), faces=np.zeros((0, 3), dtype=np.int64))
-    atomic_write(path, lambda tmp: mesh.export(tmp, file_type="ply"))
-    log.info("mesh: %d vertices, %d triangles -> %s", len(mesh.vertices), len(mesh.faces), path)
-
-
-def write_cameras(path: Path, cameras: dict[int, RenderCamera], keyframes: list[int]) -> None:
-    first = cameras[min(cameras)]
-    write_json(path, {
-        "width": first.width, "height": first.height, "K": first.K.tolist(),
-        "frames": {str(i): c.T_world_cam.tolist() for i, c in sorted(cameras.items())},
-        "keyframes": list(keyframes),
-    })
+def timed_frames(frames: Iterator, timer: StageTimer) -> Iterator:
+    """``frames`` with each delivery timed as the ``dataset`` stage."""
+    while True:
+        with timer.frame("dataset"):
+            frame = next(frames, None)
+        if frame is None:
+            timer.per_frame["dataset"].pop()  # the end-of-stream probe is not a frame
+            return
+        yield frame
 
 
 class MappingPipeline:
+    """``omnimap run``: a dataset source streamed into a :class:`Mapper`, the map's files, its evaluation."""
+
     def __init__(self, cfg: DictConfig, registry: PluginRegistry | None = None):
         self.cfg = cfg
         self.registry = registry or PluginRegistry()
-        self.plugins = validate(cfg, self.registry)  # every section checked before anything is built
-        if cfg.mapping.mesh_source not in MESH_SOURCES:
-            raise ConfigError(f"mapping.mesh_source: one of {', '.join(MESH_SOURCES)}, got {cfg.mapping.mesh_source!r}")
-        if cfg.mapping.render_mesh_max_depth_jump is not None and not cfg.mapping.render_mesh_max_depth_jump > 0:
-            raise ConfigError(f"mapping.render_mesh_max_depth_jump: must be > 0 or null, got {cfg.mapping.render_mesh_max_depth_jump}")
-        if cfg.mapping.holdout_every < 0:
-            raise ConfigError(f"mapping.holdout_every: must be >= 0 (0 = map every frame), got {cfg.mapping.holdout_every}")
-        torch.set_num_threads(int(cfg.mapping.num_threads))
-        try:
-            retain_freed_memory(int(cfg.mapping.retain_freed_memory_mb))
-        except ValueError as error:
-            raise ConfigError(f"mapping.retain_freed_memory_mb: {error}") from None
+        validate(cfg, self.registry)  # every section checked before anything is built
         self.dataset: DatasetSource = self.registry.build("dataset", cfg.dataset)
-        self.volume: VolumetricBackend = self.registry.build("volumetric", cfg.volumetric)
-        self.camera = self.registry.build("camera", cfg.camera)
-        self.detector = self.registry.build("detector", cfg.detector)
-        self.segmenter = self.registry.build("segmenter", cfg.segmenter)
-        self.encoder = self.registry.build("encoder", cfg.encoder)
-        self.gaussians: GaussianOptimizer | None = self.registry.build("gaussians", cfg.gaussians)
-        if self.gaussians is not None:
-            if self.camera is None:
-                raise ConfigError("camera: the gaussians stage renders through a camera model; set camera=identity or camera=blur_exposure")
-            requested = getattr(self.plugins["gaussians"][1], "rasterizer", "auto")
-            self.rasterizer_name, rasterizer = build_rasterizer(self.registry, requested)
-            log.info("gaussians: rasterizer %s", self.rasterizer_name)
-            self.gaussians.bind(rasterizer, self.camera)
-        if self.segmenter is not None:
-            if self.encoder is None:
-                raise ConfigError("encoder: the segmenter's captions need a text encoder; set encoder=sbert")
-            if self.segmenter.needs_detections and self.detector is None:
-                raise ConfigError(f"detector: segmenter '{cfg.segmenter.name}' is prompted by boxes; choose a detector")
-            if cfg.fusion.instance_skip < 1:
-                raise ConfigError(f"fusion.instance_skip: must be >= 1, got {cfg.fusion.instance_skip}")
-            self.segmenter.bind_dataset(self.dataset.class_names)
-        elif self.detector is not None:
-            raise ConfigError("segmenter: a detector alone does not reach the map; choose a segmenter or set detector=none")
+        self.dataset_stage = f"dataset:{cfg.dataset.name}"
+        self.mapper = Mapper(cfg, self.registry, self.dataset.class_names)
 
-    def run(self, output_dir: str | Path) -> RunResult:
-        output_dir = Path(output_dir)
-        output_dir.mkdir(parents=True, exist_ok=True)
-        write_text(output_dir / "config.yaml", OmegaConf.to_yaml(self.cfg, resolve=True))
-        fusion = None
-        if self.segmenter is not None:
-            fusion = InstanceFusion(self.cfg.fusion, self.encoder.dim)
-        scene = SceneMap(volume=self.volume, instances=fusion, gaussians=self.gaussians)
-        train_views: list[ReferenceView] = []
-        heldout_views: list[ReferenceView] = []
-        holdout_every = int(self.cfg.mapping.holdout_every)
-        position = 0  # in the stream, withheld frames included
-        timer = StageTimer()
-        dataset_stage = f"dataset:{self.plugins['dataset'][0]}"
+    def run(self, output_dir: str | Path, overwrite: bool = False, resume: bool = False) -> RunResult:
+        """Map the dataset into ``output_dir``; ``run.json`` there says how the run ended.
+
+        A directory holding another run's map is refused unless ``overwrite`` (the run then writes
+        into a sibling that replaces it once complete, :mod:`omnimap_core.rundir`) or ``resume``
+        (the run continues from the state saved there, with the frames not yet integrated).
+        """
+        target = Path(output_dir)
+        replacing = not resume and check_output_dir(target, overwrite)
+        work_dir = staging_dir(target) if replacing else target
+        if resume:
+            self.mapper.restore(work_dir)
+        work_dir.mkdir(parents=True, exist_ok=True)
+        write_text(work_dir / "config.yaml", OmegaConf.to_yaml(self.cfg, resolve=True))
+        marker = RunMarker(work_dir)
+        try:
+            self.map_stream(work_dir)
+            result = self.write_outputs(work_dir)
+        except BaseException as exc:
+            self.save_partial(work_dir, marker, exc, target if replacing else None)
+            raise
+        marker.close(FINISHED, self.mapper.frames_integrated)
+        if replacing:
+            publish(work_dir, target)
+            result.output_dir = target
+        return result
+
+    def map_stream(self, work_dir: Path) -> None:
+        """Every frame not yet integrated, withheld ones skipped; a checkpoint every
+        ``mapping.checkpoint_every`` mapped frames; then the final refinement."""
+        mapper, every, holdout = self.mapper, self.cfg.mapping.checkpoint_every, self.cfg.mapping.holdout_every
         start = time.perf_counter()
-        frames = iter(self.dataset)
-        with tqdm(total=len(self.dataset), unit="frame", disable=not self.cfg.mapping.progress_bar) as bar:
-            while True:
-                with timer.frame("dataset"):
-                    frame = next(frames, None)
-                    if frame is None:
-                        timer.per_frame["dataset"].pop()  # the end-of-stream probe is not a frame
-                        break
-                    frame.validate(dataset_stage)
-                position += 1
-                if is_withheld(position - 1, holdout_every):
-                    if self.cfg.eval.enabled:
-                        heldout_views.append(ReferenceView(f"frame_{frame.index}", frame.K, frame.T_world_cam, frame.rgb, frame.depth))
-                    bar.update(1)
-                    continue
-                with timer.frame("volumetric"):
-                    update = self.volume.integrate(frame)
-                scene.frames_integrated += 1
-                scene.new_voxels_per_frame.append(len(update.new_voxel_keys))
-                if fusion is not None and frame.index % self.cfg.fusion.instance_skip == 0:
-                    scene.masks_per_semantic_frame.append(self.fuse_semantics(frame, fusion, timer))
-                if self.gaussians is not None:
-                    scene.cameras[frame.index] = RenderCamera.from_numpy(frame.K, frame.T_world_cam, frame.width, frame.height)
-                    if (scene.frames_integrated - 1) % TRAIN_VIEW_STRIDE == 0 and self.cfg.eval.enabled:  # positions 0, 5, ...
-                        train_views.append(ReferenceView(f"frame_{frame.index}", frame.K, frame.T_world_cam, frame.rgb, frame.depth,
-                                                         frame_index=frame.index))
-                    with timer.frame("gaussians"):
-                        self.gaussians.step(frame, update, self.volume)
+        frames = timed_frames(self.dataset.frames_from(mapper.stream_position), mapper.timer)
+        with tqdm(total=len(self.dataset), initial=mapper.stream_position, unit="frame",
+                  disable=not self.cfg.mapping.progress_bar) as bar:
+            for frame in frames:
+                if is_withheld(mapper.stream_position, holdout):
+                    mapper.skip()
+                else:
+                    mapper.integrate(frame, self.dataset_stage)
+                    if every and mapper.frames_integrated % every == 0:
+                        with mapper.timer.run_once("checkpoints"):
+                            mapper.save(work_dir)
                 bar.update(1)
-        if self.gaussians is not None:
-            with timer.run_once("gaussian_refinement"):
-                self.gaussians.finish()
-        mapping_seconds = time.perf_counter() - start
-        log.info("mapped %d frames in %.1f s (%.2f frames/s)", scene.frames_integrated, mapping_seconds,
-                 scene.frames_integrated / max(mapping_seconds, 1e-9))
+        with progress(self.cfg, "final refinement"):
+            mapper.finish()
+        self.mapping_seconds = time.perf_counter() - start
+        log.info("mapped %d frames in %.1f s (%.2f frames/s)", mapper.frames_integrated, self.mapping_seconds,
+                 mapper.frames_integrated / max(self.mapping_seconds, 1e-9))
 
-        with timer.run_once("mesh_extraction"):
-            tsdf_mesh = self.volume.extract_mesh(self.cfg.mapping.mesh_weight_threshold)
-        tsdf_mesh_name = "mesh.ply" if self.gaussians is None else "mesh_tsdf.ply"
-        write_mesh(output_dir / tsdf_mesh_name, tsdf_mesh)
+    def save_partial(self, work_dir: Path, marker: RunMarker, exc: BaseException, kept: Path | None) -> None:
+        """On an error or Ctrl-C: the map so far (state, to resume, and the quick products) and the marker."""
+        frames = self.mapper.frames_integrated
+        status, reason = (INTERRUPTED, "interrupted (Ctrl-C)") if isinstance(exc, KeyboardInterrupt) else \
+            (FAILED, f"{type(exc).__name__}: {exc}")
+        try:
+            if frames:
+                self.mapper.save(work_dir)
+                self.mapper.write_products(work_dir, rendered_mesh=False)
+                reason += f"; the map of the first {frames} mapped frames is saved (resume=DIR continues it)"
+        except Exception as save_error:  # the original error is the one to report
+            log.error("run: could not save the partial map: %s", save_error)
+            reason += f"; saving the partial map failed ({save_error})"
+        marker.close(status, frames, reason)
+        if kept is not None:
+            log.error("run: %s still holds the earlier map; this run's partial output is in %s", kept, work_dir)
 
-        keep = None
-        if fusion is not None:
-            keep = exported_instances(fusion, self.cfg.fusion.min_observations, self.cfg.fusion.min_voxels)
-            write_instance_map(output_dir, fusion, self.volume.voxel_size, keep)
-            log.info("instances: %d fused, %d exported", len(fusion.codebook), len(keep))
-
-        mesh = tsdf_mesh
-        splat_stats = None
-        if self.gaussians is not None:
-            splats = self.labelled_gaussians(fusion, keep)
-            write_gaussians_ply(output_dir / "gaussians.ply", splats)
-            splat_stats = {"count": len(splats), "model_size_mb": (output_dir / "gaussians.ply").stat().st_size / 2**20,
-                           "keyframes": len(self.gaussians.keyframe_indices()), "rasterizer": self.rasterizer_name,
-                           "surface_coverage": self.surface_coverage()}
-            log.info("gaussians: %d in %.1f MB, %d keyframes -> %s", splat_stats["count"], splat_stats["model_size_mb"],
-                     splat_stats["keyframes"], output_dir / "gaussians.ply")
-            write_cameras(output_dir / "cameras.json", scene.cameras, self.gaussians.keyframe_indices())
-            if self.camera.state():  # the frames the model was applied to in training
-                write_json(output_dir / "camera_model.json", {"model": self.plugins["camera"][0], "frames": self.camera.state()})
-            with timer.run_once("rendered_mesh"):
-                rendered_mesh = rendered_depth_mesh(
-                    self.gaussians.rasterizer, splats, [scene.cameras[i] for i in self.gaussians.keyframe_indices()],
-                    self.registry.build("volumetric", {**OmegaConf.to_container(self.cfg.volumetric, resolve=True),
-                                                       "voxel_size": self.cfg.mapping.render_mesh_voxel_size}),
-                    background=torch.zeros(3), weight_threshold=0.0, max_depth_jump=self.cfg.mapping.render_mesh_max_depth_jump)
-            write_mesh(output_dir / "mesh_rendered.ply", rendered_mesh)
-            mesh = rendered_mesh if self.cfg.mapping.mesh_source == "rendered_depth" else tsdf_mesh
-            write_mesh(output_dir / "mesh.ply", mesh)
-
-        metrics = {"dataset": self.plugins["dataset"][0], "frames": scene.frames_integrated, "mesh": None}
-        if splat_stats is not None:
-            metrics["gaussians"] = splat_stats
+    def write_outputs(self, work_dir: Path) -> RunResult:
+        """The final state, the map's files, metrics.json and timings.json (written in that order)."""
+        mapper, timer = self.mapper, self.mapper.timer
+        mapper.save(work_dir)
+        with progress(self.cfg, "writing the map"):
+            products = mapper.write_products(work_dir)
+        metrics = {"dataset": self.plugins_name("dataset"), "frames": mapper.frames_integrated, "mesh": None}
+        if products.gaussian_stats is not None:
+            metrics["gaussians"] = products.gaussian_stats
             metrics["mesh_source"] = self.cfg.mapping.mesh_source
         if self.cfg.eval.enabled:
-            with timer.run_once("evaluation"):
-                gt = self.dataset.ground_truth()
-                metrics.update(self.evaluate(mesh, gt))
-                if self.gaussians is not None:
-                    metrics["mesh_tsdf"] = self.evaluate(tsdf_mesh, gt)["mesh"]
-                    metrics["mesh_rendered"] = self.evaluate(rendered_mesh, gt)["mesh"]
-                    metrics["rendering"] = self.evaluate_rendering(splats, train_views, heldout_views, tsdf_mesh, gt)
-                if fusion is not None:
-                    metrics["semantics"] = self.evaluate_semantics(fusion, keep, gt)
-        timings = timer.summary(scene.frames_integrated, mapping_seconds)
-        timings["memory"] = self.volume.memory_stats()
+            with timer.run_once("evaluation"), progress(self.cfg, "evaluation"):
+                metrics.update(self.evaluate_products(products))
+        timings = timer.summary(mapper.frames_integrated, self.mapping_seconds)
+        timings["memory"] = mapper.volume.memory_stats()
         timings["peak_memory"] = peak_memory()
-        if fusion is not None:
-            counts = scene.masks_per_semantic_frame
+        if mapper.fusion is not None:
+            counts = mapper.masks_per_semantic_frame
             timings["semantic_frames"] = {"frames": len(counts), "masks_mean": float(np.mean(counts)) if counts else 0.0,
-                                          "instances": len(fusion.codebook)}
-        write_json(output_dir / "timings.json", timings)
-        write_json(output_dir / "metrics.json", metrics)
-        return RunResult(output_dir, scene, timings, metrics)
+                                          "instances": len(mapper.fusion.codebook)}
+        write_json(work_dir / "timings.json", timings)
+        write_json(work_dir / "metrics.json", metrics)
+        return RunResult(work_dir, mapper.state, timings, metrics)
 
-    def fuse_semantics(self, frame, fusion: InstanceFusion, timer: StageTimer) -> int:
-        """Front end, encoder and fusion for one frame; returns the number of masks fused."""
-        stage = f"segmenter:{self.plugins['segmenter'][0]}"
-        with timer.frame("segmenter"):
-            detections = [d.validate(f"detector:{self.plugins['detector'][0]}") for d in self.detector.detect(frame)] if self.detector else []
-            masks = [m.validate(stage, frame.height, frame.width) for m in self.segmenter.segment(frame, detections)]
-            masks = postprocess_masks(masks, self.cfg.fusion.mask_erosion_px, self.cfg.fusion.min_mask_area)
-        with timer.frame("encoder"):
-            embeddings = self.encoder.encode([m.caption for m in masks])
-            for mask, embedding in zip(masks, embeddings):
-                mask.embedding = embedding
-        with timer.frame("fusion"):
-            fusion.integrate(frame, masks, self.volume)
-        return len(masks)
+    def plugins_name(self, stage: str) -> str:
+        return self.mapper.plugins[stage][0]
 
-    def labelled_gaussians(self, fusion: InstanceFusion | None, keep: np.ndarray | None):
-        """The field with each Gaussian's instance id from the exported voxel instance map."""
-        splats = self.gaussians.gaussians()
-        ids = np.zeros(len(splats), dtype=np.int64)
-        if fusion is not None and len(keep):
-            keys, voxel_ids, _ = fusion.voxels.labels()
-            keys, voxel_ids = keys.numpy(), voxel_ids.numpy()
-            kept = np.isin(voxel_ids, keep)
-            ids = gaussian_instance_labels(splats.means.cpu().numpy().astype(np.float64), self.gaussians.source_voxel_keys(),
-                                           self.volume.voxel_size, keys[kept], voxel_ids[kept])
-        splats.instance_ids = torch.from_numpy(ids).to(splats.means.device)
-        return splats
-
-    def surface_coverage(self) -> float | None:
-        """Fraction of the TSDF's surface voxels (|sdf| within the Gaussian stage's band, weight
-        above the mesh threshold) that hold a Gaussian; None where the stage seeds no voxels."""
-        band = self.gaussians.seeding_band(self.volume.voxel_size)
-        if band is None:
-            return None
-        threshold = float(self.cfg.mapping.mesh_weight_threshold)  # surface_voxel_keys takes weight >= its bound
-        surface = self.volume.surface_voxel_keys(band, float(np.nextafter(np.float32(threshold), np.float32(np.inf))))
-        if len(surface) == 0:
-            return None
-        seeded = KeyTable()
-        seeded.insert(unique_keys(torch.from_numpy(self.gaussians.source_voxel_keys())))
-        return float((seeded.find(torch.from_numpy(surface)) >= 0).float().mean())
+    def evaluate_products(self, products: Products) -> dict:
+        gt = self.dataset.ground_truth()
+        metrics = self.evaluate(products.mesh, gt)
+        if products.splats is not None:
+            metrics["mesh_tsdf"] = self.evaluate(products.tsdf_mesh, gt)["mesh"]
+            if products.rendered_mesh is not None:
+                metrics["mesh_rendered"] = self.evaluate(products.rendered_mesh, gt)["mesh"]
+            poses = {"frames": {str(i): c.T_world_cam.numpy() for i, c in self.mapper.cameras.items()}}
+            train, heldout = stream_views(self.dataset, poses, int(self.cfg.mapping.holdout_every))
+            metrics["rendering"] = self.evaluate_rendering(products.splats, train, heldout, products.tsdf_mesh, gt)
+        if self.mapper.fusion is not None:
+            metrics["semantics"] = self.evaluate_semantics(self.mapper.fusion, products.exported_instances, gt)
+        return metrics
 
     def evaluate_rendering(self, splats, train_views: list[ReferenceView], heldout_views: list[ReferenceView],
                            tsdf_mesh, gt: SceneGroundTruth | None) -> dict:
         background = torch.zeros(3)
-        rasterizer = self.gaussians.rasterizer
+        rasterizer, camera = self.mapper.gaussians.rasterizer, self.mapper.camera
         novel = [novel_reference(f"novel_{i}", v) for i, v in enumerate(gt.novel_views)] if gt else []
         result = {"train": render_quality(rasterizer, splats, train_views, background),
-                  "train_camera_model": render_quality(rasterizer, splats, train_views, background, sensor=self.camera),
+                  "train_camera_model": render_quality(rasterizer, splats, train_views, background, sensor=camera),
                   "novel": render_quality(rasterizer, splats, novel, background),
                   "heldout": render_quality(rasterizer, splats, heldout_views, background),
                   "train_view_stride": TRAIN_VIEW_STRIDE, "holdout_every": int(self.cfg.mapping.holdout_every)}
@@ -341,9 +243,9 @@ class MappingPipeline:
         return result
 
     def evaluate_semantics(self, fusion: InstanceFusion, keep: np.ndarray, gt: SceneGroundTruth | None) -> dict | None:
-        centres, ids, _ = labelled_voxels(fusion, self.volume.voxel_size, keep)
+        centres, ids, _ = labelled_voxels(fusion, self.mapper.volume.voxel_size, keep)
         result = semantic_metrics(centres, ids, keep, fusion.codebook.embeddings[keep - 1].numpy() if len(keep) else
-                                  np.zeros((0, fusion.codebook.dim)), gt, self.encoder.encode,
+                                  np.zeros((0, fusion.codebook.dim)), gt, self.mapper.encoder.encode,
                                   list(self.cfg.eval.semantic_exclude), self.cfg.eval.label_transfer_k)
         if result is not None:
             log.info("semantics (%s): mIoU %.1f %%, fIoU %.1f %%, mAcc %.1f %%, fAcc %.1f %%", ", ".join(result["evaluated_classes"]),

@@ -6,9 +6,9 @@ as PNGs under ``out/<modality>/<name>.png`` and, on request, as ``out/video.mp4`
 
 from __future__ import annotations
 
-import json
 import logging
 import math
+import shutil
 from collections import Counter
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -22,9 +22,10 @@ from .gaussians.ply import read_gaussians_ply
 from .gaussians.rasterizers import AUTO, build_rasterizer
 from .geometry import resize_intrinsics
 from .interfaces.rasterizer import Gaussians, RenderCamera, RenderOutput
-from .io import atomic_write
+from .io import atomic_write, read_json
 from .posefiles import check_pose, read_matrix, read_pose_lines, read_timestamped, tum_pose  # the dataset sources' own parsers
 from .registry import PluginRegistry
+from .rundir import publish, staging_dir, warn_if_unfinished
 
 log = logging.getLogger(__name__)
 
@@ -111,7 +112,7 @@ def load_camera(cameras_path: Path, overrides: dict | None = None) -> tuple[np.n
     if not cameras_path.is_file():
         raise DatasetError(f"{cameras_path} is missing ({_MISSING_MAP_HINT})")
     try:
-        data = json.loads(cameras_path.read_text())
+        data = read_json(cameras_path)
         K = np.array(data["K"], dtype=np.float64)
         width, height = int(data["width"]), int(data["height"])
     except (ValueError, KeyError, TypeError) as exc:
@@ -145,11 +146,14 @@ def load_camera(cameras_path: Path, overrides: dict | None = None) -> tuple[np.n
 
 def render_views(map_dir: str | Path, poses: list[tuple[str, np.ndarray]], out_dir: str | Path,
                  modalities: Iterable[str] = (), intrinsics: dict | None = None, rasterizer: str = AUTO,
-                 video: bool = False, fps: float = 10.0, registry: PluginRegistry | None = None) -> dict:
+                 video: bool = False, fps: float = 10.0, registry: PluginRegistry | None = None,
+                 overwrite: bool = False) -> dict:
     """Render ``gaussians.ply`` of ``map_dir`` from each (name, camera-to-world) of ``poses``.
 
     Writes ``out_dir/rgb/<name>.png`` plus ``out_dir/<m>/<name>.png`` for each of ``modalities``
-    (see MODALITIES) and, with ``video``, ``out_dir/video.mp4``; returns a summary.
+    (see MODALITIES) and, with ``video``, ``out_dir/video.mp4``; returns a summary. The views are
+    written into a sibling that becomes ``out_dir`` once all are done, so a non-empty ``out_dir``
+    is refused unless ``overwrite`` (then replaced whole, never mixed with older views).
     """
     map_dir, out_dir = Path(map_dir), Path(out_dir)
     modalities = list(dict.fromkeys(modalities))
@@ -168,18 +172,28 @@ def render_views(map_dir: str | Path, poses: list[tuple[str, np.ndarray]], out_d
     ids = gaussians.instance_ids
     if "instance" in modalities and len(ids) and (int(ids.min()) < 0 or int(ids.max()) > 65535):
         raise DatasetError(f"{ply_path}: instance ids outside 0..65535 do not fit a 16-bit instance PNG")
+    warn_if_unfinished(map_dir, "render")
     rasterizer_name, renderer = build_rasterizer(registry or PluginRegistry(), rasterizer)
+    if out_dir.exists() and (not out_dir.is_dir() or (any(out_dir.iterdir()) and not overwrite)):
+        raise ConfigError(f"render: out={out_dir} " + ("is a file; give a directory" if not out_dir.is_dir() else
+                                                       "is not empty; choose a new directory or pass overwrite=true to replace it"))
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    # a generator: each view is rendered and written as the video writer (or the loop below)
-    # takes it, so that a long video never holds all its frames in memory
-    frames = _render_frames(renderer, _to_device(gaussians, device), poses, K, width, height, device,
-                            out_dir, modalities)
+    work_dir = staging_dir(out_dir)
+    try:
+        # a generator: each view is rendered and written as the video writer (or the loop below)
+        # takes it, so that a long video never holds all its frames in memory
+        frames = _render_frames(renderer, _to_device(gaussians, device), poses, K, width, height, device,
+                                work_dir, modalities)
+        if video:
+            atomic_write(work_dir / "video.mp4", lambda tmp: _write_video(tmp, frames, fps, (width, height), out_dir / "video.mp4"))
+        else:
+            for _ in frames:
+                pass
+    except BaseException:
+        shutil.rmtree(work_dir, ignore_errors=True)
+        raise
+    publish(work_dir, out_dir)
     video_path = out_dir / "video.mp4"
-    if video:
-        atomic_write(video_path, lambda tmp: _write_video(tmp, frames, fps, (width, height), video_path))
-    else:
-        for _ in frames:
-            pass
     log.info("render: %d views (%dx%d, %s) -> %s", len(poses), width, height, rasterizer_name, out_dir)
     return {"count": len(poses), "out": str(out_dir), "rasterizer": rasterizer_name, "width": width,
             "height": height, "modalities": ["rgb", *modalities], "video": str(video_path) if video else None}

@@ -32,7 +32,8 @@ from matplotlib.figure import Figure
 from omegaconf import OmegaConf
 
 from .errors import ConfigError
-from .io import atomic_write, write_text
+from .io import atomic_write, read_json, write_text
+from .rundir import MARKER, describe, warn_if_unfinished
 
 log = logging.getLogger(__name__)
 
@@ -121,13 +122,16 @@ def find_runs(paths: list[str | Path]) -> tuple[list[Run], list[str]]:
         if not (directory / "metrics.json").is_file():
             skipped.append(f"{directory}: no metrics.json (the job failed or has not finished)")
             continue
+        if (directory / MARKER).is_file() and not warn_if_unfinished(directory, "report"):
+            skipped.append(f"{directory}: not a finished run ({describe(directory)})")
+            continue
         timings_path = directory / "timings.json"
         name = directory.name if len(paths) == 1 and directory.parent == Path(paths[0]) else str(directory)
         runs.append(Run(name=name, directory=directory,
                         config=_flatten(OmegaConf.to_container(OmegaConf.load(directory / "config.yaml"))),
                         overrides=_read_overrides(directory),
-                        metrics=json.loads((directory / "metrics.json").read_text()),
-                        timings=json.loads(timings_path.read_text()) if timings_path.is_file() else {}))
+                        metrics=read_json(directory / "metrics.json"),
+                        timings=read_json(timings_path) if timings_path.is_file() else {}))
     for reason in skipped:
         log.warning("report: skipped %s", reason)
     if not runs:

@@ -214,3 +214,16 @@ def test_bad_inputs_fail_clearly(capsys, map_dir, pose_files, tmp_path):
     assert "unknown rasterizer 'nope'" in fails(f"map={map_dir}", f"poses={pose_files['traj']}",
                                                 f"out={tmp_path}", "rasterizer=nope")
     assert not (tmp_path / "out").exists() and not (tmp_path / "rgb").exists()
+
+
+def test_render_never_mixes_views_with_an_earlier_render(capsys, map_dir, pose_files, tmp_path):
+    """Bug caught: rendering into a used out= directory, leaving views of the earlier poses beside the new ones."""
+    out = tmp_path / "views"
+    render(capsys, map_dir, pose_files["traj"], out, "depth=true")
+    assert main(["render", f"map={map_dir}", f"poses={pose_files['scannet']}", f"out={out}"]) == 1
+    assert "is not empty; choose a new directory or pass overwrite=true" in capsys.readouterr().err
+    assert {p.stem for p in (out / "rgb").iterdir()} == set(TRAJ_NAMES)
+    render(capsys, map_dir, pose_files["scannet"], out, "overwrite=true")
+    assert sorted(p.name for p in out.iterdir()) == ["rgb"]  # the earlier depth/ is gone
+    assert {p.stem for p in (out / "rgb").iterdir()} == set(SCANNET_NAMES)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["views"]

@@ -7,3 +7,4 @@ render_mesh_voxel_size: 0.01  # m; the paper's mesh protocol fuses rendered keyf
 render_mesh_max_depth_jump: 0.05  # ... without pixels at depth edges (relative jump; null = all pixels)
 mesh_source: rendered_depth  # with the Gaussian stage mesh.ply is this one: tsdf | rendered_depth
 holdout_every: 0            # N > 0: frames N-1, 2N-1, ... are withheld from mapping and scored (rendering.heldout)
+checkpoint_every: 0          # N > 0: save the map state every N mapped frames (omnimap run resume=DIR continues from it)

@@ -10,7 +10,8 @@ import numpy as np
 import torch
 from pytorch_msssim import ssim
 
-from ..interfaces import CameraModel, Gaussians, NovelView, Rasterizer, RenderCamera
+from ..errors import OmniMapError
+from ..interfaces import CameraModel, DatasetSource, Gaussians, NovelView, Rasterizer, RenderCamera
 
 
 @dataclass
@@ -93,3 +94,40 @@ def render_quality(rasterizer: Rasterizer, gaussians: Gaussians, views: list[Ref
         return rgb.cpu(), out.depth.cpu(), out.alpha.cpu()
 
     return score_views(views, render)
+
+
+#: training views are evaluated on every N-th mapped frame, as the peers (SplaTAM, MonoGS) do
+TRAIN_VIEW_STRIDE = 5
+
+
+def is_withheld(position: int, holdout_every: int) -> bool:
+    """Whether stream position ``position`` is withheld from mapping (``mapping.holdout_every``
+    N > 0: positions N-1, 2N-1, ...; frame 0 is always mapped)."""
+    return holdout_every > 0 and position % holdout_every == holdout_every - 1
+
+
+def stream_views(dataset: DatasetSource, cameras: dict, holdout_every: int) -> tuple[list[ReferenceView], list[ReferenceView]]:
+    """The pipeline's training views and held-out frames, against the input images (the
+    sensor's, blur and exposure included). Training views: mapped stream positions 0,
+    TRAIN_VIEW_STRIDE, 2 TRAIN_VIEW_STRIDE, ... at the pose the map recorded in ``cameras.json``;
+    held-out frames (``holdout_every`` N > 0: stream positions N-1, 2N-1, ...) at the dataset's
+    pose; each with the frame's own intrinsics (as the pipeline renders them)."""
+    poses = cameras["frames"]
+    withheld = len(dataset) // holdout_every if holdout_every else 0
+    if len(dataset) - withheld != len(poses):
+        raise OmniMapError(f"eval: the dataset delivers {len(dataset)} frames ({withheld} withheld) but cameras.json has "
+                           f"{len(poses)}; evaluate with the dataset settings the map was built with")
+    train, heldout = [], []
+    mapped = 0
+    for position, frame in enumerate(dataset):
+        if is_withheld(position, holdout_every):
+            heldout.append(ReferenceView(f"frame_{frame.index}", frame.K, frame.T_world_cam, frame.rgb, frame.depth))
+            continue
+        mapped += 1
+        if (mapped - 1) % TRAIN_VIEW_STRIDE:
+            continue
+        if str(frame.index) not in poses:
+            raise OmniMapError(f"eval: cameras.json has no pose for frame {frame.index}")
+        train.append(ReferenceView(f"frame_{frame.index}", frame.K, np.asarray(poses[str(frame.index)], np.float64),
+                                   frame.rgb, frame.depth, frame_index=frame.index))
+    return train, heldout

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ..keytable import KeyTable, unique_keys
+from ..keytable import KeyTable, pack_keys, unique_keys
 
 
 @dataclass
@@ -32,26 +32,32 @@ class KeyframeSelector:
         self.threshold, self.max_gap, self.min_gap = threshold, max_gap, min_gap
         self.registered = KeyTable()  # keys of registered voxels
         self.keyframes: list[int] = []
-        self._frames_since_keyframe = 0
+        self.frames_since_keyframe = 0
+
+    def restore(self, registered_keys: torch.Tensor, keyframes: list[int], frames_since_keyframe: int) -> None:
+        """Continue from a saved selector (``registered.keys``, ``keyframes``, ``frames_since_keyframe``)."""
+        self.registered = KeyTable()
+        self.registered.append_codes(pack_keys(registered_keys))
+        self.keyframes, self.frames_since_keyframe = list(keyframes), int(frames_since_keyframe)
 
     def observe(self, frame_index: int, observed_keys: torch.Tensor) -> KeyframeDecision:
         """Decide for one frame from its observed voxel keys int64 [M, 3]; registers them if kept."""
         keys = unique_keys(observed_keys) if len(observed_keys) else observed_keys.reshape(0, 3).long()
         unregistered = self.registered.find(keys) < 0
         ratio = float(unregistered.float().mean()) if len(keys) else 0.0
-        self._frames_since_keyframe += 1
+        self.frames_since_keyframe += 1
         if not self.keyframes:
             reason = "first"
-        elif self._frames_since_keyframe < self.min_gap:
+        elif self.frames_since_keyframe < self.min_gap:
             reason = ""
         elif ratio >= self.threshold:
             reason = "unregistered"
-        elif self._frames_since_keyframe >= self.max_gap:
+        elif self.frames_since_keyframe >= self.max_gap:
             reason = "max_gap"
         else:
             reason = ""
         if reason:
             self.registered.insert(keys[unregistered])
             self.keyframes.append(frame_index)
-            self._frames_since_keyframe = 0
+            self.frames_since_keyframe = 0
         return KeyframeDecision(bool(reason), ratio, reason)

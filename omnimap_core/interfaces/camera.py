@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 
+import numpy as np
 import torch
 
 
@@ -27,3 +28,13 @@ class CameraModel(ABC):
     def state(self) -> dict[str, list[float]]:
         """Per-frame parameter values for the run's outputs (frame index -> values); {} if none."""
         return {}
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """Every frame's parameters as named arrays (``state/camera.npz``); {} for a model without any."""
+        return {}
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        """Restore :meth:`state_dict` into a fresh model (the parameters' optimiser state is the
+        Gaussian optimiser's)."""
+        if state:
+            raise NotImplementedError(f"{type(self).__name__} cannot load saved parameters: implement load_state_dict")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 from abc import ABC, abstractmethod
 from typing import Iterator
 
@@ -23,6 +24,11 @@ class DatasetSource(ABC):
     @abstractmethod
     def __iter__(self) -> Iterator[Frame]:
         """Yield :class:`Frame` objects in stream order, ``index`` counting from 0."""
+
+    def frames_from(self, position: int) -> Iterator[Frame]:
+        """The stream from stream position ``position`` on (resuming a run). This default reads and
+        drops the frames before it; sources with random access may skip them without reading."""
+        return itertools.islice(iter(self), position, None)
 
     @property
     def class_names(self) -> dict[int, str]:

@@ -46,6 +46,16 @@ class GaussianOptimizer(ABC):
     def keyframe_indices(self) -> list[int]:
         """Frame indices in the keyframe buffer, in insertion order."""
 
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """The field, the optimiser's moments and step counts, the keyframes and every random
+        state, as named arrays (``state/gaussians.npz``), the camera model's optimiser state
+        included (the camera model saves its parameters itself)."""
+        raise NotImplementedError(f"{type(self).__name__} cannot save its state: implement state_dict / load_state_dict")
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        """Restore :meth:`state_dict` into a fresh, bound optimiser whose camera model was restored first."""
+        raise NotImplementedError(f"{type(self).__name__} cannot load a saved state: implement state_dict / load_state_dict")
+
     def seeding_band(self, voxel_size: float) -> float | None:
         """The |sdf| band (metres) within which every observed voxel should hold a Gaussian (the
         run reports the fraction that does, ``gaussians.surface_coverage``); None where the

@@ -65,3 +65,12 @@ class VolumetricBackend(ABC):
     @abstractmethod
     def memory_stats(self) -> dict[str, float]:
         """At least ``allocated_blocks``, ``observed_voxels`` and ``bytes`` (attribute storage)."""
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """The whole map as named arrays (``state/volume.npz``): :meth:`load_state_dict` on a fresh
+        backend of the same config must then continue exactly as this one would."""
+        raise NotImplementedError(f"{type(self).__name__} cannot save its state: implement state_dict / load_state_dict")
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        """Restore what :meth:`state_dict` returned, into a freshly built backend."""
+        raise NotImplementedError(f"{type(self).__name__} cannot load a saved state: implement state_dict / load_state_dict")

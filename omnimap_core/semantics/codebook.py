@@ -51,3 +51,16 @@ class Codebook:
             # JSON object per instance: caption -> times seen, most frequent first
             "captions": np.array([json.dumps(dict(caps.most_common())) for caps in self.captions], dtype=str),
         }
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """Everything, exactly: float64 embeddings, and the captions' counts in first-seen order
+        (which breaks ties of ``most_common``)."""
+        return {"embeddings": self.embeddings.numpy(), "weights": np.asarray(self.weights, np.float64),
+                "observations": np.asarray(self.observations, np.int64),
+                "captions": np.array(json.dumps([list(caps.items()) for caps in self.captions]))}
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        self.embeddings = torch.from_numpy(state["embeddings"]).double().reshape(-1, self.dim)
+        self.weights = [float(w) for w in state["weights"]]
+        self.observations = [int(o) for o in state["observations"]]
+        self.captions = [Counter(dict(pairs)) for pairs in json.loads(str(state["captions"][()]))]

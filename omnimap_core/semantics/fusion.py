@@ -103,6 +103,14 @@ class HardLabelVoxelMap:
         return {"voxel_keys": self.table.keys.numpy(), "slot_ids": self.ids[:, None].numpy(),
                 "slot_counts": (self.ids >= 0).long()[:, None].numpy(), "overflow_counts": np.zeros(len(self.ids), np.int64)}
 
+    def state_dict(self) -> dict[str, np.ndarray]:
+        return {"voxel_keys": self.table.keys.numpy(), "ids": self.ids.numpy()}
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        self.table = KeyTable()
+        self.table.append_codes(pack_keys(torch.from_numpy(state["voxel_keys"]).long().reshape(-1, 3)))
+        self.ids = torch.from_numpy(state["ids"]).long()
+
 
 def _median(values: np.ndarray) -> float:
     """np.median of a non-empty 1-D array through one np.partition (np.median's overhead is most of its cost here)."""
@@ -123,6 +131,16 @@ class InstanceFusion:
         self.kernel = fusion_kernel.library()[0] if self.config.compiled else None
         self.voxels = InstanceVoxelMap(config.slots, self.kernel) if config.strategy == "probabilistic" else HardLabelVoxelMap()
         self._rays_key, self._rays = None, None
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """The voxels' instance evidence (``voxel.*``) and the codebook (``codebook.*``)."""
+        return {**{f"voxel.{k}": v for k, v in self.voxels.state_dict().items()},
+                **{f"codebook.{k}": v for k, v in self.codebook.state_dict().items()}}
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        part = lambda prefix: {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
+        self.voxels.load_state_dict(part("voxel."))
+        self.codebook.load_state_dict(part("codebook."))
 
     # --- Eq. (pixel2voxel) ----------------------------------------------------------------
     def pixel_voxels(self, frame: Frame, volume: VolumetricBackend) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

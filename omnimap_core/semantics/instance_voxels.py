@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ..keytable import KeyTable
+from ..keytable import KeyTable, pack_keys
 from . import fusion_kernel
 from .equations import geometric_similarity
 
@@ -172,6 +172,15 @@ class InstanceVoxelMap:
             "slot_counts": self.counts.numpy(),
             "overflow_counts": self.overflow.numpy(),
         }
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        return {**self.state(), "sizes": self.sizes.numpy()}
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        self.table = KeyTable()
+        self.table.append_codes(pack_keys(torch.from_numpy(state["voxel_keys"]).long().reshape(-1, 3)))
+        self.ids, self.counts = torch.from_numpy(state["slot_ids"]).long(), torch.from_numpy(state["slot_counts"]).long()
+        self.overflow, self.sizes = torch.from_numpy(state["overflow_counts"]).long(), torch.from_numpy(state["sizes"]).long()
 
 
 def _argmax(ids: np.ndarray, counts: np.ndarray) -> np.ndarray:

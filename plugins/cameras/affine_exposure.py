@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from omnimap_core.hookspecs import hookimpl
@@ -50,6 +51,16 @@ class AffineExposureCamera(CameraModel):
     def state(self) -> dict[str, list[float]]:
         return {str(index): [float(x) for x in torch.cat([log_gain, offset]).detach()]
                 for index, (log_gain, offset) in sorted(self._frames.items())}
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        indices = sorted(self._frames)
+        return {"frames": np.array(indices, np.int64),
+                "log_gain": np.array([self._frames[i][0].detach().numpy() for i in indices], np.float32).reshape(-1, 1),
+                "offset": np.array([self._frames[i][1].detach().numpy() for i in indices], np.float32).reshape(-1, 3)}
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        self._frames = {int(i): (torch.tensor(a, requires_grad=True), torch.tensor(b, requires_grad=True))
+                        for i, a, b in zip(state["frames"], state["log_gain"], state["offset"])}
 
 
 @hookimpl

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -112,6 +113,19 @@ class BlurExposureCamera(CameraModel):
             shift_px = shift.detach() * torch.tensor([width / 2.0, height / 2.0])
             result[str(index)] = [float(x) for x in torch.cat([weights.detach(), shift_px])]
         return result
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        indices = sorted(self._frames)
+        stack = lambda part: torch.stack([self._frames[i][part].detach() for i in indices]).numpy() if indices else np.zeros((0, 2), np.float32)
+        applied = [i for i in indices if i in self._image_sizes]
+        return {"frames": np.array(indices, np.int64), "weights": stack(0), "shift": stack(1),
+                "applied_frames": np.array(applied, np.int64),
+                "applied_sizes": np.array([self._image_sizes[i] for i in applied], np.int64).reshape(-1, 2)}
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        self._frames = {int(i): (torch.tensor(w, requires_grad=True), torch.tensor(t, requires_grad=True))
+                        for i, w, t in zip(state["frames"], state["weights"], state["shift"])}
+        self._image_sizes = {int(i): (int(w), int(h)) for i, (w, h) in zip(state["applied_frames"], state["applied_sizes"])}
 
 
 @hookimpl

@@ -36,8 +36,9 @@ from omnimap_core.gaussians.losses import LossWeights, mapping_loss
 from omnimap_core.gaussians.normals import normals_from_depth
 from omnimap_core.hookspecs import hookimpl
 from omnimap_core.interfaces import Frame, GaussianOptimizer, Gaussians, RenderCamera, VolumetricBackend, VoxelUpdate
-from omnimap_core.keytable import KeyTable, unique_keys
+from omnimap_core.keytable import KeyTable, pack_keys, unique_keys
 from omnimap_core.registry import PluginSpec
+from omnimap_core.state import generator_array, load_optimizer_arrays, optimizer_arrays
 
 log = logging.getLogger(__name__)
 
@@ -137,7 +138,8 @@ class IncrementalGaussians(GaussianOptimizer):
         self.optimizer = torch.optim.Adam([{"params": [self.params[k]], "lr": lrs[k], "name": k} for k in PARAMETERS],
                                           lr=0.0, eps=1e-15)
         self.camera_optimizer: torch.optim.Adam | None = None
-        self._camera_frames: set[int] = set()
+        #: frames whose camera-model parameters are in camera_optimizer, in the order added
+        self._camera_frames: dict[int, None] = {}
         self.source_keys = np.zeros((0, 3), dtype=np.int64)
         #: voxels that received a Gaussian (kept when it is pruned: a voxel is seeded once)
         self.seeded = KeyTable()
@@ -158,7 +160,9 @@ class IncrementalGaussians(GaussianOptimizer):
             if self.config.seed_scan_at_keyframes:
                 with record_function("gaussians.keyframes_and_insertion"):
                     surface = torch.from_numpy(volume.surface_voxel_keys(self.config.surface_band * volume.voxel_size, min_weight=1e-6))
-                    self._add_gaussians(surface[self.seeded.find(surface) < 0].numpy(), volume, self.config.init_scale)
+                    # in key order: a backend's storage order is its own (a restored Open3D grid's differs)
+                    unseeded = surface[self.seeded.find(surface) < 0]
+                    self._add_gaussians((unique_keys(unseeded) if len(unseeded) else unseeded).numpy(), volume, self.config.init_scale)
             if self.config.prune_opacity > 0:
                 self._prune(torch.sigmoid(self.params["opacity_logits"].detach()) < self.config.prune_opacity)
         if first_frame:
@@ -184,6 +188,49 @@ class IncrementalGaussians(GaussianOptimizer):
 
     def seeding_band(self, voxel_size: float) -> float:
         return self.config.surface_band * voxel_size
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        state = {f"param.{k}": v.detach().cpu().numpy() for k, v in self.params.items()}
+        state.update(optimizer_arrays(self.optimizer, "adam"))
+        state["camera_frames"] = np.array(list(self._camera_frames), np.int64)
+        if self.camera_optimizer is not None:
+            state.update(optimizer_arrays(self.camera_optimizer, "camera_adam"))
+        state.update(source_keys=self.source_keys, seeded_keys=self.seeded.keys.numpy(), generator=generator_array(self.generator),
+                     registered_keys=self.keyframer.registered.keys.numpy(), keyframer_keyframes=np.array(self.keyframer.keyframes, np.int64),
+                     keyframer_frames_since=np.array(self.keyframer.frames_since_keyframe), keyframes=np.array(list(self.views), np.int64))
+        for index, view in self.views.items():
+            prefix = f"keyframe.{index}"
+            state.update({f"{prefix}.K": view.camera.K.cpu().numpy(), f"{prefix}.T_world_cam": view.camera.T_world_cam.cpu().numpy(),
+                          f"{prefix}.size": np.array([view.camera.width, view.camera.height]),
+                          f"{prefix}.rgb": view.rgb.cpu().numpy(), f"{prefix}.depth": view.depth.cpu().numpy()})
+        return state
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        for group in self.optimizer.param_groups:
+            name = group["name"]
+            self.params[name] = torch.nn.Parameter(torch.from_numpy(state[f"param.{name}"]).to(self.device))
+            group["params"][0] = self.params[name]
+        self.optimizer.state.clear()
+        load_optimizer_arrays(self.optimizer, state, "adam")
+        self.camera_optimizer, self._camera_frames = None, {}
+        for index in state["camera_frames"].tolist():
+            self._add_camera_frame(index)
+        if self.camera_optimizer is not None:
+            load_optimizer_arrays(self.camera_optimizer, state, "camera_adam")
+        self.source_keys = state["source_keys"].astype(np.int64).reshape(-1, 3)
+        self.seeded = KeyTable()
+        self.seeded.append_codes(pack_keys(torch.from_numpy(state["seeded_keys"]).long().reshape(-1, 3)))
+        self.generator.set_state(torch.from_numpy(state["generator"]))
+        self.keyframer.restore(torch.from_numpy(state["registered_keys"]).long().reshape(-1, 3),
+                               state["keyframer_keyframes"].tolist(), int(state["keyframer_frames_since"]))
+        self.views = {}
+        for index in state["keyframes"].tolist():
+            prefix = f"keyframe.{index}"
+            width, height = (int(x) for x in state[f"{prefix}.size"])
+            camera = RenderCamera.from_numpy(state[f"{prefix}.K"], state[f"{prefix}.T_world_cam"], width, height)
+            depth = torch.from_numpy(state[f"{prefix}.depth"]).to(self.device)
+            self.views[index] = TrainingView(index, camera, torch.from_numpy(state[f"{prefix}.rgb"]).to(self.device), depth,
+                                             normals_from_depth(depth, camera.K))
 
     # --- frames and keyframes -------------------------------------------------------------
     def _training_view(self, frame: Frame) -> TrainingView:
@@ -263,14 +310,16 @@ class IncrementalGaussians(GaussianOptimizer):
     # --- optimisation ---------------------------------------------------------------------
     def _camera_groups(self, views: list[TrainingView]) -> None:
         for view in views:
-            if view.frame_index in self._camera_frames:
-                continue
-            self._camera_frames.add(view.frame_index)
-            for group in self.camera.param_groups(view.frame_index):
-                if self.camera_optimizer is None:
-                    self.camera_optimizer = torch.optim.Adam([group])
-                else:
-                    self.camera_optimizer.add_param_group(group)
+            if view.frame_index not in self._camera_frames:
+                self._add_camera_frame(view.frame_index)
+
+    def _add_camera_frame(self, frame_index: int) -> None:
+        self._camera_frames[frame_index] = None
+        for group in self.camera.param_groups(frame_index):
+            if self.camera_optimizer is None:
+                self.camera_optimizer = torch.optim.Adam([group])
+            else:
+                self.camera_optimizer.add_param_group(group)
 
     def _iterate(self, views: list[TrainingView]) -> None:
         if not views or len(self.params["means"]) == 0:

@@ -17,6 +17,7 @@ them (dlpack) are taken afresh inside every call and never kept.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -158,6 +159,33 @@ class Open3DTSDF(VolumetricBackend):
             "observed_voxels": int((self._view("weight")[buf] > 0).sum()),
             "bytes": int(hashmap.capacity()) * voxels_per_block * (1 + 1 + 3) * 4,
         }
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """The active blocks in buffer order with their attributes (the hashmap's layout is Open3D's
+        own; the values per voxel key are what a restored grid reproduces)."""
+        buf, keys = self._active()
+        buf, order = torch.sort(buf)
+        state = {"block_keys": keys[order].numpy().astype(np.int64), "capacity_blocks": np.array(int(self.grid.hashmap().capacity())),
+                 "voxel_size": np.array(self.voxel_size), "block_resolution": np.array(self.block_resolution)}
+        for name in ATTRIBUTES:
+            state[name] = self._view(name)[buf].numpy().copy()
+        return state
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        if float(state["voxel_size"]) != self.voxel_size or int(state["block_resolution"]) != self.block_resolution:
+            raise ValueError(f"saved volume has voxel size {float(state['voxel_size'])} m and block resolution "
+                             f"{int(state['block_resolution'])}; this backend {self.voxel_size} m, {self.block_resolution}")
+        self.__init__(dataclasses.replace(self.config, block_count=max(int(state["capacity_blocks"]), int(self.config.block_count))))
+        keys = np.ascontiguousarray(state["block_keys"], dtype=np.int32).reshape(-1, 3)
+        if len(keys) == 0:
+            return
+        hashmap = self.grid.hashmap()
+        coords = self._tensor(keys)
+        hashmap.activate(coords)
+        buf, _ = hashmap.find(coords)
+        buf_t = from_dlpack(buf.to_dlpack()).long()
+        for name in ATTRIBUTES:
+            self._view(name)[buf_t] = torch.from_numpy(state[name])
 
 
 @hookimpl

@@ -23,7 +23,7 @@ from skimage.measure import marching_cubes
 
 from omnimap_core.hookspecs import hookimpl
 from omnimap_core.interfaces import Frame, VolumetricBackend, VoxelUpdate, VoxelValues
-from omnimap_core.keytable import KeyTable, unique_keys
+from omnimap_core.keytable import KeyTable, pack_keys, unique_keys
 from omnimap_core.registry import PluginSpec
 
 
@@ -218,6 +218,23 @@ class TorchTSDF(VolumetricBackend):
             "observed_voxels": int((self.weight[:n] > 0).sum()),
             "bytes": int(sum(t.numel() * t.element_size() for t in tensors)),
         }
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        n = len(self.blocks)
+        return {"block_keys": self.blocks.keys.numpy(), "tsdf": self.tsdf[:n].numpy(), "weight": self.weight[:n].numpy(),
+                "color": self.color[:n].numpy(), "capacity_blocks": np.array(len(self.tsdf)),
+                "voxel_size": np.array(self.voxel_size), "block_resolution": np.array(self.block_resolution)}
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        if float(state["voxel_size"]) != self.voxel_size or int(state["block_resolution"]) != self.block_resolution:
+            raise ValueError(f"saved volume has voxel size {float(state['voxel_size'])} m and block resolution "
+                             f"{int(state['block_resolution'])}; this backend {self.voxel_size} m, {self.block_resolution}")
+        self.__init__(self.config)
+        keys = torch.from_numpy(state["block_keys"]).long().reshape(-1, 3)
+        self.blocks.append_codes(pack_keys(keys))  # rows in the saved order
+        self._ensure_capacity(max(int(state["capacity_blocks"]), len(keys)))
+        n = len(keys)
+        self.tsdf[:n], self.weight[:n], self.color[:n] = (torch.from_numpy(state[k]) for k in ("tsdf", "weight", "color"))
 
 
 @hookimpl

@@ -1,0 +1,404 @@
+"""``Mapper``: the map as one object, fed one frame at a time from any source.
+
+::
+
+    mapper = Mapper.from_overrides(["gaussians=none", "segmenter=none", "encoder=none"])
+    for frame in my_sensor():              # Frame: rgb, depth, K, T_world_cam, index
+        mapper.integrate(frame)
+    mapper.finish()                        # the Gaussian field's final refinement
+    mapper.save("maps/today")              # the whole state: maps/today/state/
+    mapper.write_products("maps/today")    # mesh.ply, gaussians.ply, instances.*, cameras.json ...
+    later = Mapper.load("maps/today")      # ... and integrate more frames, or render / query
+
+One object owns each piece of state: the volumetric backend (TSDF), the instance fusion (voxel
+instance counts + codebook), the Gaussian optimiser (field, Adam moments, keyframes, its random
+generator), the camera model (per-frame parameters), the cameras of the mapped frames and the
+counters and per-stage timings. :meth:`save` writes all of it (:mod:`omnimap_core.state`) and
+:meth:`load` restores it, so that integrating the next frames continues exactly as if the
+process had never stopped. The other stages' randomness (the ``dataset_masks`` failure model,
+dataset noise) is seeded per frame, so it has no state to save.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import trimesh
+from omegaconf import DictConfig, OmegaConf
+
+from . import OPENMP_LOADED_BEFORE
+from .config import validate
+from .errors import ConfigError
+from .gaussians.labels import gaussian_instance_labels
+from .gaussians.mesh import rendered_depth_mesh
+from .gaussians.ply import write_gaussians_ply
+from .gaussians.rasterizers import build_rasterizer
+from .interfaces import Frame, GaussianOptimizer, Gaussians, RenderCamera, VolumetricBackend
+from .io import atomic_write, write_json
+from .keytable import KeyTable, unique_keys
+from .registry import PluginRegistry
+from .runtime import retain_freed_memory
+from .semantics.export import exported_instances, write_instance_map
+from .semantics.fusion import InstanceFusion
+from .semantics.masks import postprocess_masks
+from .state import (StateError, find_state, from_json_array, json_array, read_component, read_state_meta, require,
+                    write_state)
+from .timing import StageTimer
+
+log = logging.getLogger(__name__)
+
+#: what mesh.ply can be with the Gaussian stage (mapping.mesh_source)
+MESH_SOURCES = ("tsdf", "rendered_depth")
+#: config keys that may differ between a saved map and the run continuing it: how the run goes,
+#: not what the map is
+RUN_ONLY_KEYS = ("output_dir", "overwrite", "resume", "eval", "mapping.num_threads", "mapping.progress_bar",
+                 "mapping.retain_freed_memory_mb", "mapping.checkpoint_every")
+
+
+@dataclass
+class MapState:
+    """Read access to the map's parts (owned by the :class:`Mapper`; do not replace them)."""
+
+    volume: VolumetricBackend
+    instances: InstanceFusion | None  # voxel instance tuples + codebook
+    gaussians: GaussianOptimizer | None  # the 3DGS field, its optimiser and keyframes
+    camera: object | None  # the camera model (per-frame parameters)
+    cameras: dict[int, RenderCamera]  # mapped frame index -> pose and intrinsics (Gaussian runs)
+    frames_integrated: int
+    stream_position: int  # frames consumed from the stream, withheld ones included
+    finished: bool
+
+
+@dataclass
+class Products:
+    """What :meth:`Mapper.write_products` wrote, for evaluation."""
+
+    mesh: trimesh.Trimesh
+    tsdf_mesh: trimesh.Trimesh
+    rendered_mesh: trimesh.Trimesh | None = None
+    splats: Gaussians | None = None
+    exported_instances: np.ndarray | None = None
+    gaussian_stats: dict | None = None
+    files: list[str] = field(default_factory=list)
+
+
+def write_mesh(path: Path, mesh) -> None:
+    if len(mesh.faces) == 0:  # trimesh cannot export empty vertex colours; keep the file in the contract
+        log.warning("mesh %s is empty (no voxel reached the weight threshold): writing a PLY without faces", path.name)
+        mesh = trimesh.Trimesh(vertices=np.zeros((0, 3)), faces=np.zeros((0, 3), dtype=np.int64))
+    atomic_write(path, lambda tmp: mesh.export(tmp, file_type="ply"))
+    log.info("mesh: %d vertices, %d triangles -> %s", len(mesh.vertices), len(mesh.faces), path)
+
+
+def write_cameras(path: Path, cameras: dict[int, RenderCamera], keyframes: list[int]) -> None:
+    first = cameras[min(cameras)]
+    write_json(path, {
+        "width": first.width, "height": first.height, "K": first.K.tolist(),
+        "frames": {str(i): c.T_world_cam.tolist() for i, c in sorted(cameras.items())},
+        "keyframes": list(keyframes),
+    })
+
+
+def _flat(cfg: DictConfig) -> dict:
+    out = {}
+
+    def walk(node, prefix):
+        for key, value in node.items():
+            name = f"{prefix}{key}"
+            if isinstance(value, dict) and value:
+                walk(value, f"{name}.")
+            else:
+                out[name] = value
+
+    walk(OmegaConf.to_container(cfg, resolve=True), "")
+    return out
+
+
+def config_differences(saved: DictConfig, current: DictConfig) -> list[str]:
+    """Keys (outside RUN_ONLY_KEYS) whose values differ between two run configs."""
+    a, b = _flat(saved), _flat(current)
+    run_only = lambda key: any(key == k or key.startswith(f"{k}.") for k in RUN_ONLY_KEYS)
+    return [f"{key}: saved {a.get(key)!r}, now {b.get(key)!r}" for key in sorted(set(a) | set(b))
+            if not run_only(key) and a.get(key) != b.get(key)]
+
+
+class Mapper:
+    def __init__(self, cfg: DictConfig, registry: PluginRegistry | None = None, class_names: dict[int, str] | None = None):
+        """Build every mapping stage of ``cfg`` (a composed run config; its dataset section is
+        validated but not built: frames come from :meth:`integrate`). ``class_names``: GT class id
+        -> name, for front ends that read the dataset's masks (``dataset_masks``)."""
+        self.cfg = cfg
+        self.registry = registry or PluginRegistry()
+        self.plugins = validate(cfg, self.registry)  # every section checked before anything is built
+        m = cfg.mapping
+        if m.mesh_source not in MESH_SOURCES:
+            raise ConfigError(f"mapping.mesh_source: one of {', '.join(MESH_SOURCES)}, got {m.mesh_source!r}")
+        if m.render_mesh_max_depth_jump is not None and not m.render_mesh_max_depth_jump > 0:
+            raise ConfigError(f"mapping.render_mesh_max_depth_jump: must be > 0 or null, got {m.render_mesh_max_depth_jump}")
+        for key in ("holdout_every", "checkpoint_every"):
+            if m[key] < 0:
+                raise ConfigError(f"mapping.{key}: must be >= 0 (0 = off), got {m[key]}")
+        if m.num_threads < 1:
+            raise ConfigError(f"mapping.num_threads: must be >= 1, got {m.num_threads}")
+        if OPENMP_LOADED_BEFORE:
+            log.info("OpenMP: %s was imported before omnimap, so its threads keep their default (spinning) wait policy; "
+                     "set OMP_WAIT_POLICY=PASSIVE in the environment on a shared machine", ", ".join(OPENMP_LOADED_BEFORE))
+        torch.set_num_threads(int(m.num_threads))
+        try:
+            retain_freed_memory(int(m.retain_freed_memory_mb))
+        except ValueError as error:
+            raise ConfigError(f"mapping.retain_freed_memory_mb: {error}") from None
+        self.volume: VolumetricBackend = self.registry.build("volumetric", cfg.volumetric)
+        self.camera = self.registry.build("camera", cfg.camera)
+        self.detector = self.registry.build("detector", cfg.detector)
+        self.segmenter = self.registry.build("segmenter", cfg.segmenter)
+        self.encoder = self.registry.build("encoder", cfg.encoder)
+        self.gaussians: GaussianOptimizer | None = self.registry.build("gaussians", cfg.gaussians)
+        self.rasterizer_name = None
+        if self.gaussians is not None:
+            if self.camera is None:
+                raise ConfigError("camera: the gaussians stage renders through a camera model; set camera=identity or camera=blur_exposure")
+            requested = getattr(self.plugins["gaussians"][1], "rasterizer", "auto")
+            self.rasterizer_name, rasterizer = build_rasterizer(self.registry, requested)
+            log.info("gaussians: rasterizer %s", self.rasterizer_name)
+            self.gaussians.bind(rasterizer, self.camera)
+        self.fusion: InstanceFusion | None = None
+        self.class_names = dict(class_names or {})
+        if self.segmenter is not None:
+            if self.encoder is None:
+                raise ConfigError("encoder: the segmenter's captions need a text encoder; set encoder=sbert")
+            if self.segmenter.needs_detections and self.detector is None:
+                raise ConfigError(f"detector: segmenter '{cfg.segmenter.name}' is prompted by boxes; choose a detector")
+            if cfg.fusion.instance_skip < 1:
+                raise ConfigError(f"fusion.instance_skip: must be >= 1, got {cfg.fusion.instance_skip}")
+            self.segmenter.bind_dataset(self.class_names)
+            self.fusion = InstanceFusion(cfg.fusion, self.encoder.dim)
+        elif self.detector is not None:
+            raise ConfigError("segmenter: a detector alone does not reach the map; choose a segmenter or set detector=none")
+        self.cameras: dict[int, RenderCamera] = {}
+        self.frames_integrated = 0
+        self.stream_position = 0
+        self.finished = False
+        self.new_voxels_per_frame: list[int] = []
+        self.masks_per_semantic_frame: list[int] = []
+        self.timer = StageTimer()
+
+    @classmethod
+    def from_overrides(cls, overrides: list[str] = (), registry: PluginRegistry | None = None,
+                       class_names: dict[int, str] | None = None) -> "Mapper":
+        """A mapper from the packaged configs with Hydra overrides, as ``omnimap run <overrides>`` composes them."""
+        from hydra import compose, initialize_config_module
+        from hydra.core.global_hydra import GlobalHydra
+
+        from .config import register_configs
+
+        registry = registry or PluginRegistry()
+        register_configs(registry)
+        GlobalHydra.instance().clear()
+        with initialize_config_module(config_module="omnimap_configs", version_base="1.3"):
+            cfg = compose(config_name="config", overrides=list(overrides))
+        return cls(cfg, registry, class_names)
+
+    @property
+    def state(self) -> MapState:
+        return MapState(self.volume, self.fusion, self.gaussians, self.camera if self.gaussians else None, self.cameras,
+                        self.frames_integrated, self.stream_position, self.finished)
+
+    # --- the stream ---------------------------------------------------------------------------
+    def integrate(self, frame: Frame, source: str = "mapper") -> None:
+        """Fuse one frame into every part of the map. It is validated once, here; errors name ``source``."""
+        if self.finished:
+            raise ConfigError("mapper: the map is finished (its final refinement ran); load the saved map to add frames")
+        frame.validate(source)
+        timer = self.timer
+        with timer.frame("volumetric"):
+            update = self.volume.integrate(frame)
+        self.new_voxels_per_frame.append(len(update.new_voxel_keys))
+        if self.fusion is not None and frame.index % self.cfg.fusion.instance_skip == 0:
+            self.masks_per_semantic_frame.append(self._fuse_semantics(frame))
+        if self.gaussians is not None:
+            self.cameras[frame.index] = RenderCamera.from_numpy(frame.K, frame.T_world_cam, frame.width, frame.height)
+            with timer.frame("gaussians"):
+                self.gaussians.step(frame, update, self.volume)
+        self.frames_integrated += 1
+        self.stream_position += 1
+
+    def skip(self) -> None:
+        """Count a stream frame that is withheld from the map (``mapping.holdout_every``)."""
+        self.stream_position += 1
+
+    def finish(self) -> None:
+        """End of the stream: the Gaussian field's final refinement (once)."""
+        if self.gaussians is not None and not self.finished:
+            with self.timer.run_once("gaussian_refinement"):
+                self.gaussians.finish()
+        self.finished = True
+
+    def _fuse_semantics(self, frame: Frame) -> int:
+        """Front end, encoder and fusion for one frame; returns the number of masks fused."""
+        stage, timer = f"segmenter:{self.plugins['segmenter'][0]}", self.timer
+        with timer.frame("segmenter"):
+            detections = [d.validate(f"detector:{self.plugins['detector'][0]}") for d in self.detector.detect(frame)] if self.detector else []
+            masks = [m.validate(stage, frame.height, frame.width) for m in self.segmenter.segment(frame, detections)]
+            masks = postprocess_masks(masks, self.cfg.fusion.mask_erosion_px, self.cfg.fusion.min_mask_area)
+        with timer.frame("encoder"):
+            embeddings = self.encoder.encode([m.caption for m in masks])
+            for mask, embedding in zip(masks, embeddings):
+                mask.embedding = embedding
+        with timer.frame("fusion"):
+            self.fusion.integrate(frame, masks, self.volume)
+        return len(masks)
+
+    # --- products -----------------------------------------------------------------------------
+    def write_products(self, directory: str | Path, rendered_mesh: bool = True) -> Products:
+        """The map's files for other tools (README "Outputs"): meshes, instance map, splats,
+        cameras, camera model. ``rendered_mesh=False`` skips the rendered-depth mesh (mesh.ply is
+        then the TSDF mesh), for a quick save of a partial map."""
+        directory = Path(directory)
+        timer, m = self.timer, self.cfg.mapping
+        with timer.run_once("mesh_extraction"):
+            tsdf_mesh = self.volume.extract_mesh(m.mesh_weight_threshold)
+        write_mesh(directory / ("mesh.ply" if self.gaussians is None else "mesh_tsdf.ply"), tsdf_mesh)
+        products = Products(mesh=tsdf_mesh, tsdf_mesh=tsdf_mesh)
+        if self.fusion is not None:
+            keep = exported_instances(self.fusion, self.cfg.fusion.min_observations, self.cfg.fusion.min_voxels)
+            write_instance_map(directory, self.fusion, self.volume.voxel_size, keep)
+            log.info("instances: %d fused, %d exported", len(self.fusion.codebook), len(keep))
+            products.exported_instances = keep
+        if self.gaussians is None:
+            return products
+        splats = self._labelled_gaussians(products.exported_instances)
+        write_gaussians_ply(directory / "gaussians.ply", splats)
+        products.splats = splats
+        products.gaussian_stats = {
+            "count": len(splats), "model_size_mb": (directory / "gaussians.ply").stat().st_size / 2**20,
+            "keyframes": len(self.gaussians.keyframe_indices()), "rasterizer": self.rasterizer_name,
+            "surface_coverage": self.surface_coverage()}
+        log.info("gaussians: %d in %.1f MB, %d keyframes -> %s", len(splats), products.gaussian_stats["model_size_mb"],
+                 products.gaussian_stats["keyframes"], directory / "gaussians.ply")
+        if self.cameras:
+            write_cameras(directory / "cameras.json", self.cameras, self.gaussians.keyframe_indices())
+        if self.camera.state():  # the frames the model was applied to in training
+            write_json(directory / "camera_model.json", {"model": self.plugins["camera"][0], "frames": self.camera.state()})
+        mesh = tsdf_mesh
+        if rendered_mesh and self.gaussians.keyframe_indices():
+            with timer.run_once("rendered_mesh"):
+                products.rendered_mesh = rendered_depth_mesh(
+                    self.gaussians.rasterizer, splats, [self.cameras[i] for i in self.gaussians.keyframe_indices()],
+                    self.registry.build("volumetric", {**OmegaConf.to_container(self.cfg.volumetric, resolve=True),
+                                                       "voxel_size": m.render_mesh_voxel_size}),
+                    background=torch.zeros(3), weight_threshold=0.0, max_depth_jump=m.render_mesh_max_depth_jump)
+            write_mesh(directory / "mesh_rendered.ply", products.rendered_mesh)
+            if m.mesh_source == "rendered_depth":
+                mesh = products.rendered_mesh
+        write_mesh(directory / "mesh.ply", mesh)
+        products.mesh = mesh
+        return products
+
+    def _labelled_gaussians(self, keep: np.ndarray | None) -> Gaussians:
+        """The field with each Gaussian's instance id from the exported voxel instance map."""
+        splats = self.gaussians.gaussians()
+        ids = np.zeros(len(splats), dtype=np.int64)
+        if self.fusion is not None and len(keep):
+            keys, voxel_ids, _ = self.fusion.voxels.labels()
+            keys, voxel_ids = keys.numpy(), voxel_ids.numpy()
+            kept = np.isin(voxel_ids, keep)
+            ids = gaussian_instance_labels(splats.means.cpu().numpy().astype(np.float64), self.gaussians.source_voxel_keys(),
+                                           self.volume.voxel_size, keys[kept], voxel_ids[kept])
+        splats.instance_ids = torch.from_numpy(ids).to(splats.means.device)
+        return splats
+
+    def surface_coverage(self) -> float | None:
+        """Fraction of the TSDF's surface voxels (|sdf| within the Gaussian stage's band, weight
+        above the mesh threshold) that hold a Gaussian; None where the stage seeds no voxels."""
+        band = self.gaussians.seeding_band(self.volume.voxel_size)
+        if band is None:
+            return None
+        threshold = float(self.cfg.mapping.mesh_weight_threshold)  # surface_voxel_keys takes weight >= its bound
+        surface = self.volume.surface_voxel_keys(band, float(np.nextafter(np.float32(threshold), np.float32(np.inf))))
+        if len(surface) == 0:
+            return None
+        seeded = KeyTable()
+        seeded.insert(unique_keys(torch.from_numpy(self.gaussians.source_voxel_keys())))
+        return float((seeded.find(torch.from_numpy(surface)) >= 0).float().mean())
+
+    # --- state on disk ------------------------------------------------------------------------
+    def save(self, directory: str | Path) -> Path:
+        """Write the whole state to ``directory/state/`` as one unit (:mod:`omnimap_core.state`)."""
+        start = time.perf_counter()
+        indices = sorted(self.cameras)
+        mapper = {
+            "camera_frames": np.array(indices, np.int64),
+            "camera_K": np.array([self.cameras[i].K.numpy() for i in indices], np.float64).reshape(-1, 3, 3),
+            "camera_T_world_cam": np.array([self.cameras[i].T_world_cam.numpy() for i in indices], np.float64).reshape(-1, 4, 4),
+            "camera_size": np.array([(self.cameras[i].width, self.cameras[i].height) for i in indices], np.int64).reshape(-1, 2),
+            "new_voxels_per_frame": np.array(self.new_voxels_per_frame, np.int64),
+            "masks_per_semantic_frame": np.array(self.masks_per_semantic_frame, np.int64),
+            "timer": json_array({"per_frame": self.timer.per_frame, "once": self.timer.once}),
+            "class_names": json_array({str(k): v for k, v in self.class_names.items()}),
+        }
+        components = {"mapper": mapper, "volume": self.volume.state_dict()}
+        if self.fusion is not None:
+            components["instances"] = self.fusion.state_dict()
+        if self.gaussians is not None:
+            components["camera"] = self.camera.state_dict()
+            components["gaussians"] = self.gaussians.state_dict()
+        meta = {"frames_integrated": self.frames_integrated, "stream_position": self.stream_position, "finished": self.finished,
+                "saved": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+        path = write_state(Path(directory), components, meta, OmegaConf.to_yaml(self.cfg, resolve=True))
+        log.info("state: %d frames saved in %.2f s -> %s", self.frames_integrated, time.perf_counter() - start, path)
+        return path
+
+    @classmethod
+    def load(cls, directory: str | Path, registry: PluginRegistry | None = None) -> "Mapper":
+        """The mapper saved in ``directory`` (by :meth:`save`), with the configuration it was built with."""
+        state_dir = find_state(Path(directory))
+        read_state_meta(state_dir)
+        cfg = OmegaConf.load(state_dir / "config.yaml")
+        class_names = from_json_array(read_component(state_dir, "mapper")["class_names"])
+        mapper = cls(cfg, registry, {int(k): v for k, v in class_names.items()})
+        mapper.restore(directory)
+        return mapper
+
+    def restore(self, directory: str | Path) -> None:
+        """Load the state saved in ``directory`` into this freshly built mapper; refused where the
+        saved map was built with another configuration (outside RUN_ONLY_KEYS)."""
+        state_dir = find_state(Path(directory))
+        meta = read_state_meta(state_dir)
+        differences = config_differences(OmegaConf.load(state_dir / "config.yaml"), self.cfg)
+        if differences:
+            raise StateError(f"{state_dir}: the saved map was built with another configuration: {'; '.join(differences)}")
+        if self.frames_integrated or self.stream_position:
+            raise StateError("mapper: restore into a freshly built mapper (this one has integrated frames)")
+        expected = {"mapper", "volume", *(["instances"] if self.fusion is not None else []),
+                    *(["camera", "gaussians"] if self.gaussians is not None else [])}
+        if set(meta.get("components", [])) != expected:
+            raise StateError(f"{state_dir}: saved components {sorted(meta.get('components', []))}, this configuration needs {sorted(expected)}")
+        where = lambda name: f"{state_dir / name}.npz"
+        mapper = read_component(state_dir, "mapper")
+        require(mapper, ("camera_frames", "camera_K", "camera_T_world_cam", "camera_size", "new_voxels_per_frame",
+                         "masks_per_semantic_frame", "timer"), where("mapper"))
+        try:
+            self.volume.load_state_dict(read_component(state_dir, "volume"))
+            if self.fusion is not None:
+                self.fusion.load_state_dict(read_component(state_dir, "instances"))
+            if self.gaussians is not None:
+                self.camera.load_state_dict(read_component(state_dir, "camera"))  # before the optimiser that trains it
+                self.gaussians.load_state_dict(read_component(state_dir, "gaussians"))
+        except (KeyError, ValueError, TypeError, RuntimeError) as exc:
+            raise StateError(f"{state_dir}: cannot restore the saved state ({type(exc).__name__}: {exc})") from None
+        self.cameras = {int(i): RenderCamera.from_numpy(K, T, int(w), int(h)) for i, K, T, (w, h) in
+                        zip(mapper["camera_frames"], mapper["camera_K"], mapper["camera_T_world_cam"], mapper["camera_size"])}
+        self.new_voxels_per_frame = mapper["new_voxels_per_frame"].tolist()
+        self.masks_per_semantic_frame = mapper["masks_per_semantic_frame"].tolist()
+        timer = from_json_array(mapper["timer"])
+        self.timer.per_frame.update(timer["per_frame"])
+        self.timer.once.update(timer["once"])
+        self.frames_integrated, self.stream_position = int(meta["frames_integrated"]), int(meta["stream_position"])
+        self.finished = bool(meta["finished"])
+        log.info("state: %d mapped frames (stream position %d) restored from %s", self.frames_integrated, self.stream_position, state_dir)

@@ -1,0 +1,142 @@
+"""Map directories never mix two runs, say whether their run finished, and runs stay fast on a busy machine."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import subprocess
+import sys
+
+import pytest
+
+from omnimap_core.errors import ConfigError
+from omnimap_core.pipeline import MappingPipeline
+from omnimap_core.report import find_runs
+from omnimap_core.rundir import MARKER
+
+from .test_cli import omnimap
+
+GEOMETRY = ["experiment=tiny", "dataset.num_frames=6", "eval.mesh_samples=5000"]
+
+
+def snapshot(directory) -> dict:
+    return {str(p.relative_to(directory)): p.read_bytes() for p in sorted(directory.rglob("*")) if p.is_file()}
+
+
+def marker(directory) -> dict:
+    return json.loads((directory / MARKER).read_text())
+
+
+def test_a_rerun_into_a_map_directory_is_refused_and_the_map_kept(tmp_path):
+    """Bug caught: a second run into the same output_dir silently replacing (or mixing into) the first."""
+    out = tmp_path / "out"
+    assert omnimap("run", *GEOMETRY, f"output_dir={out}", cwd=tmp_path).returncode == 0
+    before = snapshot(out)
+    again = omnimap("run", *GEOMETRY, "volumetric.voxel_size=0.08", f"output_dir={out}", cwd=tmp_path)
+    assert again.returncode == 1
+    assert "holds the map of another run (status finished" in again.stderr and "overwrite=true" in again.stderr
+    assert snapshot(out) == before  # the log untouched too
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]  # no staging directory left behind
+
+
+def test_overwrite_replaces_the_whole_map_once_complete(tmp_path):
+    """Bug caught: overwrite=true writing over the old files, so that a file only the old run wrote
+    (its instance map) survives beside the new run's mesh."""
+    out = tmp_path / "out"
+    first = omnimap("run", *GEOMETRY, "segmenter=dataset_masks", "encoder=sbert", f"output_dir={out}", cwd=tmp_path)
+    assert first.returncode == 0, first.stderr[-2000:]
+    assert (out / "instances.npz").is_file()
+    second = omnimap("run", *GEOMETRY, "volumetric.voxel_size=0.08", "overwrite=true", f"output_dir={out}", cwd=tmp_path)
+    assert second.returncode == 0, second.stderr[-2000:]
+    assert not (out / "instances.npz").exists() and not (out / "codebook.npz").exists()
+    assert "voxel_size: 0.08" in (out / "config.yaml").read_text()
+    assert "voxel_size=0.08" in (out / ".hydra" / "overrides.yaml").read_text()
+    assert marker(out)["status"] == "finished" and "overwrite=true" in marker(out)["command"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+def test_a_failing_overwrite_leaves_the_earlier_map_whole(compose_config, registry, tmp_path, monkeypatch):
+    """Bug caught: an overwrite that fails at frame 3 leaving the new config beside the old mesh
+    (what a re-run failing at a bad JPEG did); its partial output must stay apart, marked failed."""
+    out = tmp_path / "out"
+    MappingPipeline(compose_config(GEOMETRY), registry).run(out)
+    before = snapshot(out)
+    pipeline = MappingPipeline(compose_config([*GEOMETRY, "volumetric.voxel_size=0.08"]), registry)
+    integrate, calls = pipeline.mapper.volume.integrate, []
+
+    def failing(frame):
+        calls.append(frame.index)
+        if len(calls) == 3:
+            raise ConfigError("dataset: frame 2 is unreadable")
+        return integrate(frame)
+
+    monkeypatch.setattr(pipeline.mapper.volume, "integrate", failing)
+    with pytest.raises(ConfigError, match="frame 2 is unreadable"):
+        pipeline.run(out, overwrite=True)
+    assert snapshot(out) == before
+    (partial,) = [p for p in tmp_path.iterdir() if p.name.startswith("out.partial-")]
+    record = marker(partial)
+    assert record["status"] == "failed" and record["frames_integrated"] == 2
+    assert record["reason"].startswith("ConfigError: dataset: frame 2 is unreadable; the map of the first 2 mapped frames is saved")
+    assert json.loads((partial / "state" / "state.json").read_text())["frames_integrated"] == 2
+    assert (partial / "mesh.ply").is_file()
+    with pytest.raises(ConfigError, match="holds the map of another run"):
+        MappingPipeline(compose_config(GEOMETRY), registry).run(out)
+
+
+def test_run_json_records_the_run_and_is_written_last(tmp_path):
+    out = tmp_path / "out"
+    assert omnimap("run", *GEOMETRY, f"output_dir={out}", cwd=tmp_path).returncode == 0
+    record = marker(out)
+    assert record["status"] == "finished" and record["frames_integrated"] == 6
+    assert record["omnimap_version"] == "0.1.0" and record["command"] == ["omnimap", "run", *GEOMETRY, f"output_dir={out}"]
+    assert record["started"] <= record["ended"]
+    products = [p for p in out.iterdir() if p.is_file() and p.name not in (MARKER, "omnimap.log")]
+    assert max(p.stat().st_mtime_ns for p in products) <= (out / MARKER).stat().st_mtime_ns
+
+
+def test_a_directory_of_other_files_is_never_used(tmp_path):
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "thesis.tex").write_text("precious")
+    for extra in ([], ["overwrite=true"]):
+        run = omnimap("run", *GEOMETRY, *extra, f"output_dir={tmp_path / 'out'}", cwd=tmp_path)
+        assert run.returncode == 1 and "holds files that are not an omnimap map (thesis.tex)" in run.stderr
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["thesis.tex"]
+
+
+def test_commands_reading_a_map_say_when_it_is_unfinished(compose_config, registry, tmp_path, caplog):
+    """Bug caught: `omnimap report` / `eval` / `query` taking a killed run's files for a finished map."""
+    finished, killed = tmp_path / "finished", tmp_path / "killed"
+    for directory in (finished, killed):
+        MappingPipeline(compose_config([*GEOMETRY, "segmenter=dataset_masks", "encoder=sbert"]), registry).run(directory)
+    record = marker(killed)
+    record.update(status="running", ended=None)
+    (killed / MARKER).write_text(json.dumps(record))
+    with caplog.at_level(logging.WARNING):
+        runs, skipped = find_runs([finished, killed])
+    assert [run.directory for run in runs] == [finished]
+    assert len(skipped) == 1 and "not a finished run (status running since" in skipped[0]
+    for command in (["eval", f"map={killed}"], ["query", f"map={killed}", "text=chair"]):
+        out = omnimap(*command, cwd=tmp_path)
+        assert out.returncode == 0, out.stderr[-2000:]
+        assert f"{killed} is not a finished map (status running since" in out.stderr
+    quiet = omnimap("query", f"map={finished}", "text=chair", cwd=tmp_path)
+    assert quiet.returncode == 0 and "not a finished map" not in quiet.stderr
+
+
+def test_omnimap_makes_openmp_wait_passively_unless_the_user_chose():
+    """Bug caught: torch's and Open3D's OpenMP pools spinning while they wait (the default), which
+    on a shared machine made a frame take 6x longer. libgomp reports its spin count when asked."""
+
+    def spin_count(env: dict) -> str:
+        code = "import omnimap_core, torch; torch.ones(100000).sum()"
+        run = subprocess.run([sys.executable, "-c", code], env={**env, "OMP_DISPLAY_ENV": "VERBOSE"},
+                             capture_output=True, text=True, timeout=120)
+        assert run.returncode == 0, run.stderr
+        (line,) = [line for line in run.stderr.splitlines() if "GOMP_SPINCOUNT" in line]
+        return line.split("=")[1].strip()
+
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")}
+    assert spin_count(env) == "'0'"
+    assert spin_count({**env, "OMP_WAIT_POLICY": "ACTIVE"}) != "'0'"
