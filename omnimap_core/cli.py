@@ -174,30 +174,54 @@ def eval_command(args: list[str]) -> int:
 def query_command(args: list[str]) -> int:
     from .query import build_encoder, label_points, load_instance_map, rank_by_text, write_labelled_points
 
-    try:
-        options = OmegaConf.from_dotlist(args)
-    except Exception as exc:
-        raise ConfigError(f"query: cannot parse {args} as key=value ({exc})") from exc
+    options = parse_options("query", args, literal=("text", "labels", "map", "out"))
     unknown = set(options) - {"map", "text", "top_k", "labels", "out"}
     if unknown:
         raise ConfigError(f"query: unknown option(s) {sorted(unknown)}; options: map, text, top_k, labels, out")
     if "map" not in options or ("text" in options) == ("labels" in options):
         raise ConfigError("query: give map=DIR and either text=\"...\" or labels=[a,b,...] out=FILE.ply")
-    warn_if_unfinished(str(options.map), "query")
-    instances = load_instance_map(str(options.map))
+    top_k = options.get("top_k")
+    if top_k is not None and (isinstance(top_k, bool) or not isinstance(top_k, int) or top_k < 1):
+        raise ConfigError(f"query: top_k must be a positive integer, got {top_k!r}")
+    if "text" in options and not options["text"].strip():
+        raise ConfigError('query: text= is empty; give the words to search for, e.g. text="red chair"')
+    labels = None
+    if "labels" in options:
+        labels = [label.strip() for label in options["labels"].strip().removeprefix("[").removesuffix("]").split(",")]
+        if not all(labels):
+            raise ConfigError(f"query: labels={options['labels']} has an empty label; give labels=[chair,table,...]")
+    warn_if_unfinished(options["map"], "query")
+    instances = load_instance_map(options["map"])
     encoder = build_encoder(instances)
     if "text" in options:
-        ranked = rank_by_text(instances, encoder.encode([str(options.text)])[0], options.get("top_k"))
-        print(json.dumps({"query": str(options.text), "instances": ranked}, indent=2))
+        ranked = rank_by_text(instances, encoder.encode([options["text"]])[0], options.get("top_k"))
+        print(json.dumps({"query": options["text"], "instances": ranked}, indent=2))
         return 0
-    labels = [str(label) for label in options.labels]
     if "out" not in options:
         raise ConfigError("query: labels=[...] needs out=FILE.ply")
     point_labels = label_points(instances, encoder.encode(labels))
-    path = write_labelled_points(options.out, instances, point_labels)
+    path = write_labelled_points(options["out"], instances, point_labels)
     counts = {label: int((point_labels == i).sum()) for i, label in enumerate(labels)}
     print(json.dumps({"out": str(path), "points": int(len(point_labels)), "labels": counts}, indent=2))
     return 0
+
+
+def parse_options(command: str, args: list[str], literal: tuple[str, ...]) -> dict:
+    """``key=value`` arguments: values of ``literal`` keys exactly as typed (text is never YAML:
+    ``text=on`` searches for "on", not True); the others typed as YAML scalars."""
+    options = {}
+    for arg in args:
+        key, equals, value = arg.partition("=")
+        if not equals or not key:
+            raise ConfigError(f"{command}: expected key=value, got {arg!r}")
+        if key in literal:
+            options[key] = value
+            continue
+        try:
+            options[key] = yaml.safe_load(value) if value else None
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"{command}: cannot read {arg!r} ({exc})") from None
+    return options
 
 
 def render_command(args: list[str]) -> int:

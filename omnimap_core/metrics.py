@@ -16,7 +16,6 @@ density of G does not bias them.
 from __future__ import annotations
 
 import numpy as np
-import open3d as o3d
 import trimesh
 
 
@@ -30,6 +29,8 @@ def evaluate_mesh(mesh: trimesh.Trimesh, gt, eval_config) -> dict:
 
 def distances_to_surface(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """float64 [N] exact distance from each point to the triangle mesh (vertices, faces)."""
+    import open3d as o3d  # only where a mesh is evaluated: the torch_tsdf backend maps without Open3D
+
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(
         o3d.core.Tensor(np.ascontiguousarray(vertices, np.float32)),
@@ -40,6 +41,8 @@ def distances_to_surface(points: np.ndarray, vertices: np.ndarray, faces: np.nda
 
 def distances_to_points(points: np.ndarray, targets: np.ndarray) -> np.ndarray:
     """float64 [N] distance from each point to its nearest target point."""
+    import open3d as o3d
+
     source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
     target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(targets, np.float64)))
     return np.asarray(source.compute_point_cloud_distance(target), np.float64)

@@ -107,6 +107,7 @@ class MappingPipeline:
         self.dataset: DatasetSource = self.registry.build("dataset", cfg.dataset)
         self.dataset_stage = f"dataset:{cfg.dataset.name}"
         self.mapper = Mapper(cfg, self.registry, self.dataset.class_names)
+        self.saves: list[dict] = []  # frames, seconds and MB of each state save
 
     def run(self, output_dir: str | Path, overwrite: bool = False, resume: bool = False) -> RunResult:
         """Map the dataset into ``output_dir``; ``run.json`` there says how the run ended.
@@ -149,14 +150,20 @@ class MappingPipeline:
                 else:
                     mapper.integrate(frame, self.dataset_stage)
                     if every and mapper.frames_integrated % every == 0:
-                        with mapper.timer.run_once("checkpoints"):
-                            mapper.save(work_dir)
+                        self.save_state(work_dir)
                 bar.update(1)
         with progress(self.cfg, "final refinement"):
             mapper.finish()
         self.mapping_seconds = time.perf_counter() - start
         log.info("mapped %d frames in %.1f s (%.2f frames/s)", mapper.frames_integrated, self.mapping_seconds,
                  mapper.frames_integrated / max(self.mapping_seconds, 1e-9))
+
+    def save_state(self, work_dir: Path) -> None:
+        """Save the mapper's state (a checkpoint, or the final state), recording its cost."""
+        start = time.perf_counter()
+        path = self.mapper.save(work_dir)
+        self.saves.append({"frames": self.mapper.frames_integrated, "seconds": time.perf_counter() - start,
+                           "mb": sum(p.stat().st_size for p in path.iterdir()) / 2**20})
 
     def save_partial(self, work_dir: Path, marker: RunMarker, exc: BaseException, kept: Path | None) -> None:
         """On an error or Ctrl-C: the map so far (state, to resume, and the quick products) and the marker."""
@@ -178,7 +185,7 @@ class MappingPipeline:
     def write_outputs(self, work_dir: Path) -> RunResult:
         """The final state, the map's files, metrics.json and timings.json (written in that order)."""
         mapper, timer = self.mapper, self.mapper.timer
-        mapper.save(work_dir)
+        self.save_state(work_dir)
         with progress(self.cfg, "writing the map"):
             products = mapper.write_products(work_dir)
         metrics = {"dataset": self.plugins_name("dataset"), "frames": mapper.frames_integrated, "mesh": None}
@@ -191,6 +198,7 @@ class MappingPipeline:
         timings = timer.summary(mapper.frames_integrated, self.mapping_seconds)
         timings["memory"] = mapper.volume.memory_stats()
         timings["peak_memory"] = peak_memory()
+        timings["state_saves"] = self.saves  # the checkpoints, then the final state
         if mapper.fusion is not None:
             counts = mapper.masks_per_semantic_frame
             timings["semantic_frames"] = {"frames": len(counts), "masks_mean": float(np.mean(counts)) if counts else 0.0,

@@ -10,6 +10,7 @@ config: only registered names can be selected.
 from __future__ import annotations
 
 import dataclasses
+import importlib.metadata
 import logging
 from dataclasses import dataclass
 from typing import Any, Callable
@@ -100,25 +101,38 @@ class PluginRegistry:
     def __init__(self, extra_plugins: tuple = (), load_entry_points: bool = True):
         self._pm = pluggy.PluginManager(hookspecs.PROJECT)
         self._pm.add_hookspecs(hookspecs)
+        #: id(plugin module) -> "distribution version"
+        self._dist_names: dict[int, str] = {}
+        #: entry point name -> why its module could not be imported (a missing optional dependency)
+        self.unavailable: dict[str, str] = {}
         if load_entry_points:
-            try:
-                self._pm.load_setuptools_entrypoints(ENTRY_POINT_GROUP)
-            except Exception as exc:  # an entry point whose module fails to import
-                raise PluginError(f"loading entry points of group '{ENTRY_POINT_GROUP}': {exc}") from exc
+            self._load_entry_points()
         for plugin in extra_plugins:
             self._pm.register(plugin)
         self._pm.check_pending()
         self._plugins: dict[str, dict[str, RegisteredPlugin]] = {key: {} for key in STAGES}
         self._collect()
 
-    def _distributions(self) -> dict[int, str]:
-        return {
-            id(plugin): f"{dist.project_name} {dist.version}"
-            for plugin, dist in self._pm.list_plugin_distinfo()
-        }
+    def _load_entry_points(self) -> None:
+        """Import every module of the ``omnimap`` entry-point group. A module that fails to import
+        (e.g. Open3D not installed) leaves only its own plugins out, with the reason kept in
+        :attr:`unavailable`, so that the others still work."""
+        for dist in importlib.metadata.distributions():
+            for entry_point in dist.entry_points:
+                if entry_point.group != ENTRY_POINT_GROUP or self._pm.get_plugin(entry_point.name):
+                    continue
+                where = f"{dist.metadata['Name']} {dist.version}"
+                try:
+                    module = entry_point.load()
+                except Exception as exc:
+                    self.unavailable[entry_point.name] = f"{entry_point.value} ({where}) cannot be imported: {type(exc).__name__}: {exc}"
+                    log.debug("plugins: %s", self.unavailable[entry_point.name])
+                    continue
+                self._pm.register(module, name=entry_point.name)
+                self._dist_names[id(module)] = where
 
     def _collect(self) -> None:
-        dists = self._distributions()
+        dists = self._dist_names
         for stage in STAGES.values():
             hook = getattr(self._pm.hook, stage.hook)
             for impl in hook.get_hookimpls():
@@ -158,8 +172,9 @@ class PluginRegistry:
         found = self._plugins[stage].get(name)
         if found is None:
             names = sorted(self._plugins[stage]) + ([DISABLED] if STAGES[stage].optional else [])
+            broken = "".join(f"; not importable: {why}" for why in self.unavailable.values())
             raise PluginError(
-                f"{stage}: unknown plugin '{name}'. Available: {', '.join(names) or '(none installed)'}"
+                f"{stage}: unknown plugin '{name}'. Available: {', '.join(names) or '(none installed)'}{broken}"
             )
         return found
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -128,7 +129,7 @@ def read_component(state_dir: Path, name: str) -> Arrays:
             return {key: data[key] for key in data.files}
     except FileNotFoundError:
         raise StateError(f"{path}: missing from the saved state") from None
-    except (OSError, ValueError, EOFError) as exc:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
         raise StateError(f"{path}: not a readable state file ({exc})") from None
 
 

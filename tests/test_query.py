@@ -91,3 +91,21 @@ def test_query_errors(tmp_path):
     with pytest.raises(OmniMapError, match="not a readable .npz"):
         (tmp_path / "instances.npz").write_text("garbage")
         load_instance_map(tmp_path)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("typed", ["on", "0123", "red: chair", "null", "[chair]"])
+def test_query_text_is_taken_literally(semantic_map, tmp_path, typed):
+    """Bug caught: the query text parsed as YAML (text=on searched for "True", text=0123 for "83")."""
+    out, _ = semantic_map
+    result = query(f"map={out}", f"text={typed}", "top_k=1", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert json.loads(result.stdout)["query"] == typed
+
+
+def test_empty_or_malformed_query_arguments_are_errors(tmp_path):
+    assert "text= is empty" in query(f"map={tmp_path}", "text=", cwd=tmp_path).stderr
+    assert "text= is empty" in query(f"map={tmp_path}", "text=  ", cwd=tmp_path).stderr
+    assert "has an empty label" in query(f"map={tmp_path}", "labels=[chair,,table]", "out=x.ply", cwd=tmp_path).stderr
+    assert "top_k must be a positive integer, got 'two'" in query(f"map={tmp_path}", "text=chair", "top_k=two", cwd=tmp_path).stderr
+    assert "expected key=value, got 'chair'" in query(f"map={tmp_path}", "chair", cwd=tmp_path).stderr

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from dataclasses import dataclass, field
 from typing import List
 
@@ -173,9 +174,13 @@ class IncrementalGaussians(GaussianOptimizer):
             self._iterate([view, *self._random_keyframes(self.config.window_size, exclude=frame.index)])
 
     def finish(self) -> None:
-        """Final refinement: ``post_iters`` iterations, each on ``post_views`` random keyframes."""
-        for _ in range(self.config.post_iters):
+        """Final refinement: ``post_iters`` iterations, each on ``post_views`` random keyframes
+        (progress logged every tenth of them: minutes on a CPU)."""
+        total, start = self.config.post_iters, time.perf_counter()
+        for done in range(1, total + 1):
             self._iterate(self._random_keyframes(self.config.post_views, exclude=None))
+            if done % max(total // 10, 1) == 0 or done == total:
+                log.info("refinement: %d / %d iterations (%.0f s)", done, total, time.perf_counter() - start)
 
     def gaussians(self) -> Gaussians:
         return self._as_gaussians({k: v.detach() for k, v in self.params.items()})

@@ -29,6 +29,7 @@ from torch.utils.dlpack import from_dlpack
 
 from omnimap_core.hookspecs import hookimpl
 from omnimap_core.interfaces import Frame, VolumetricBackend, VoxelUpdate, VoxelValues
+from omnimap_core.keytable import pack_keys
 from omnimap_core.registry import PluginSpec
 
 ATTRIBUTES = ("tsdf", "weight", "color")
@@ -161,10 +162,11 @@ class Open3DTSDF(VolumetricBackend):
         }
 
     def state_dict(self) -> dict[str, np.ndarray]:
-        """The active blocks in buffer order with their attributes (the hashmap's layout is Open3D's
-        own; the values per voxel key are what a restored grid reproduces)."""
+        """The active blocks in key order with their attributes. The hashmap's buffer order is
+        Open3D's own (it differs between two runs of the same frames); key order is canonical."""
         buf, keys = self._active()
-        buf, order = torch.sort(buf)
+        order = torch.argsort(pack_keys(keys.long()))
+        buf = buf[order]
         state = {"block_keys": keys[order].numpy().astype(np.int64), "capacity_blocks": np.array(int(self.grid.hashmap().capacity())),
                  "voxel_size": np.array(self.voxel_size), "block_resolution": np.array(self.block_resolution)}
         for name in ATTRIBUTES:

@@ -1,0 +1,239 @@
+"""The map as one object: a Mapper driven from a Python loop, saved, loaded and resumed, equals
+one uninterrupted run; a run killed with SIGKILL after a checkpoint resumes to the same map.
+
+Every run here maps all three components (TSDF, instance map, Gaussian field with the blur /
+exposure camera model) of 10 frames with one thread, so that "the same map" can be asserted as
+identical arrays: the TSDF, the voxels' instance counts, the codebook, the Gaussians and their
+Adam moments, the camera-model parameters.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import trimesh
+
+from omnimap_core.mapper import Mapper
+from omnimap_core.pipeline import MappingPipeline
+from omnimap_core.state import PREVIOUS_DIR, STATE_DIR, StateError, find_state
+
+from .test_cli import omnimap
+
+FRAMES = 10
+MAP = ["experiment=tiny", f"dataset.num_frames={FRAMES}", "segmenter=dataset_masks", "encoder=sbert", "fusion.instance_skip=2",
+       "gaussians=incremental", "gaussians.rasterizer=cpu_kernel", "gaussians.warmup_iters=20", "gaussians.window_size=1",
+       "gaussians.post_iters=10", "camera=blur_exposure", "mapping.num_threads=1", "mapping.render_mesh_voxel_size=0.03",
+       "eval.enabled=false"]
+
+
+def saved_arrays(directory) -> dict[str, dict[str, np.ndarray]]:
+    """Every saved state array by component, except the per-stage wall-clock times."""
+    state = find_state(directory)
+    out = {}
+    for path in sorted(state.glob("*.npz")):
+        with np.load(path, allow_pickle=False) as data:
+            out[path.stem] = {k: data[k] for k in data.files if not (path.stem == "mapper" and k == "timer")}
+    return out
+
+
+def assert_same_map(a, b) -> None:
+    arrays_a, arrays_b = saved_arrays(a), saved_arrays(b)
+    assert sorted(arrays_a) == sorted(arrays_b) == ["camera", "gaussians", "instances", "mapper", "volume"]
+    for component in arrays_a:
+        assert sorted(arrays_a[component]) == sorted(arrays_b[component]), component
+        for name in arrays_a[component]:
+            np.testing.assert_array_equal(arrays_a[component][name], arrays_b[component][name], err_msg=f"{component}.{name}")
+    for product in ("gaussians.ply", "instances.npz", "codebook.npz", "cameras.json", "camera_model.json"):
+        assert (a / product).read_bytes() == (b / product).read_bytes(), product
+    for mesh in ("mesh.ply", "mesh_tsdf.ply"):  # Open3D orders a mesh's vertices by its hashmap's buffers: compare geometry
+        assert canonical_mesh(a / mesh) == canonical_mesh(b / mesh), mesh
+
+
+def canonical_mesh(path) -> tuple[bytes, bytes]:
+    """A mesh's vertices (with colours) and triangles, independent of vertex order."""
+    mesh = trimesh.load(path, process=False, force="mesh")
+    vertices = np.concatenate([mesh.vertices, mesh.visual.vertex_colors], axis=1)
+    order = np.lexsort(vertices.T[::-1])
+    rank = np.empty(len(order), np.int64)
+    rank[order] = np.arange(len(order))
+    faces = np.sort(rank[mesh.faces], axis=1)
+    return vertices[order].tobytes(), faces[np.lexsort(faces.T[::-1])].tobytes()
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(registry, tmp_path_factory):
+    """``omnimap run`` of the whole stream, as the reference."""
+    from hydra import compose, initialize_config_module
+
+    with initialize_config_module(config_module="omnimap_configs", version_base="1.3"):
+        cfg = compose(config_name="config", overrides=MAP)
+    out = tmp_path_factory.mktemp("uninterrupted") / "map"
+    MappingPipeline(cfg, registry).run(out)
+    return cfg, out
+
+
+def test_a_mapper_driven_from_a_python_loop_equals_omnimap_run(uninterrupted, registry, tmp_path):
+    """Bug caught: the run loop doing something the public Mapper does not (a stage skipped, a
+    frame counted twice), so that a user's own loop builds another map."""
+    cfg, reference = uninterrupted
+    pipeline = MappingPipeline(cfg, registry)  # for its dataset only
+    mapper = Mapper(cfg, registry, pipeline.dataset.class_names)
+    for frame in pipeline.dataset:
+        mapper.integrate(frame)
+    mapper.finish()
+    mapper.save(tmp_path)
+    mapper.write_products(tmp_path)
+    assert mapper.state.frames_integrated == FRAMES and mapper.state.finished
+    assert_same_map(tmp_path, reference)
+
+
+def test_load_and_more_frames_equals_one_longer_run(uninterrupted, registry, tmp_path):
+    """Bug caught: a piece of state not saved or not restored (Adam moments, the keyframe
+    selector's registered voxels, the random generator choosing keyframe windows, the camera
+    model's parameters or their optimiser): the continued map then drifts from the reference."""
+    cfg, reference = uninterrupted
+    dataset = MappingPipeline(cfg, registry).dataset
+    frames = iter(dataset)
+    first = Mapper(cfg, registry, dataset.class_names)
+    for _ in range(4):
+        first.integrate(next(frames))
+    first.save(tmp_path)
+    del first
+    mapper = Mapper.load(tmp_path, registry)
+    assert mapper.state.frames_integrated == 4 and len(mapper.state.cameras) == 4
+    for frame in frames:
+        mapper.integrate(frame)
+    mapper.finish()
+    mapper.save(tmp_path)
+    mapper.write_products(tmp_path)
+    assert_same_map(tmp_path, reference)
+
+
+def test_a_run_killed_after_a_checkpoint_resumes_to_the_same_map(uninterrupted, tmp_path):
+    """Bug caught: resume re-integrating frames the checkpoint already holds (or skipping ones it
+    does not), or a checkpoint taken in the middle of a frame. The run is killed with SIGKILL
+    right after its 2nd checkpoint (every 3 frames), then `omnimap run resume=DIR` finishes it."""
+    _, reference = uninterrupted
+    out = tmp_path / "map"
+    command = [sys.executable, "-m", "omnimap_core.cli", "run", *MAP, "mapping.checkpoint_every=3", f"output_dir={out}"]
+    process = subprocess.Popen(command, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 300
+    try:
+        while time.monotonic() < deadline and process.poll() is None:
+            try:
+                saved = json.loads((out / STATE_DIR / "state.json").read_text())["frames_integrated"]
+            except (OSError, ValueError):
+                saved = 0
+            if saved >= 6:
+                os.kill(process.pid, signal.SIGKILL)
+                break
+            time.sleep(0.02)
+    finally:
+        process.kill()
+        process.wait()
+    record = json.loads((out / "run.json").read_text())
+    assert record["status"] == "running", "the run ended before it could be killed"
+    assert json.loads((out / STATE_DIR / "state.json").read_text())["frames_integrated"] in (6, 9)
+    resumed = omnimap("run", f"resume={out}", cwd=tmp_path)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert "6 mapped frames (stream position 6) restored from" in resumed.stdout + resumed.stderr
+    record = json.loads((out / "run.json").read_text())
+    assert record["status"] == "finished" and record["frames_integrated"] == FRAMES
+    assert_same_map(out, reference)
+
+
+def test_a_save_killed_midway_leaves_the_previous_state_loadable(uninterrupted, registry, tmp_path, monkeypatch):
+    """Bug caught: a checkpoint written in place, so that a process killed while writing it
+    leaves a state that mixes two checkpoints (or a half-written file) for resume to load."""
+    cfg, _ = uninterrupted
+    dataset = MappingPipeline(cfg, registry).dataset
+    frames = iter(dataset)
+    mapper = Mapper(cfg, registry, dataset.class_names)
+    for _ in range(3):
+        mapper.integrate(next(frames))
+    mapper.save(tmp_path)
+    before = saved_arrays(tmp_path)
+    mapper.integrate(next(frames))
+    import omnimap_core.state as state
+
+    written = []
+
+    def dies_after_two(path, arrays):
+        if len(written) == 2:
+            raise KeyboardInterrupt  # the process stops in the middle of the checkpoint
+        written.append(path)
+        return real_write(path, arrays)
+
+    real_write = state.write_npz
+    monkeypatch.setattr(state, "write_npz", dies_after_two)
+    with pytest.raises(KeyboardInterrupt):
+        mapper.save(tmp_path)
+    assert len(written) == 2 and not any(p.name.startswith("state.writing") for p in tmp_path.iterdir())
+    assert Mapper.load(tmp_path, registry).state.frames_integrated == 3
+    after = saved_arrays(tmp_path)
+    assert all(np.array_equal(before[c][k], after[c][k]) for c in before for k in before[c])
+    # killed between the two renames of a save: state/ is gone, state.previous/ is whole
+    (tmp_path / STATE_DIR).rename(tmp_path / PREVIOUS_DIR)
+    assert find_state(tmp_path) == tmp_path / PREVIOUS_DIR
+    assert Mapper.load(tmp_path, registry).state.frames_integrated == 3
+
+
+def test_a_state_of_another_version_or_configuration_is_refused(uninterrupted, registry, tmp_path, compose_config):
+    cfg, reference = uninterrupted
+    other = compose_config([*MAP, "volumetric.voxel_size=0.05"])
+    with pytest.raises(StateError, match=r"another configuration: volumetric.voxel_size: saved 0.03, now 0.05"):
+        Mapper(other, registry, MappingPipeline(other, registry).dataset.class_names).restore(reference)
+    copy = tmp_path / "copy"
+    (copy / STATE_DIR).mkdir(parents=True)
+    for path in (reference / STATE_DIR).iterdir():
+        (copy / STATE_DIR / path.name).write_bytes(path.read_bytes())
+    meta = json.loads((copy / STATE_DIR / "state.json").read_text())
+    (copy / STATE_DIR / "state.json").write_text(json.dumps({**meta, "version": 99}))
+    with pytest.raises(StateError, match="state format version 99; this omnimap .* reads version 1 only"):
+        Mapper.load(copy, registry)
+    (copy / STATE_DIR / "state.json").write_text(json.dumps(meta))
+    (copy / STATE_DIR / "volume.npz").write_bytes(b"PK\x03\x04 not a zip")
+    with pytest.raises(StateError, match=r"volume.npz: not a readable state file"):
+        Mapper.load(copy, registry)
+    with pytest.raises(StateError, match="no saved map state"):
+        Mapper.load(tmp_path, registry)
+
+
+BLOCK_OPEN3D = """
+import importlib.abc, sys
+class NoOpen3D(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path, target=None):
+        if name == "open3d" or name.startswith("open3d."):
+            raise ModuleNotFoundError("No module named 'open3d' (blocked by the test)")
+sys.meta_path.insert(0, NoOpen3D())
+from omnimap_core.cli import main
+code = main(sys.argv[1:])
+assert "open3d" not in sys.modules
+sys.exit(code)
+"""
+
+
+def test_torch_tsdf_maps_without_open3d(tmp_path, tiny_frames):
+    """Bug caught: a module-level `import open3d` anywhere on the torch_tsdf path (the registry's
+    plugin loading, metrics, the pipeline), so that the Open3D-free backend still needs Open3D."""
+    from .test_datasets import write_sevenscenes
+
+    root = write_sevenscenes(tmp_path / "seq", tiny_frames[1][:6])
+    args = ["run", "dataset=sevenscenes", f"dataset.root={root}", "dataset.color_intrinsics=null", "volumetric=torch_tsdf",
+            "gaussians=none", "segmenter=none", "encoder=none", "mapping.progress_bar=false", f"output_dir={tmp_path / 'map'}"]
+    run = subprocess.run([sys.executable, "-c", BLOCK_OPEN3D, *args], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert json.loads((tmp_path / "map" / "run.json").read_text())["status"] == "finished"
+    assert len(trimesh.load(tmp_path / "map" / "mesh.ply", force="mesh").faces) > 100
+    refused = subprocess.run([sys.executable, "-c", BLOCK_OPEN3D, *args[:4], f"output_dir={tmp_path / 'other'}"], cwd=tmp_path,
+                             capture_output=True, text=True, timeout=300)
+    said = refused.stdout + refused.stderr
+    assert refused.returncode == 1 and "unknown plugin 'open3d_tsdf'" in said
+    assert "omnimap_plugins.volumetric.open3d_tsdf (omnimap 0.1.0) cannot be imported: ModuleNotFoundError" in said
