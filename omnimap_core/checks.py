@@ -83,3 +83,11 @@ def rigid_transform_problem(T: np.ndarray, tol: float = 1e-4) -> str | None:
     if np.linalg.det(R) < 0:
         return "rotation block is a reflection (det < 0)"
     return None
+
+
+def check_positive(config, section: str, names: Sequence[str]) -> None:
+    """ValueError naming ``section.name`` for each of the config's ``names`` that is not a finite number > 0."""
+    for name in names:
+        value = getattr(config, name)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value <= 0:
+            raise ValueError(f"{section}.{name}: must be a number > 0, got {value!r}")

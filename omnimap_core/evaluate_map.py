@@ -116,9 +116,26 @@ def f_score_thresholds(eval_cfg: DictConfig) -> list[float]:
     return [float(t) for t in thresholds]
 
 
+def read_mesh(path: Path) -> trimesh.Trimesh:
+    """The triangle mesh in ``path``; OmniMapError naming the file where it is missing or corrupt."""
+    path = Path(path)
+    if not path.is_file():
+        raise OmniMapError(f"{path} is missing")
+    try:
+        mesh = trimesh.load(path, process=False, force="mesh")
+        vertices, faces = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
+    except Exception as exc:  # trimesh's parsers raise many types on corrupt files
+        raise OmniMapError(f"{path}: not a readable mesh ({type(exc).__name__}: {exc})") from None
+    if vertices.ndim != 2 or vertices.shape[1] != 3 or not np.isfinite(vertices).all():
+        raise OmniMapError(f"{path}: vertices must be finite [N, 3], got shape {vertices.shape}")
+    if faces.size and (faces.ndim != 2 or faces.shape[1] != 3 or faces.min() < 0 or faces.max() >= len(vertices)):
+        raise OmniMapError(f"{path}: triangles must index its {len(vertices)} vertices")
+    return mesh
+
+
 def mesh_quality(path: Path, gt: SceneGroundTruth, eval_cfg: DictConfig) -> dict:
     """Mesh metrics at the first threshold; with several, each threshold's ratios in ``at_thresholds``."""
-    mesh = trimesh.load(path, process=False, force="mesh")
+    mesh = read_mesh(path)
     results = []
     for threshold in f_score_thresholds(eval_cfg):
         at = eval_cfg.copy()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 from pathlib import Path
@@ -49,8 +50,27 @@ def read_json(path: Path):
         raise OmniMapError(f"{path}: not a readable JSON file ({exc})") from None
 
 
+def strict_json(value):
+    """``value`` with every non-finite float replaced by null (strict JSON readers reject NaN and
+    Infinity); in a dict, ``<key>_reason`` then says what the value was."""
+    if isinstance(value, dict):
+        out = {}
+        for key, item in value.items():
+            if isinstance(item, float) and not math.isfinite(item):
+                out[key] = None
+                out.setdefault(f"{key}_reason", f"not a finite number ({item}): nothing to compute it from")
+            else:
+                out[key] = strict_json(item)
+        return out
+    if isinstance(value, (list, tuple)):
+        return [strict_json(item) for item in value]
+    return None if isinstance(value, float) and not math.isfinite(value) else value
+
+
 def write_json(path: Path, data) -> Path:
-    return atomic_write(path, lambda tmp: tmp.write_text(json.dumps(data, indent=2, allow_nan=True) + "\n"))
+    """Strict JSON (:func:`strict_json`), indented, written atomically."""
+    text = json.dumps(strict_json(data), indent=2, allow_nan=False) + "\n"
+    return atomic_write(path, lambda tmp: tmp.write_text(text))
 
 
 def write_text(path: Path, text: str) -> Path:

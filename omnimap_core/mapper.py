@@ -31,7 +31,7 @@ import torch
 import trimesh
 from omegaconf import DictConfig, OmegaConf
 
-from . import OPENMP_LOADED_BEFORE
+from . import OPENMP_LOADED_BEFORE, OPENMP_WAIT_POLICY
 from .config import validate
 from .errors import ConfigError
 from .gaussians.labels import gaussian_instance_labels
@@ -145,9 +145,10 @@ class Mapper:
                 raise ConfigError(f"mapping.{key}: must be >= 0 (0 = off), got {m[key]}")
         if m.num_threads < 1:
             raise ConfigError(f"mapping.num_threads: must be >= 1, got {m.num_threads}")
-        if OPENMP_LOADED_BEFORE:
-            log.info("OpenMP: %s was imported before omnimap, so its threads keep their default (spinning) wait policy; "
-                     "set OMP_WAIT_POLICY=PASSIVE in the environment on a shared machine", ", ".join(OPENMP_LOADED_BEFORE))
+        if OPENMP_WAIT_POLICY:
+            log.info("OpenMP: other processes keep the cores busy: threads wait passively (OMP_WAIT_POLICY=%s)%s",
+                     OPENMP_WAIT_POLICY, f", except those of {', '.join(OPENMP_LOADED_BEFORE)}, imported before omnimap"
+                     if OPENMP_LOADED_BEFORE else "")
         torch.set_num_threads(int(m.num_threads))
         try:
             retain_freed_memory(int(m.retain_freed_memory_mb))
@@ -390,7 +391,7 @@ class Mapper:
             if self.gaussians is not None:
                 self.camera.load_state_dict(read_component(state_dir, "camera"))  # before the optimiser that trains it
                 self.gaussians.load_state_dict(read_component(state_dir, "gaussians"))
-        except (KeyError, ValueError, TypeError, RuntimeError) as exc:
+        except (KeyError, IndexError, ValueError, TypeError, RuntimeError) as exc:
             raise StateError(f"{state_dir}: cannot restore the saved state ({type(exc).__name__}: {exc})") from None
         self.cameras = {int(i): RenderCamera.from_numpy(K, T, int(w), int(h)) for i, K, T, (w, h) in
                         zip(mapper["camera_frames"], mapper["camera_K"], mapper["camera_T_world_cam"], mapper["camera_size"])}

@@ -11,12 +11,22 @@ from .errors import DatasetError
 from .geometry import quaternion_to_matrix
 
 
+def read_text(path: Path) -> str:
+    """A text file's contents; DatasetError naming the file where it is not readable text."""
+    try:
+        return Path(path).read_text()
+    except UnicodeDecodeError as exc:
+        raise DatasetError(f"{path}: not a text file ({exc.reason} at byte {exc.start})") from None
+    except OSError as exc:
+        raise DatasetError(f"{path}: cannot be read ({exc.strerror})") from None
+
+
 def read_matrix(path: Path, rows: int, cols: int) -> np.ndarray:
     """A whitespace-separated rows x cols float64 matrix from a text file."""
     if not path.is_file():
         raise DatasetError(f"missing file: {path}")
     try:
-        values = np.array(path.read_text().split(), dtype=np.float64)
+        values = np.array(read_text(path).split(), dtype=np.float64)
     except ValueError as exc:
         raise DatasetError(f"{path}: not a numeric matrix ({exc})") from exc
     if values.size != rows * cols:
@@ -36,7 +46,7 @@ def read_timestamped(path: Path, columns: int) -> list[tuple[float, list[str]]]:
     if not path.is_file():
         raise DatasetError(f"tum: missing file {path}")
     rows = []
-    for line_number, line in enumerate(path.read_text().splitlines(), start=1):
+    for line_number, line in enumerate(read_text(path).splitlines(), start=1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
@@ -56,7 +66,7 @@ def read_pose_lines(path: Path) -> list[tuple[int, np.ndarray]]:
     if not path.is_file():
         raise DatasetError(f"missing pose file {path}")
     poses = []
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
+    for number, line in enumerate(read_text(path).splitlines(), start=1):
         if not line.strip() or line.lstrip().startswith("#"):
             continue
         try:

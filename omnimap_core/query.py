@@ -39,32 +39,61 @@ def _load_npz(path: Path, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
             if missing:
                 raise OmniMapError(f"{path}: missing arrays {missing}")
             return {k: data[k] for k in keys}
-    except (OSError, ValueError) as exc:
-        raise OmniMapError(f"{path}: not a readable .npz ({exc})") from exc
+    except OmniMapError:
+        raise
+    except Exception as exc:  # zipfile, zlib and numpy's format parser each raise their own types
+        raise OmniMapError(f"{path}: not a readable .npz ({type(exc).__name__}: {exc})") from None
+
+
+def _check(condition: bool, path: Path, problem: str) -> None:
+    if not condition:
+        raise OmniMapError(f"{path}: {problem}")
 
 
 def load_instance_map(directory: str | Path) -> InstanceMap:
     directory = Path(directory)
     if not directory.is_dir():
         raise OmniMapError(f"map: {directory} is not a directory")
-    voxels = _load_npz(directory / "instances.npz", ("voxel_centers", "slot_ids", "slot_counts", "exported_instance_ids"))
-    book = _load_npz(directory / "codebook.npz", ("instance_ids", "embeddings", "captions"))
+    voxels_path, book_path = directory / "instances.npz", directory / "codebook.npz"
+    voxels = _load_npz(voxels_path, ("voxel_centers", "slot_ids", "slot_counts", "exported_instance_ids"))
+    book = _load_npz(book_path, ("instance_ids", "embeddings", "captions"))
+    centers, slot_ids, slot_counts, exported = (voxels[k] for k in ("voxel_centers", "slot_ids", "slot_counts", "exported_instance_ids"))
+    _check(centers.ndim == 2 and centers.shape[1] == 3 and centers.dtype.kind == "f" and np.isfinite(centers).all(),
+           voxels_path, f"voxel_centers must be finite float [M, 3], got {centers.dtype} {centers.shape}")
+    _check(slot_ids.shape == slot_counts.shape and slot_ids.ndim == 2 and len(slot_ids) == len(centers) and slot_ids.shape[1] > 0
+           and slot_ids.dtype.kind in "iu" and slot_counts.dtype.kind in "iu",
+           voxels_path, f"slot_ids / slot_counts must be integer [M={len(centers)}, S], got {slot_ids.shape}, {slot_counts.shape}")
+    _check(exported.ndim == 1 and exported.dtype.kind in "iu", voxels_path, "exported_instance_ids must be a 1-D integer array")
+    ids, embeddings, captions = book["instance_ids"], book["embeddings"], book["captions"]
+    _check(ids.ndim == 1 and ids.dtype.kind in "iu" and embeddings.ndim == 2 and len(embeddings) == len(ids) == len(captions)
+           and embeddings.dtype.kind == "f" and captions.dtype.kind == "U", book_path,
+           f"need instance_ids [G], embeddings float [G, D], captions str [G]; got {ids.shape}, {embeddings.shape}, {captions.shape}")
+    row = {int(i): r for r, i in enumerate(ids)}
+    unknown = [int(i) for i in exported if int(i) not in row]
+    _check(not unknown, voxels_path, f"exported instances {unknown[:5]} are not in {book_path.name}")
+    rows = [row[int(i)] for i in exported]
+    try:
+        caption_counts = [json.loads(str(captions[r])) for r in rows]
+    except json.JSONDecodeError as exc:
+        raise OmniMapError(f"{book_path}: captions must be JSON objects ({exc})") from None
+    _check(all(isinstance(c, dict) for c in caption_counts), book_path, "captions must be JSON objects (caption -> count)")
     config_path = directory / "config.yaml"
     if not config_path.is_file():
         raise OmniMapError(f"{config_path} is missing")
-    encoder_config = OmegaConf.to_container(OmegaConf.load(config_path).get("encoder"))
-    best = np.argmax(voxels["slot_counts"], axis=1)
-    voxel_ids = np.take_along_axis(voxels["slot_ids"], best[:, None], axis=1)[:, 0]
-    voxel_ids = np.where(np.take_along_axis(voxels["slot_counts"], best[:, None], axis=1)[:, 0] > 0, voxel_ids, -1)
-    exported = voxels["exported_instance_ids"]
-    row = {int(i): r for r, i in enumerate(book["instance_ids"])}
-    rows = [row[int(i)] for i in exported]
+    try:
+        encoder_config = OmegaConf.to_container(OmegaConf.load(config_path).get("encoder"))
+    except Exception as exc:  # YAML and OmegaConf errors
+        raise OmniMapError(f"{config_path}: not a readable run config ({type(exc).__name__}: {exc})") from None
+    _check(isinstance(encoder_config, dict), config_path, "has no 'encoder' section")
+    best = np.argmax(slot_counts, axis=1)
+    voxel_ids = np.take_along_axis(slot_ids, best[:, None], axis=1)[:, 0]
+    voxel_ids = np.where(np.take_along_axis(slot_counts, best[:, None], axis=1)[:, 0] > 0, voxel_ids, -1)
     return InstanceMap(
-        centers=voxels["voxel_centers"],
+        centers=centers.astype(np.float64),
         voxel_ids=np.where(np.isin(voxel_ids, exported), voxel_ids, -1),
         instance_ids=exported,
-        embeddings=book["embeddings"][rows],
-        captions=[json.loads(book["captions"][r]) for r in rows],
+        embeddings=embeddings[rows],
+        captions=caption_counts,
         encoder_config=encoder_config,
     )
 

@@ -215,4 +215,7 @@ class PluginRegistry:
             return None
         plugin = self.get(stage, name)
         log.info("%s: %s (%s)", stage, name, plugin.distribution)
-        return plugin.spec.factory(config)
+        try:
+            return plugin.spec.factory(config)
+        except ValueError as exc:  # the plugins' convention for a parameter out of range
+            raise ConfigError(f"{stage} '{name}': {exc}") from None

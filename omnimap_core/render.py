@@ -23,7 +23,7 @@ from .gaussians.rasterizers import AUTO, build_rasterizer
 from .geometry import resize_intrinsics
 from .interfaces.rasterizer import Gaussians, RenderCamera, RenderOutput
 from .io import atomic_write, read_json
-from .posefiles import check_pose, read_matrix, read_pose_lines, read_timestamped, tum_pose  # the dataset sources' own parsers
+from .posefiles import check_pose, read_matrix, read_pose_lines, read_text, read_timestamped, tum_pose  # the dataset sources' own parsers
 from .registry import PluginRegistry
 from .rundir import publish, staging_dir, warn_if_unfinished
 
@@ -56,7 +56,7 @@ def read_poses(path: str | Path) -> list[tuple[str, np.ndarray]]:
     if not path.is_file():
         raise ConfigError(f"poses: {path} does not exist")
     rows = [(number, line.replace(",", " ").split())
-            for number, line in enumerate(path.read_text().splitlines(), start=1)
+            for number, line in enumerate(read_text(path).splitlines(), start=1)
             if line.strip() and not line.lstrip().startswith("#")]
     if not rows:
         raise DatasetError(f"{path}: no poses (the file is empty)")

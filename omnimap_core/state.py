@@ -19,7 +19,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -129,8 +128,8 @@ def read_component(state_dir: Path, name: str) -> Arrays:
             return {key: data[key] for key in data.files}
     except FileNotFoundError:
         raise StateError(f"{path}: missing from the saved state") from None
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
-        raise StateError(f"{path}: not a readable state file ({exc})") from None
+    except Exception as exc:  # zipfile, zlib and numpy's format parser each raise their own types
+        raise StateError(f"{path}: not a readable state file ({type(exc).__name__}: {exc})") from None
 
 
 def require(arrays: Arrays, names: tuple[str, ...], where: str) -> None:

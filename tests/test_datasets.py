@@ -212,9 +212,31 @@ def load_all(root):
 
 
 def test_missing_image(seven):
-    (seven / "frame-000001.depth.png").unlink()
     (seven / "frame-000002.color.png").unlink()
     with pytest.raises(DatasetError, match=r"missing colour image: .*frame-000002.color"):
+        load_all(seven)
+
+
+def test_a_missing_depth_partner_is_an_error_not_a_dropped_frame(seven):
+    """Bug caught: a frame whose depth PNG is missing silently left out of the stream."""
+    (seven / "frame-000001.depth.png").unlink()
+    with pytest.raises(DatasetError, match=r"frame-000001.color.png has no depth image frame-000001.depth.png"):
+        load_all(seven)
+
+
+@pytest.mark.parametrize("name, kind", [("frame-000001.color.png", "PNG"), ("frame-000001.depth.png", "PNG"),
+                                        ("frame-000001.color.jpg", "JPEG")])
+def test_a_truncated_image_is_an_error(seven, name, kind):
+    """Bug caught: a JPEG cut short decoded as mostly grey (libjpeg only warns on stderr) and mapped."""
+    path = seven / name
+    if kind == "JPEG":
+        rgb = cv2.imread(str(seven / "frame-000001.color.png"))
+        (seven / "frame-000001.color.png").unlink()
+        cv2.imwrite(str(path), rgb)
+        assert len(load_all(seven)) == 3  # complete, it reads
+    data = path.read_bytes()
+    path.write_bytes(data[: int(len(data) * 0.4)])
+    with pytest.raises(DatasetError, match=rf"{name}: truncated {kind}"):
         load_all(seven)
 
 

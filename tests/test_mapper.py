@@ -67,6 +67,16 @@ def canonical_mesh(path) -> tuple[bytes, bytes]:
     return vertices[order].tobytes(), faces[np.lexsort(faces.T[::-1])].tobytes()
 
 
+def mapper_after(cfg, registry, count: int):
+    """A Mapper fed the first ``count`` frames of the config's dataset from a Python loop, and the rest of the stream."""
+    dataset = registry.build("dataset", cfg.dataset)
+    frames = iter(dataset)
+    mapper = Mapper(cfg, registry, dataset.class_names)
+    for _ in range(count):
+        mapper.integrate(next(frames))
+    return mapper, frames
+
+
 @pytest.fixture(scope="module")
 def uninterrupted(registry, tmp_path_factory):
     """``omnimap run`` of the whole stream, as the reference."""
@@ -83,10 +93,7 @@ def test_a_mapper_driven_from_a_python_loop_equals_omnimap_run(uninterrupted, re
     """Bug caught: the run loop doing something the public Mapper does not (a stage skipped, a
     frame counted twice), so that a user's own loop builds another map."""
     cfg, reference = uninterrupted
-    pipeline = MappingPipeline(cfg, registry)  # for its dataset only
-    mapper = Mapper(cfg, registry, pipeline.dataset.class_names)
-    for frame in pipeline.dataset:
-        mapper.integrate(frame)
+    mapper, _ = mapper_after(cfg, registry, FRAMES)
     mapper.finish()
     mapper.save(tmp_path)
     mapper.write_products(tmp_path)
@@ -99,11 +106,7 @@ def test_load_and_more_frames_equals_one_longer_run(uninterrupted, registry, tmp
     selector's registered voxels, the random generator choosing keyframe windows, the camera
     model's parameters or their optimiser): the continued map then drifts from the reference."""
     cfg, reference = uninterrupted
-    dataset = MappingPipeline(cfg, registry).dataset
-    frames = iter(dataset)
-    first = Mapper(cfg, registry, dataset.class_names)
-    for _ in range(4):
-        first.integrate(next(frames))
+    first, frames = mapper_after(cfg, registry, 4)
     first.save(tmp_path)
     del first
     mapper = Mapper.load(tmp_path, registry)
@@ -153,11 +156,7 @@ def test_a_save_killed_midway_leaves_the_previous_state_loadable(uninterrupted, 
     """Bug caught: a checkpoint written in place, so that a process killed while writing it
     leaves a state that mixes two checkpoints (or a half-written file) for resume to load."""
     cfg, _ = uninterrupted
-    dataset = MappingPipeline(cfg, registry).dataset
-    frames = iter(dataset)
-    mapper = Mapper(cfg, registry, dataset.class_names)
-    for _ in range(3):
-        mapper.integrate(next(frames))
+    mapper, frames = mapper_after(cfg, registry, 3)
     mapper.save(tmp_path)
     before = saved_arrays(tmp_path)
     mapper.integrate(next(frames))

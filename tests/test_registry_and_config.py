@@ -1,5 +1,6 @@
 """Plugin discovery, selection by name, and config validation."""
 
+import re
 from dataclasses import dataclass
 
 import pytest
@@ -227,3 +228,19 @@ def test_pipeline_refuses_stage_combinations_it_cannot_wire(compose_config, over
     cfg = compose_config(["experiment=tiny", *overrides])
     with pytest.raises(ConfigError, match=message):
         MappingPipeline(cfg, reg)
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (["volumetric=torch_tsdf", "volumetric.voxel_size=-0.03"], "volumetric 'torch_tsdf': volumetric.voxel_size: must be a number > 0, got -0.03"),
+    (["volumetric.voxel_size=0"], "volumetric 'open3d_tsdf': volumetric.voxel_size: must be a number > 0, got 0.0"),
+    (["volumetric.depth_max=nan"], "volumetric.depth_max: must be a number > 0, got nan"),
+    (["mapping.num_threads=0"], "mapping.num_threads: must be >= 1, got 0"),
+    (["mapping.checkpoint_every=-1"], "mapping.checkpoint_every: must be >= 0"),
+])
+def test_out_of_range_numbers_fail_naming_the_key(compose_config, registry, overrides, message):
+    """Bug caught: voxel_size=-0.03 mapping into an empty mesh with exit code 0, voxel_size=0 a ZeroDivisionError."""
+    from omnimap_core.errors import ConfigError
+    from omnimap_core.pipeline import MappingPipeline
+
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        MappingPipeline(compose_config(["experiment=tiny", *overrides]), registry)

@@ -125,9 +125,15 @@ def test_commands_reading_a_map_say_when_it_is_unfinished(compose_config, regist
     assert quiet.returncode == 0 and "not a finished map" not in quiet.stderr
 
 
-def test_omnimap_makes_openmp_wait_passively_unless_the_user_chose():
-    """Bug caught: torch's and Open3D's OpenMP pools spinning while they wait (the default), which
-    on a shared machine made a frame take 6x longer. libgomp reports its spin count when asked."""
+def test_openmp_waits_passively_on_a_busy_machine_unless_the_user_chose():
+    """Bug caught: torch's and Open3D's OpenMP pools spinning while they wait (the default) beside
+    another CPU-bound process, which made a 12-frame map take minutes instead of ~1. libgomp
+    reports its spin count when asked (0 = passive)."""
+    from omnimap_core.runtime import openmp_wait_policy
+
+    assert openmp_wait_policy(load_1min=0.1, runnable_now=0) is None  # idle: libgomp's default spin
+    assert openmp_wait_policy(load_1min=1.0, runnable_now=0) == "PASSIVE"
+    assert openmp_wait_policy(load_1min=0.0, runnable_now=1) == "PASSIVE"  # a competitor that just started
 
     def spin_count(env: dict) -> str:
         code = "import omnimap_core, torch; torch.ones(100000).sum()"
@@ -138,5 +144,52 @@ def test_omnimap_makes_openmp_wait_passively_unless_the_user_chose():
         return line.split("=")[1].strip()
 
     env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")}
-    assert spin_count(env) == "'0'"
-    assert spin_count({**env, "OMP_WAIT_POLICY": "ACTIVE"}) != "'0'"
+    busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        assert spin_count(env) == "'0'"
+        assert spin_count({**env, "OMP_WAIT_POLICY": "ACTIVE"}) != "'0'"  # the user's choice stands
+    finally:
+        busy.kill()
+        busy.wait()
+
+
+def test_ctrl_c_saves_the_map_so_far_and_exits_cleanly(tmp_path):
+    """Bug caught: Ctrl-C ending in a raw KeyboardInterrupt traceback with nothing of the map
+    saved (only config.yaml and the log survived)."""
+    import signal
+    import time
+
+    out = tmp_path / "out"
+    command = [sys.executable, "-m", "omnimap_core.cli", "run", "experiment=tiny", "dataset.num_frames=40", "gaussians=incremental",
+               "gaussians.warmup_iters=20", "gaussians.rasterizer=cpu_kernel", f"output_dir={out}"]
+    process = subprocess.Popen(command, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not (out / MARKER).is_file() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(3.0)  # a few frames into the stream
+    process.send_signal(signal.SIGINT)
+    stdout, stderr = process.communicate(timeout=300)
+    assert process.returncode == 130, stderr[-2000:]
+    assert "Traceback" not in stdout + stderr and "interrupted (Ctrl-C)" in stdout + stderr
+    record = marker(out)
+    assert record["status"] == "interrupted" and 0 < record["frames_integrated"] < 40
+    assert f"the map of the first {record['frames_integrated']} mapped frames is saved" in record["reason"]
+    state = json.loads((out / "state" / "state.json").read_text())
+    assert state["frames_integrated"] == record["frames_integrated"] and not state["finished"]
+    assert (out / "mesh_tsdf.ply").is_file() and (out / "gaussians.ply").is_file()
+
+
+def test_json_outputs_are_strict(tmp_path):
+    """Bug caught: metrics.json holding NaN / Infinity (one view without a mapped pixel), which strict JSON readers reject."""
+    from omnimap_core.io import write_json
+
+    write_json(tmp_path / "m.json", {"psnr": float("nan"), "per_view": [1.5, float("inf")], "mesh": {"f_score": 0.9},
+                                     "depth_l1_cm": float("-inf"), "depth_l1_cm_reason": "no pixel with depth"})
+
+    def refuse(constant):
+        raise ValueError(f"non-strict JSON constant {constant}")
+
+    data = json.loads((tmp_path / "m.json").read_text(), parse_constant=refuse)
+    assert data["psnr"] is None and data["psnr_reason"].startswith("not a finite number (nan)")
+    assert data["per_view"] == [1.5, None] and data["mesh"] == {"f_score": 0.9}
+    assert data["depth_l1_cm"] is None and data["depth_l1_cm_reason"] == "no pixel with depth"

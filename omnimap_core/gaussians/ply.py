@@ -13,6 +13,7 @@ One ``vertex`` element, binary little-endian float32 properties in this order::
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -69,11 +70,16 @@ def _read_vertex_table(path: Path) -> np.ndarray:
                 continue
             if words[0] == "end_header":
                 break
+            sizes = {"format": 2, "element": 3, "property": 3}
+            if len(words) < sizes.get(words[0], 0):
+                raise StageInputError(STAGE, str(path), f"malformed header line {line.strip()[:80]!r}")
             if words[0] == "format":
                 fmt = words[1]
             elif words[0] == "element":
                 element = words[1]
                 if element == "vertex":
+                    if not words[2].isdigit():
+                        raise StageInputError(STAGE, str(path), f"vertex count {words[2][:20]!r} is not a non-negative integer")
                     count = int(words[2])
                 elif count is not None:
                     raise StageInputError(STAGE, str(path), f"element '{element}' after 'vertex' is not supported")
@@ -82,12 +88,17 @@ def _read_vertex_table(path: Path) -> np.ndarray:
                     raise StageInputError(STAGE, str(path), f"list property '{words[-1]}' in vertex element")
                 if words[1] not in _PLY_DTYPES:
                     raise StageInputError(STAGE, str(path), f"property '{words[2]}' has unknown type '{words[1]}'")
+                if words[2] in (name for name, _ in fields):
+                    raise StageInputError(STAGE, str(path), f"property '{words[2]}' is declared twice")
                 fields.append((words[2], _PLY_DTYPES[words[1]]))
         if fmt != "binary_little_endian":
             raise StageInputError(STAGE, str(path), f"format '{fmt}': only binary_little_endian splat files are read")
         if count is None:
             raise StageInputError(STAGE, str(path), "no 'vertex' element")
         dtype = np.dtype(fields)
+        remaining = os.fstat(f.fileno()).st_size - f.tell()
+        if dtype.itemsize * count > remaining:  # checked before reading: a corrupt count may be huge
+            raise StageInputError(STAGE, str(path), f"truncated: {count} vertices need {dtype.itemsize * count} bytes, file has {remaining}")
         data = f.read(dtype.itemsize * count)
     if len(data) != dtype.itemsize * count:
         raise StageInputError(STAGE, str(path), f"truncated: {count} vertices need {dtype.itemsize * count} bytes, file has {len(data)}")

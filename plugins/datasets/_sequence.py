@@ -71,11 +71,27 @@ def apply_resize_and_trunc(
     return rgb, depth, K, masks
 
 
+#: the last bytes of a complete file: JPEG's end-of-image marker (0xFFD9 appears nowhere else:
+#: entropy-coded 0xFF bytes are stuffed), PNG's IEND chunk
+_JPEG_END, _PNG_END = b"\xff\xd9", b"IEND\xaeB`\x82"
+
+
+def decode_image(path: Path, what: str) -> np.ndarray | None:
+    """The decoded image of ``path`` (None where OpenCV cannot decode it). A JPEG or PNG cut short
+    is an error: libjpeg decodes a truncated JPEG as grey with only a warning on stderr."""
+    if not path.is_file():
+        raise DatasetError(f"missing {what}: {path}")
+    data = path.read_bytes()
+    if data[:2] == b"\xff\xd8" and _JPEG_END not in data[-64:]:
+        raise DatasetError(f"{what} {path}: truncated JPEG (no end-of-image marker; {len(data)} bytes)")
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and not data.rstrip(b"\x00").endswith(_PNG_END):
+        raise DatasetError(f"{what} {path}: truncated PNG (no IEND chunk; {len(data)} bytes)")
+    return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+
+
 def read_rgb(path: Path) -> np.ndarray:
     """float32 [H, W, 3] RGB in [0, 1] from an 8- or 16-bit image file."""
-    if not path.is_file():
-        raise DatasetError(f"missing colour image: {path}")
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    image = decode_image(path, "colour image")
     if image is None:
         raise DatasetError(f"unreadable colour image: {path}")
     if image.ndim == 2:
@@ -90,9 +106,7 @@ def read_rgb(path: Path) -> np.ndarray:
 
 def read_depth(path: Path, depth_scale: float, invalid_values: tuple[int, ...] = ()) -> np.ndarray:
     """float32 [H, W] metres from a 16-bit depth PNG (raw / depth_scale); 0 and ``invalid_values`` -> 0."""
-    if not path.is_file():
-        raise DatasetError(f"missing depth image: {path}")
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    raw = decode_image(path, "depth image")
     if raw is None:
         raise DatasetError(f"unreadable depth image: {path}")
     if raw.dtype != np.uint16 or raw.ndim != 2:
@@ -107,9 +121,7 @@ def read_depth(path: Path, depth_scale: float, invalid_values: tuple[int, ...] =
 
 def read_label_image(path: Path) -> np.ndarray:
     """int32 [H, W] ids from an 8- or 16-bit single-channel PNG."""
-    if not path.is_file():
-        raise DatasetError(f"missing label image: {path}")
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    raw = decode_image(path, "label image")
     if raw is None or raw.ndim != 2 or raw.dtype not in (np.uint8, np.uint16):
         raise DatasetError(f"label image {path}: expected a single-channel 8/16-bit PNG")
     return raw.astype(np.int32)

@@ -25,7 +25,7 @@ from omegaconf import MISSING
 
 from omnimap_core.errors import DatasetError
 from omnimap_core.hookspecs import hookimpl
-from omnimap_core.posefiles import check_pose, read_matrix
+from omnimap_core.posefiles import check_pose, read_matrix, read_text
 from omnimap_core.registry import PluginSpec
 
 from ._sequence import FileSequenceSource, FrameRecord, SequenceOptions
@@ -44,7 +44,7 @@ class ScanNetConfig(SequenceOptions):
 
 def read_class_table(path: Path) -> dict[int, str]:
     """id -> name from a ScanNet label TSV (``id`` + ``category``/``name`` columns) or ``id name`` lines."""
-    text = path.read_text()
+    text = read_text(path)
     lines = [line for line in text.splitlines() if line.strip()]
     if not lines:
         raise DatasetError(f"class table {path} is empty")

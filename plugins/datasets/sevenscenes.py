@@ -54,6 +54,11 @@ class SevenScenesSource(FileSequenceSource):
 
     def list_frames(self) -> list[FrameRecord]:
         records = []
+        depth_stems = {p.name[: -len(".depth.png")] for p in self.root.glob("frame-*.depth.png")}
+        orphans = sorted(p for p in self.root.glob("frame-*.color.*") if p.name.split(".color.")[0] not in depth_stems)
+        if orphans:
+            raise DatasetError(f"sevenscenes: {orphans[0]} has no depth image {orphans[0].name.split('.color.')[0]}.depth.png"
+                               + (f" ({len(orphans)} colour images without depth)" if len(orphans) > 1 else ""))
         for depth_path in sorted(self.root.glob("frame-*.depth.png")):
             stem = depth_path.name[: -len(".depth.png")]
             rgb_path = next(

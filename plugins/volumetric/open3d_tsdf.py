@@ -27,6 +27,7 @@ import torch
 import trimesh
 from torch.utils.dlpack import from_dlpack
 
+from omnimap_core.checks import check_positive
 from omnimap_core.hookspecs import hookimpl
 from omnimap_core.interfaces import Frame, VolumetricBackend, VoxelUpdate, VoxelValues
 from omnimap_core.keytable import pack_keys
@@ -55,6 +56,7 @@ class Open3DTSDFConfig:
 class Open3DTSDF(VolumetricBackend):
     def __init__(self, config: Open3DTSDFConfig):
         self.config = config
+        check_positive(config, "volumetric", ("voxel_size", "block_resolution", "block_count", "trunc_voxel_multiplier", "depth_max"))
         self.voxel_size = float(config.voxel_size)
         self.block_resolution = int(config.block_resolution)
         self.truncation = config.trunc_voxel_multiplier * self.voxel_size

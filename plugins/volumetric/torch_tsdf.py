@@ -21,6 +21,7 @@ import torch
 import trimesh
 from skimage.measure import marching_cubes
 
+from omnimap_core.checks import check_positive
 from omnimap_core.hookspecs import hookimpl
 from omnimap_core.interfaces import Frame, VolumetricBackend, VoxelUpdate, VoxelValues
 from omnimap_core.keytable import KeyTable, pack_keys, unique_keys
@@ -46,6 +47,7 @@ class TorchTSDFConfig:
 class TorchTSDF(VolumetricBackend):
     def __init__(self, config: TorchTSDFConfig):
         self.config = config
+        check_positive(config, "volumetric", ("voxel_size", "block_resolution", "trunc_voxel_multiplier", "depth_max", "initial_blocks", "mesh_chunk_blocks"))
         self.voxel_size = float(config.voxel_size)
         self.block_resolution = int(config.block_resolution)
         self.truncation = config.trunc_voxel_multiplier * self.voxel_size
