@@ -45,6 +45,9 @@ def main() -> None:
     overrides = [*args.overrides, f"mapping.checkpoint_every={args.checkpoint_every}"]
     rows = {}
     with tempfile.TemporaryDirectory() as tmp:
+        deadline = time.monotonic() + 600
+        while os.getloadavg()[0] > 0.3 and time.monotonic() < deadline:  # let earlier work's load decay
+            time.sleep(5)
         rows["idle"] = run_main_job(Path(tmp) / "idle", overrides)
         busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
         try:
@@ -54,7 +57,7 @@ def main() -> None:
     idle_wall = rows["idle"][0]
     lines = [f"Machine: {machine()}; commit {commit()}; `omnimap run {' '.join(overrides)}` (OMP_WAIT_POLICY as omnimap sets it).", "",
              "| cores | wall (s) | vs idle | frames/s | state saves: frames, s, MB |", "|---|---|---|---|---|"]
-    for name, (wall, timings) in rows.items():
+    for name, (wall, timings) in rows.items():  # the policy each run chose is in its omnimap.log
         saves = ", ".join(f"{s['frames']}: {s['seconds']:.2f} s {s['mb']:.0f} MB" for s in timings.get("state_saves", []))
         lines.append(f"| {name} | {wall:.0f} | {wall / idle_wall:.2f}x | {timings['frames_per_second']:.2f} | {saves} |")
     saves = rows["idle"][1].get("state_saves", [])

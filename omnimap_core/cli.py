@@ -72,6 +72,9 @@ def run_app(cfg: DictConfig) -> None:
     except OmniMapError as exc:
         log.error("%s", exc)
         raise SystemExit(1) from None
+    except OSError as exc:  # a full disk, a directory that cannot be written
+        log.error("run: %s", exc)
+        raise SystemExit(1) from None
     except KeyboardInterrupt:
         log.error("interrupted (Ctrl-C); run.json records how far the run got")
         raise SystemExit(130) from None
@@ -114,8 +117,12 @@ def resume_overrides(overrides: list[str]) -> list[str]:
         raise ConfigError(f"resume: {saved_path} is not a list of overrides")
     dropped = ("output_dir", "overwrite", "resume", "hydra.run.dir")
     given = [o for o in overrides if o.split("=", 1)[0].lstrip("+~") not in dropped]
+    ignored = [o for o in overrides if o.split("=", 1)[0].lstrip("+~") in ("output_dir", "overwrite", "hydra.run.dir")]
+    if ignored:
+        raise ConfigError(f"resume: continues the run in {directory} itself; {', '.join(ignored)} cannot go with it")
     kept = [o for o in saved if o.split("=", 1)[0].lstrip("+~") not in dropped]
-    return [*kept, *given, f"resume={directory}", f"hydra.run.dir={directory}"]
+    # hydra.output_subdir=null: DIR/.hydra keeps the original run's record (a refused resume must not rewrite it)
+    return [*kept, *given, f"resume={directory}", f"hydra.run.dir={directory}", "hydra.output_subdir=null"]
 
 
 def route_output_dir(overrides: list[str]) -> list[str]:
@@ -134,7 +141,11 @@ def route_output_dir(overrides: list[str]) -> list[str]:
         return overrides
     target = Path(given)
     run_dir = target
-    if check_output_dir(target, yaml.safe_load(_override_value(overrides, "overwrite") or "false") is True):
+    try:
+        overwrite = yaml.safe_load(_override_value(overrides, "overwrite") or "false")
+    except yaml.YAMLError:
+        raise ConfigError(f"overwrite: true or false, got {_override_value(overrides, 'overwrite')!r}") from None
+    if check_output_dir(target, overwrite is True):
         run_dir = staging_dir(target)
         _staged = (run_dir, target)
     return [*overrides, f"hydra.run.dir={run_dir}"]

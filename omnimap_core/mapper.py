@@ -119,6 +119,16 @@ def _flat(cfg: DictConfig) -> dict:
     return out
 
 
+def _saved_config(state_dir: Path) -> DictConfig:
+    try:
+        cfg = OmegaConf.load(state_dir / "config.yaml")
+    except Exception as exc:  # missing file, YAML or OmegaConf errors
+        raise StateError(f"{state_dir / 'config.yaml'}: not a readable run config ({type(exc).__name__}: {exc})") from None
+    if not isinstance(cfg, DictConfig):
+        raise StateError(f"{state_dir / 'config.yaml'}: not a run config")
+    return cfg
+
+
 def config_differences(saved: DictConfig, current: DictConfig) -> list[str]:
     """Keys (outside RUN_ONLY_KEYS) whose values differ between two run configs."""
     a, b = _flat(saved), _flat(current)
@@ -181,10 +191,21 @@ class Mapper:
             self.fusion = InstanceFusion(cfg.fusion, self.encoder.dim)
         elif self.detector is not None:
             raise ConfigError("segmenter: a detector alone does not reach the map; choose a segmenter or set detector=none")
+        missing = [type(stage).__name__ for stage in (self.volume, self.gaussians) if stage is not None
+                   and type(stage).state_dict in (VolumetricBackend.state_dict, GaussianOptimizer.state_dict)]
+        #: why this map cannot be saved (a third-party stage without state_dict), or None
+        self.unsaveable = f"{', '.join(missing)} cannot save its state (no state_dict)" if missing else None
+        if self.unsaveable and m.checkpoint_every:
+            raise ConfigError(f"mapping.checkpoint_every: {self.unsaveable}; set mapping.checkpoint_every=0")
         self.cameras: dict[int, RenderCamera] = {}
         self.frames_integrated = 0
         self.stream_position = 0
         self.finished = False
+        #: wall seconds spent mapping (integrate + finish), over every process that built this map
+        self.mapping_seconds = 0.0
+        #: False while a frame or the final refinement is half applied (an exception stopped it):
+        #: such a state is not saved
+        self.consistent = True
         self.new_voxels_per_frame: list[int] = []
         self.masks_per_semantic_frame: list[int] = []
         self.timer = StageTimer()
@@ -216,7 +237,8 @@ class Mapper:
         if self.finished:
             raise ConfigError("mapper: the map is finished (its final refinement ran); load the saved map to add frames")
         frame.validate(source)
-        timer = self.timer
+        timer, start = self.timer, time.perf_counter()
+        self.consistent = False
         with timer.frame("volumetric"):
             update = self.volume.integrate(frame)
         self.new_voxels_per_frame.append(len(update.new_voxel_keys))
@@ -228,6 +250,8 @@ class Mapper:
                 self.gaussians.step(frame, update, self.volume)
         self.frames_integrated += 1
         self.stream_position += 1
+        self.mapping_seconds += time.perf_counter() - start
+        self.consistent = True
 
     def skip(self) -> None:
         """Count a stream frame that is withheld from the map (``mapping.holdout_every``)."""
@@ -236,8 +260,11 @@ class Mapper:
     def finish(self) -> None:
         """End of the stream: the Gaussian field's final refinement (once)."""
         if self.gaussians is not None and not self.finished:
+            start, self.consistent = time.perf_counter(), False
             with self.timer.run_once("gaussian_refinement"):
                 self.gaussians.finish()
+            self.mapping_seconds += time.perf_counter() - start
+            self.consistent = True
         self.finished = True
 
     def _fuse_semantics(self, frame: Frame) -> int:
@@ -331,6 +358,9 @@ class Mapper:
     # --- state on disk ------------------------------------------------------------------------
     def save(self, directory: str | Path) -> Path:
         """Write the whole state to ``directory/state/`` as one unit (:mod:`omnimap_core.state`)."""
+        if not self.consistent:
+            raise StateError("mapper: a frame or the final refinement was stopped half-way; this state cannot be saved "
+                             "(the last saved state stands)")
         start = time.perf_counter()
         indices = sorted(self.cameras)
         mapper = {
@@ -350,7 +380,7 @@ class Mapper:
             components["camera"] = self.camera.state_dict()
             components["gaussians"] = self.gaussians.state_dict()
         meta = {"frames_integrated": self.frames_integrated, "stream_position": self.stream_position, "finished": self.finished,
-                "saved": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+                "mapping_seconds": self.mapping_seconds, "saved": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
         path = write_state(Path(directory), components, meta, OmegaConf.to_yaml(self.cfg, resolve=True))
         log.info("state: %d frames saved in %.2f s -> %s", self.frames_integrated, time.perf_counter() - start, path)
         return path
@@ -360,9 +390,12 @@ class Mapper:
         """The mapper saved in ``directory`` (by :meth:`save`), with the configuration it was built with."""
         state_dir = find_state(Path(directory))
         read_state_meta(state_dir)
-        cfg = OmegaConf.load(state_dir / "config.yaml")
-        class_names = from_json_array(read_component(state_dir, "mapper")["class_names"])
-        mapper = cls(cfg, registry, {int(k): v for k, v in class_names.items()})
+        cfg = _saved_config(state_dir)
+        try:
+            class_names = {int(k): str(v) for k, v in from_json_array(read_component(state_dir, "mapper")["class_names"]).items()}
+        except (KeyError, ValueError, TypeError, AttributeError) as exc:
+            raise StateError(f"{state_dir / 'mapper.npz'}: no readable class_names ({type(exc).__name__}: {exc})") from None
+        mapper = cls(cfg, registry, class_names)
         mapper.restore(directory)
         return mapper
 
@@ -371,7 +404,7 @@ class Mapper:
         saved map was built with another configuration (outside RUN_ONLY_KEYS)."""
         state_dir = find_state(Path(directory))
         meta = read_state_meta(state_dir)
-        differences = config_differences(OmegaConf.load(state_dir / "config.yaml"), self.cfg)
+        differences = config_differences(_saved_config(state_dir), self.cfg)
         if differences:
             raise StateError(f"{state_dir}: the saved map was built with another configuration: {'; '.join(differences)}")
         if self.frames_integrated or self.stream_position:
@@ -391,15 +424,18 @@ class Mapper:
             if self.gaussians is not None:
                 self.camera.load_state_dict(read_component(state_dir, "camera"))  # before the optimiser that trains it
                 self.gaussians.load_state_dict(read_component(state_dir, "gaussians"))
-        except (KeyError, IndexError, ValueError, TypeError, RuntimeError) as exc:
+            frames = mapper["camera_frames"]
+            if not len(frames) == len(mapper["camera_K"]) == len(mapper["camera_T_world_cam"]) == len(mapper["camera_size"]):
+                raise ValueError("camera arrays of different lengths")
+            self.cameras = {int(i): RenderCamera.from_numpy(K, T, int(w), int(h)) for i, K, T, (w, h) in
+                            zip(frames, mapper["camera_K"], mapper["camera_T_world_cam"], mapper["camera_size"])}
+            self.new_voxels_per_frame = [int(n) for n in mapper["new_voxels_per_frame"]]
+            self.masks_per_semantic_frame = [int(n) for n in mapper["masks_per_semantic_frame"]]
+            timer = from_json_array(mapper["timer"])
+            self.timer.per_frame.update({str(k): [float(t) for t in v] for k, v in timer["per_frame"].items()})
+            self.timer.once.update({str(k): float(v) for k, v in timer["once"].items()})
+            self.frames_integrated, self.stream_position = int(meta["frames_integrated"]), int(meta["stream_position"])
+            self.finished, self.mapping_seconds = bool(meta["finished"]), float(meta.get("mapping_seconds", 0.0))
+        except (KeyError, IndexError, ValueError, TypeError, AttributeError, RuntimeError) as exc:
             raise StateError(f"{state_dir}: cannot restore the saved state ({type(exc).__name__}: {exc})") from None
-        self.cameras = {int(i): RenderCamera.from_numpy(K, T, int(w), int(h)) for i, K, T, (w, h) in
-                        zip(mapper["camera_frames"], mapper["camera_K"], mapper["camera_T_world_cam"], mapper["camera_size"])}
-        self.new_voxels_per_frame = mapper["new_voxels_per_frame"].tolist()
-        self.masks_per_semantic_frame = mapper["masks_per_semantic_frame"].tolist()
-        timer = from_json_array(mapper["timer"])
-        self.timer.per_frame.update(timer["per_frame"])
-        self.timer.once.update(timer["once"])
-        self.frames_integrated, self.stream_position = int(meta["frames_integrated"]), int(meta["stream_position"])
-        self.finished = bool(meta["finished"])
         log.info("state: %d mapped frames (stream position %d) restored from %s", self.frames_integrated, self.stream_position, state_dir)

@@ -33,6 +33,8 @@ from __future__ import annotations
 import dataclasses
 import logging
 import resource
+import signal
+import threading
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -53,7 +55,7 @@ from .mapper import MapState, Mapper, Products
 from .mesh_render import MeshRenderer
 from .metrics import evaluate_mesh
 from .registry import PluginRegistry
-from .rundir import FAILED, FINISHED, INTERRUPTED, RunMarker, check_output_dir, publish, staging_dir
+from .rundir import FAILED, FINISHED, INTERRUPTED, RunMarker, check_output_dir, lock_run_dir, publish, staging_dir
 from .semantics.evaluation import semantic_metrics
 from .semantics.export import labelled_voxels
 from .semantics.fusion import InstanceFusion
@@ -68,6 +70,28 @@ def progress(cfg: DictConfig, phase: str):
     start = time.perf_counter()
     yield
     log.info("%s: %.1f s", phase, time.perf_counter() - start)
+
+
+@contextmanager
+def interrupt_between_frames():
+    """Ctrl-C in the main thread asks the frame loop to stop after the current frame (so that the
+    map it saves is whole); a second Ctrl-C stops at once. Yields "was Ctrl-C pressed?"."""
+    if threading.current_thread() is not threading.main_thread():
+        yield lambda: False
+        return
+    pressed = []
+
+    def handler(signum, frame):
+        if pressed:
+            raise KeyboardInterrupt
+        pressed.append(signum)
+        log.warning("Ctrl-C: stopping after this frame (Ctrl-C again to stop at once)")
+
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield lambda: bool(pressed)
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 @dataclass
@@ -108,6 +132,7 @@ class MappingPipeline:
         self.dataset_stage = f"dataset:{cfg.dataset.name}"
         self.mapper = Mapper(cfg, self.registry, self.dataset.class_names)
         self.saves: list[dict] = []  # frames, seconds and MB of each state save
+        self.writing = False  # past the stream: writing the products and evaluating
 
     def run(self, output_dir: str | Path, overwrite: bool = False, resume: bool = False) -> RunResult:
         """Map the dataset into ``output_dir``; ``run.json`` there says how the run ended.
@@ -119,18 +144,19 @@ class MappingPipeline:
         target = Path(output_dir)
         replacing = not resume and check_output_dir(target, overwrite)
         work_dir = staging_dir(target) if replacing else target
-        if resume:
-            self.mapper.restore(work_dir)
         work_dir.mkdir(parents=True, exist_ok=True)
-        write_text(work_dir / "config.yaml", OmegaConf.to_yaml(self.cfg, resolve=True))
-        marker = RunMarker(work_dir)
-        try:
-            self.map_stream(work_dir)
-            result = self.write_outputs(work_dir)
-        except BaseException as exc:
-            self.save_partial(work_dir, marker, exc, target if replacing else None)
-            raise
-        marker.close(FINISHED, self.mapper.frames_integrated)
+        with lock_run_dir(work_dir):
+            if resume:
+                self.mapper.restore(work_dir)
+            write_text(work_dir / "config.yaml", OmegaConf.to_yaml(self.cfg, resolve=True))
+            marker = RunMarker(work_dir)
+            try:
+                self.map_stream(work_dir)
+                result = self.write_outputs(work_dir)
+            except BaseException as exc:
+                self.save_partial(work_dir, marker, exc, target if replacing else None)
+                raise
+            marker.close(FINISHED, self.mapper.frames_integrated)
         if replacing:
             publish(work_dir, target)
             result.output_dir = target
@@ -138,12 +164,12 @@ class MappingPipeline:
 
     def map_stream(self, work_dir: Path) -> None:
         """Every frame not yet integrated, withheld ones skipped; a checkpoint every
-        ``mapping.checkpoint_every`` mapped frames; then the final refinement."""
+        ``mapping.checkpoint_every`` mapped frames and before the final refinement; then the
+        refinement. Ctrl-C takes effect between frames."""
         mapper, every, holdout = self.mapper, self.cfg.mapping.checkpoint_every, self.cfg.mapping.holdout_every
-        start = time.perf_counter()
         frames = timed_frames(self.dataset.frames_from(mapper.stream_position), mapper.timer)
         with tqdm(total=len(self.dataset), initial=mapper.stream_position, unit="frame",
-                  disable=not self.cfg.mapping.progress_bar) as bar:
+                  disable=not self.cfg.mapping.progress_bar) as bar, interrupt_between_frames() as interrupted:
             for frame in frames:
                 if is_withheld(mapper.stream_position, holdout):
                     mapper.skip()
@@ -152,11 +178,14 @@ class MappingPipeline:
                     if every and mapper.frames_integrated % every == 0:
                         self.save_state(work_dir)
                 bar.update(1)
+                if interrupted():
+                    raise KeyboardInterrupt
+        if every and mapper.frames_integrated % every and not mapper.finished:
+            self.save_state(work_dir)  # the refinement takes minutes: keep every frame's work
         with progress(self.cfg, "final refinement"):
             mapper.finish()
-        self.mapping_seconds = time.perf_counter() - start
-        log.info("mapped %d frames in %.1f s (%.2f frames/s)", mapper.frames_integrated, self.mapping_seconds,
-                 mapper.frames_integrated / max(self.mapping_seconds, 1e-9))
+        log.info("mapped %d frames in %.1f s of mapping (%.2f frames/s)", mapper.frames_integrated, mapper.mapping_seconds,
+                 mapper.frames_integrated / max(mapper.mapping_seconds, 1e-9))
 
     def save_state(self, work_dir: Path) -> None:
         """Save the mapper's state (a checkpoint, or the final state), recording its cost."""
@@ -166,18 +195,24 @@ class MappingPipeline:
                            "mb": sum(p.stat().st_size for p in path.iterdir()) / 2**20})
 
     def save_partial(self, work_dir: Path, marker: RunMarker, exc: BaseException, kept: Path | None) -> None:
-        """On an error or Ctrl-C: the map so far (state, to resume, and the quick products) and the marker."""
-        frames = self.mapper.frames_integrated
+        """On an error or Ctrl-C while mapping: the map so far (its state, to resume, and the quick
+        products) unless the error stopped a frame half-way (then the last checkpoint stands); then the marker."""
+        mapper = self.mapper
+        frames = mapper.frames_integrated
         status, reason = (INTERRUPTED, "interrupted (Ctrl-C)") if isinstance(exc, KeyboardInterrupt) else \
             (FAILED, f"{type(exc).__name__}: {exc}")
         try:
-            if frames:
-                self.mapper.save(work_dir)
-                self.mapper.write_products(work_dir, rendered_mesh=False)
+            if not mapper.consistent:
+                last = self.saves[-1]["frames"] if self.saves else None
+                reason += (f"; stopped inside a frame or the refinement: the last checkpoint ({last} mapped frames) stands"
+                           if last is not None else "; stopped inside the first frames: nothing saved")
+            elif frames and not self.writing and mapper.unsaveable is None:
+                self.save_state(work_dir)
+                mapper.write_products(work_dir, rendered_mesh=False)
                 reason += f"; the map of the first {frames} mapped frames is saved (resume=DIR continues it)"
-        except Exception as save_error:  # the original error is the one to report
+        except BaseException as save_error:  # a second Ctrl-C included: the original error is the one to report
             log.error("run: could not save the partial map: %s", save_error)
-            reason += f"; saving the partial map failed ({save_error})"
+            reason += f"; saving the partial map failed ({type(save_error).__name__}: {save_error})"
         marker.close(status, frames, reason)
         if kept is not None:
             log.error("run: %s still holds the earlier map; this run's partial output is in %s", kept, work_dir)
@@ -185,7 +220,11 @@ class MappingPipeline:
     def write_outputs(self, work_dir: Path) -> RunResult:
         """The final state, the map's files, metrics.json and timings.json (written in that order)."""
         mapper, timer = self.mapper, self.mapper.timer
-        self.save_state(work_dir)
+        self.writing = True
+        if mapper.unsaveable:
+            log.warning("state: not saved: %s", mapper.unsaveable)
+        else:
+            self.save_state(work_dir)
         with progress(self.cfg, "writing the map"):
             products = mapper.write_products(work_dir)
         metrics = {"dataset": self.plugins_name("dataset"), "frames": mapper.frames_integrated, "mesh": None}
@@ -195,7 +234,8 @@ class MappingPipeline:
         if self.cfg.eval.enabled:
             with timer.run_once("evaluation"), progress(self.cfg, "evaluation"):
                 metrics.update(self.evaluate_products(products))
-        timings = timer.summary(mapper.frames_integrated, self.mapping_seconds)
+        wall = mapper.mapping_seconds + sum(timer.per_frame.get("dataset", []))  # every process's share, on resume
+        timings = timer.summary(mapper.frames_integrated, wall)
         timings["memory"] = mapper.volume.memory_stats()
         timings["peak_memory"] = peak_memory()
         timings["state_saves"] = self.saves  # the checkpoints, then the final state

@@ -12,6 +12,7 @@ unless the caller asked to overwrite it, and an overwrite writes into a fresh si
 
 from __future__ import annotations
 
+import fcntl
 import logging
 import os
 import shutil
@@ -19,6 +20,7 @@ import socket
 import subprocess
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 from . import __version__
@@ -31,8 +33,8 @@ MARKER = "run.json"
 RUNNING, FINISHED, FAILED, INTERRUPTED = "running", "finished", "failed", "interrupted"
 #: files and folders a run writes (README "Outputs"); one of them makes a directory a map
 MAP_ENTRIES = (MARKER, "config.yaml", "mesh.ply", "metrics.json", "timings.json", "instances.npz", "gaussians.ply", "state")
-#: what Hydra writes into its run directory before the run starts; not a map by itself
-HYDRA_ENTRIES = (".hydra", "omnimap.log")
+#: what Hydra writes into its run directory before the run starts, and the run's lock; not a map by itself
+HYDRA_ENTRIES = (".hydra", "omnimap.log", ".omnimap.lock")
 
 
 #: the command line as the user typed it, where the ``omnimap`` command rewrites ``sys.argv`` for Hydra
@@ -67,6 +69,24 @@ class RunMarker:
         if reason is not None:
             self.record["reason"] = reason
         write_json(self.path, self.record)
+
+
+@contextmanager
+def lock_run_dir(directory: Path):
+    """Hold an exclusive lock on ``directory`` while a run writes it: a second run (a resume of a
+    run still going, say) is refused instead of racing it for the files."""
+    path = Path(directory) / ".omnimap.lock"
+    handle = open(path, "a+")
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        handle.close()
+        raise ConfigError(f"output_dir: {directory} is being written by another run ({describe(directory)})") from None
+    try:
+        yield
+    finally:
+        fcntl.flock(handle, fcntl.LOCK_UN)
+        handle.close()
 
 
 def map_entries(directory: Path) -> list[str]:
@@ -106,6 +126,8 @@ def describe(directory: Path) -> str:
         record = read_json(Path(directory) / MARKER)
     except OmniMapError:
         return "no readable run.json: written before run markers or by an interrupted run"
+    if not isinstance(record, dict):
+        return "run.json is not a JSON object"
     status = record.get("status")
     text = f"status {status}"
     if record.get("reason"):
@@ -123,7 +145,8 @@ def warn_if_unfinished(directory: Path, command: str) -> bool:
     finished = False
     if path.is_file():
         try:
-            finished = read_json(path).get("status") == FINISHED
+            record = read_json(path)
+            finished = isinstance(record, dict) and record.get("status") == FINISHED
         except OmniMapError:
             pass
     if not finished:

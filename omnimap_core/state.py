@@ -11,7 +11,8 @@ Layout (format version :data:`FORMAT_VERSION`)::
 
 A save writes a fresh sibling folder and swaps it in with two renames, keeping the previous
 state until the new one is complete: a process killed mid-save leaves ``state/`` (or, between the
-two renames, ``state.previous/``) whole, and a half-written folder is never read.
+two renames, ``state.previous/``) whole, and a half-written folder is never read (the next save
+removes it). Files are not fsync'ed: this holds for a killed process, not for a power cut.
 """
 
 from __future__ import annotations
@@ -76,10 +77,23 @@ def generator_array(generator: torch.Generator) -> np.ndarray:
     return generator.get_state().numpy()
 
 
+def _alive(pid: str) -> bool:
+    try:
+        os.kill(int(pid), 0)
+    except (ValueError, ProcessLookupError):
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def write_state(directory: Path, components: dict[str, Arrays], meta: dict, config_yaml: str) -> Path:
     """Write ``directory/state`` as one unit (module docstring); returns the folder."""
     directory = Path(directory)
     final, previous = directory / STATE_DIR, directory / PREVIOUS_DIR
+    for stale in directory.glob(f"{STATE_DIR}.writing-*"):  # left by a process killed while saving
+        if not _alive(stale.name.rsplit("-", 1)[-1]):
+            shutil.rmtree(stale, ignore_errors=True)
     fresh = directory / f"{STATE_DIR}.writing-{os.getpid()}"
     shutil.rmtree(fresh, ignore_errors=True)
     fresh.mkdir(parents=True)

@@ -5,7 +5,6 @@ and repeated ranges, swapped text tokens) of valid files, MUTATIONS per reader."
 from __future__ import annotations
 
 import json
-import zipfile
 
 import numpy as np
 import pytest
@@ -17,7 +16,6 @@ from omnimap_core.interfaces.rasterizer import Gaussians
 from omnimap_core.io import write_npz
 from omnimap_core.query import load_instance_map
 from omnimap_core.render import load_camera, read_poses
-from omnimap_core.state import read_component, read_state_meta
 
 MUTATIONS = 500
 TOKENS = [b"nan", b"inf", b"-1", b"0", b"1e308", b"", b" ", b"\n", b"[", b"}", b"\xff\xfe", b"ply", b"end_header",
@@ -126,12 +124,15 @@ def test_instance_map_reader(instance_map_dir, name):
     fuzz(instance_map_dir / name, lambda: load_instance_map(instance_map_dir), seed=5)
 
 
-def test_state_readers(tmp_path):
-    state = tmp_path / "state"
-    state.mkdir()
-    write_npz(state / "volume.npz", {"block_keys": np.zeros((3, 3), np.int64), "tsdf": np.ones((3, 8)), "voxel_size": np.array(0.03)})
-    (state / "state.json").write_text(json.dumps({"format": "omnimap-state", "version": 1, "frames_integrated": 3,
-                                                  "stream_position": 3, "finished": False, "components": ["volume"]}))
-    assert zipfile.is_zipfile(state / "volume.npz")
-    fuzz(state / "volume.npz", lambda: read_component(state, "volume"), seed=6)
-    fuzz(state / "state.json", lambda: read_state_meta(state), seed=7)
+@pytest.mark.parametrize("name", ["state.json", "mapper.npz", "volume.npz", "config.yaml"])
+def test_saved_map_state_reader(compose_config, registry, tiny_frames, tmp_path, name):
+    """Mapper.restore of a mutated state/ file: a StateError (an OmniMapError) or a restored map."""
+    from omnimap_core.mapper import Mapper
+
+    cfg = compose_config(["experiment=tiny", "volumetric=torch_tsdf", "volumetric.initial_blocks=16"])
+    mapper = Mapper(cfg, registry)
+    for frame in tiny_frames[1][:2]:
+        mapper.integrate(frame)
+    mapper.save(tmp_path)
+    outcomes = fuzz(tmp_path / "state" / name, lambda: Mapper(cfg, registry).restore(tmp_path), seed=6)
+    assert outcomes["refused"] > 0

@@ -143,10 +143,11 @@ def test_a_run_killed_after_a_checkpoint_resumes_to_the_same_map(uninterrupted, 
         process.wait()
     record = json.loads((out / "run.json").read_text())
     assert record["status"] == "running", "the run ended before it could be killed"
-    assert json.loads((out / STATE_DIR / "state.json").read_text())["frames_integrated"] in (6, 9)
+    saved = json.loads((out / STATE_DIR / "state.json").read_text())["frames_integrated"]
+    assert saved in (6, 9)  # the 2nd checkpoint, or the 3rd where it landed before the kill
     resumed = omnimap("run", f"resume={out}", cwd=tmp_path)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
-    assert "6 mapped frames (stream position 6) restored from" in resumed.stdout + resumed.stderr
+    assert f"{saved} mapped frames (stream position {saved}) restored from" in resumed.stdout + resumed.stderr
     record = json.loads((out / "run.json").read_text())
     assert record["status"] == "finished" and record["frames_integrated"] == FRAMES
     assert_same_map(out, reference)
@@ -179,12 +180,28 @@ def test_a_save_killed_midway_leaves_the_previous_state_loadable(uninterrupted, 
     after = saved_arrays(tmp_path)
     assert all(np.array_equal(before[c][k], after[c][k]) for c in before for k in before[c])
     # killed between the two renames of a save: state/ is gone, state.previous/ is whole
-    (tmp_path / STATE_DIR).rename(tmp_path / PREVIOUS_DIR)
-    assert find_state(tmp_path) == tmp_path / PREVIOUS_DIR
+    monkeypatch.setattr(state, "write_npz", real_write)
+    renames, real_rename = [], os.rename
+
+    def dies_at_the_second_rename(source, destination):
+        renames.append(destination)
+        if len(renames) == 2:
+            raise KeyboardInterrupt
+        real_rename(source, destination)
+
+    monkeypatch.setattr(state.os, "rename", dies_at_the_second_rename)
+    with pytest.raises(KeyboardInterrupt):
+        mapper.save(tmp_path)
+    monkeypatch.undo()
+    assert not (tmp_path / STATE_DIR).exists() and find_state(tmp_path) == tmp_path / PREVIOUS_DIR
     assert Mapper.load(tmp_path, registry).state.frames_integrated == 3
+    mapper.save(tmp_path)  # the next save completes the swap and cleans up
+    assert find_state(tmp_path) == tmp_path / STATE_DIR and not (tmp_path / PREVIOUS_DIR).exists()
+    assert Mapper.load(tmp_path, registry).state.frames_integrated == 4
 
 
 def test_a_state_of_another_version_or_configuration_is_refused(uninterrupted, registry, tmp_path, compose_config):
+    """Bug caught: a map built at 3 cm voxels continued at 5 cm, or a state of another format read as this one."""
     cfg, reference = uninterrupted
     other = compose_config([*MAP, "volumetric.voxel_size=0.05"])
     with pytest.raises(StateError, match=r"another configuration: volumetric.voxel_size: saved 0.03, now 0.05"):

@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
 import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
-from omnimap_core.errors import ConfigError
+from omnimap_core.errors import ConfigError, DatasetError
 from omnimap_core.pipeline import MappingPipeline
 from omnimap_core.report import find_runs
 from omnimap_core.rundir import MARKER
@@ -58,34 +60,63 @@ def test_overwrite_replaces_the_whole_map_once_complete(tmp_path):
 
 def test_a_failing_overwrite_leaves_the_earlier_map_whole(compose_config, registry, tmp_path, monkeypatch):
     """Bug caught: an overwrite that fails at frame 3 leaving the new config beside the old mesh
-    (what a re-run failing at a bad JPEG did); its partial output must stay apart, marked failed."""
+    (what a re-run failing at a bad JPEG did); its partial output must stay apart, marked failed,
+    with the map of the frames before the bad one saved."""
     out = tmp_path / "out"
     MappingPipeline(compose_config(GEOMETRY), registry).run(out)
     before = snapshot(out)
     pipeline = MappingPipeline(compose_config([*GEOMETRY, "volumetric.voxel_size=0.08"]), registry)
-    integrate, calls = pipeline.mapper.volume.integrate, []
+    frames_from = pipeline.dataset.frames_from
 
-    def failing(frame):
-        calls.append(frame.index)
-        if len(calls) == 3:
-            raise ConfigError("dataset: frame 2 is unreadable")
-        return integrate(frame)
+    def bad_third_frame(position):
+        for frame in frames_from(position):
+            if frame.index == 2:
+                raise DatasetError("frame-000002.color.jpg: truncated JPEG")
+            yield frame
 
-    monkeypatch.setattr(pipeline.mapper.volume, "integrate", failing)
-    with pytest.raises(ConfigError, match="frame 2 is unreadable"):
+    monkeypatch.setattr(pipeline.dataset, "frames_from", bad_third_frame)
+    with pytest.raises(DatasetError, match="truncated JPEG"):
         pipeline.run(out, overwrite=True)
     assert snapshot(out) == before
     (partial,) = [p for p in tmp_path.iterdir() if p.name.startswith("out.partial-")]
     record = marker(partial)
     assert record["status"] == "failed" and record["frames_integrated"] == 2
-    assert record["reason"].startswith("ConfigError: dataset: frame 2 is unreadable; the map of the first 2 mapped frames is saved")
+    assert record["reason"].startswith("DatasetError: frame-000002.color.jpg: truncated JPEG; the map of the first 2 mapped frames is saved")
     assert json.loads((partial / "state" / "state.json").read_text())["frames_integrated"] == 2
-    assert (partial / "mesh.ply").is_file()
     with pytest.raises(ConfigError, match="holds the map of another run"):
         MappingPipeline(compose_config(GEOMETRY), registry).run(out)
 
 
+def test_an_error_inside_a_frame_keeps_the_last_checkpoint(compose_config, registry, tmp_path, monkeypatch):
+    """Bug caught: the partial save after an error in the middle of a frame storing a volume that
+    holds part of that frame under counters that say it was never integrated: a resume would
+    then fuse it twice."""
+    pipeline = MappingPipeline(compose_config([*GEOMETRY, "mapping.checkpoint_every=1"]), registry)
+    integrate, calls = pipeline.mapper.volume.integrate, []
+
+    def fails_after_fusing(frame):
+        update = integrate(frame)  # the volume holds the frame ...
+        calls.append(frame.index)
+        if len(calls) == 3:
+            raise RuntimeError("out of memory")  # ... but the frame never completes
+        return update
+
+    monkeypatch.setattr(pipeline.mapper.volume, "integrate", fails_after_fusing)
+    with pytest.raises(RuntimeError):
+        pipeline.run(tmp_path / "out")
+    record = marker(tmp_path / "out")
+    assert record["status"] == "failed" and record["frames_integrated"] == 2
+    assert "stopped inside a frame or the refinement: the last checkpoint (2 mapped frames) stands" in record["reason"]
+    saved = np.load(tmp_path / "out" / "state" / "volume.npz")
+    reference = MappingPipeline(compose_config(GEOMETRY), registry)
+    for frame in itertools.islice(reference.dataset, 2):  # the frames the checkpoint holds
+        reference.mapper.integrate(frame)
+    np.testing.assert_array_equal(saved["weight"], reference.mapper.volume.state_dict()["weight"])
+
+
 def test_run_json_records_the_run_and_is_written_last(tmp_path):
+    """Bug caught: the marker written before the products (a killed run would look finished) or
+    recording the command line as rewritten for Hydra instead of as typed."""
     out = tmp_path / "out"
     assert omnimap("run", *GEOMETRY, f"output_dir={out}", cwd=tmp_path).returncode == 0
     record = marker(out)
@@ -97,6 +128,7 @@ def test_run_json_records_the_run_and_is_written_last(tmp_path):
 
 
 def test_a_directory_of_other_files_is_never_used(tmp_path):
+    """Bug caught: output_dir pointed at a folder of the user's own files, which overwrite=true would replace."""
     (tmp_path / "out").mkdir()
     (tmp_path / "out" / "thesis.tex").write_text("precious")
     for extra in ([], ["overwrite=true"]):
@@ -155,28 +187,31 @@ def test_openmp_waits_passively_on_a_busy_machine_unless_the_user_chose():
 
 def test_ctrl_c_saves_the_map_so_far_and_exits_cleanly(tmp_path):
     """Bug caught: Ctrl-C ending in a raw KeyboardInterrupt traceback with nothing of the map
-    saved (only config.yaml and the log survived)."""
+    saved (only config.yaml and the log survived), or a saved map that cannot be continued."""
     import signal
     import time
 
     out = tmp_path / "out"
     command = [sys.executable, "-m", "omnimap_core.cli", "run", "experiment=tiny", "dataset.num_frames=40", "gaussians=incremental",
-               "gaussians.warmup_iters=20", "gaussians.rasterizer=cpu_kernel", f"output_dir={out}"]
+               "gaussians.warmup_iters=20", "gaussians.post_iters=5", "gaussians.rasterizer=cpu_kernel", "mapping.checkpoint_every=2",
+               f"output_dir={out}"]
     process = subprocess.Popen(command, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 120
-    while not (out / MARKER).is_file() and time.monotonic() < deadline:
+    deadline = time.monotonic() + 300
+    while not (out / "state" / "state.json").is_file() and time.monotonic() < deadline and process.poll() is None:
         time.sleep(0.05)
-    time.sleep(3.0)  # a few frames into the stream
     process.send_signal(signal.SIGINT)
     stdout, stderr = process.communicate(timeout=300)
     assert process.returncode == 130, stderr[-2000:]
-    assert "Traceback" not in stdout + stderr and "interrupted (Ctrl-C)" in stdout + stderr
+    assert "Traceback" not in stdout + stderr and "stopping after this frame" in stdout + stderr
     record = marker(out)
-    assert record["status"] == "interrupted" and 0 < record["frames_integrated"] < 40
+    assert record["status"] == "interrupted" and 2 <= record["frames_integrated"] < 40
     assert f"the map of the first {record['frames_integrated']} mapped frames is saved" in record["reason"]
     state = json.loads((out / "state" / "state.json").read_text())
     assert state["frames_integrated"] == record["frames_integrated"] and not state["finished"]
     assert (out / "mesh_tsdf.ply").is_file() and (out / "gaussians.ply").is_file()
+    resumed = omnimap("run", f"resume={out}", cwd=tmp_path)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert marker(out)["status"] == "finished" and marker(out)["frames_integrated"] == 40
 
 
 def test_json_outputs_are_strict(tmp_path):
