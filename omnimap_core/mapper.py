@@ -156,7 +156,7 @@ class Mapper:
         if m.num_threads < 1:
             raise ConfigError(f"mapping.num_threads: must be >= 1, got {m.num_threads}")
         if OPENMP_WAIT_POLICY:
-            log.info("OpenMP: other processes keep the cores busy: threads wait passively (OMP_WAIT_POLICY=%s)%s",
+            log.info("OpenMP: other processes are running: threads wait passively (OMP_WAIT_POLICY=%s)%s",
                      OPENMP_WAIT_POLICY, f", except those of {', '.join(OPENMP_LOADED_BEFORE)}, imported before omnimap"
                      if OPENMP_LOADED_BEFORE else "")
         torch.set_num_threads(int(m.num_threads))

@@ -85,6 +85,7 @@ def lock_run_dir(directory: Path):
     try:
         yield
     finally:
+        path.unlink(missing_ok=True)  # while still held: a finished directory keeps no lock file
         fcntl.flock(handle, fcntl.LOCK_UN)
         handle.close()
 

@@ -46,28 +46,28 @@ def retain_freed_memory(megabytes: int) -> bool:
 
 #: OpenMP wait policy for a busy machine (see :func:`openmp_wait_policy`)
 BUSY_WAIT_POLICY = "PASSIVE"
-#: the machine counts as busy when other processes keep this many cores running, on average
-#: over the last minute or right now
-BUSY_CORES = 0.5
 
 
-def other_runnable_processes(samples: int = 3, interval_s: float = 0.01) -> float:
-    """Median number of other runnable tasks (``/proc/loadavg``'s running count, less this one)."""
+def other_runnable_processes(samples: int = 5, interval_s: float = 0.01) -> int:
+    """Median number of other runnable tasks (``/proc/loadavg``'s running count, less this one).
+
+    The run queue now, not the load average: the load average also counts the run that just
+    ended (a second run started right after the first would take the machine for busy)."""
     counts = []
     for i in range(samples):
         try:
             with open("/proc/loadavg") as f:
                 counts.append(int(f.read().split()[3].split("/")[0]) - 1)
         except (OSError, ValueError, IndexError):
-            return 0.0
+            return 0
         if i + 1 < samples:
             time.sleep(interval_s)
     return sorted(counts)[len(counts) // 2]
 
 
-def openmp_wait_policy(load_1min: float, runnable_now: float) -> str | None:
-    """The OMP_WAIT_POLICY a run should start with: passive on a busy machine, else None (libgomp's
-    default: spin a while, then sleep).
+def openmp_wait_policy(other_runnable: int) -> str | None:
+    """The OMP_WAIT_POLICY a run should start with: passive where other processes are running
+    (a CPU-bound one always is), else None (libgomp's default: spin a while, then sleep).
 
     The OpenMP runtimes of torch and Open3D read the policy once, when they load. Spinning waits
     make back-to-back parallel regions fast on idle cores, but beside another CPU-bound process
@@ -75,7 +75,7 @@ def openmp_wait_policy(load_1min: float, runnable_now: float) -> str | None:
     several-fold; sleeping waits cost a third on idle cores (benchmarks/RESULTS.md, "Busy
     machine"). A process that starts competing after the run has started is not seen.
     """
-    return BUSY_WAIT_POLICY if max(load_1min, runnable_now) >= BUSY_CORES else None
+    return BUSY_WAIT_POLICY if other_runnable >= 1 else None
 
 
 def set_openmp_wait_policy() -> str | None:
@@ -83,11 +83,7 @@ def set_openmp_wait_policy() -> str | None:
     user set ``OMP_WAIT_POLICY`` or ``GOMP_SPINCOUNT``; returns the policy set, if any."""
     if "OMP_WAIT_POLICY" in os.environ or "GOMP_SPINCOUNT" in os.environ:
         return None
-    try:
-        load = os.getloadavg()[0]
-    except OSError:
-        load = 0.0
-    policy = openmp_wait_policy(load, other_runnable_processes())
+    policy = openmp_wait_policy(other_runnable_processes())
     if policy is not None:
         os.environ["OMP_WAIT_POLICY"] = policy
     return policy

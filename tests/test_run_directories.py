@@ -163,9 +163,8 @@ def test_openmp_waits_passively_on_a_busy_machine_unless_the_user_chose():
     reports its spin count when asked (0 = passive)."""
     from omnimap_core.runtime import openmp_wait_policy
 
-    assert openmp_wait_policy(load_1min=0.1, runnable_now=0) is None  # idle: libgomp's default spin
-    assert openmp_wait_policy(load_1min=1.0, runnable_now=0) == "PASSIVE"
-    assert openmp_wait_policy(load_1min=0.0, runnable_now=1) == "PASSIVE"  # a competitor that just started
+    assert openmp_wait_policy(other_runnable=0) is None  # idle: libgomp's default spin
+    assert openmp_wait_policy(other_runnable=1) == "PASSIVE"
 
     def spin_count(env: dict) -> str:
         code = "import omnimap_core, torch; torch.ones(100000).sum()"
