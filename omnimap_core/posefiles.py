@@ -34,6 +34,14 @@ def read_matrix(path: Path, rows: int, cols: int) -> np.ndarray:
     return values.reshape(rows, cols)
 
 
+def read_intrinsics(path: Path, rows: int, cols: int) -> np.ndarray:
+    """:func:`read_matrix` of a camera's intrinsics, which must be finite."""
+    K = read_matrix(path, rows, cols)
+    if not np.isfinite(K).all():
+        raise DatasetError(f"{path}: intrinsics with non-finite values (NaN or infinity)")
+    return K
+
+
 def check_pose(T: np.ndarray, where: str) -> np.ndarray:
     problem = rigid_transform_problem(T)
     if problem:

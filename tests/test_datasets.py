@@ -217,6 +217,13 @@ def test_missing_image(seven):
         load_all(seven)
 
 
+def test_nan_in_the_intrinsics_names_the_file(seven):
+    """Bug caught: NaN intrinsics passing the reader and failing later without the file's name."""
+    (seven / "camera-intrinsics.txt").write_text("525 0 nan\n0 525 240\n0 0 1\n")
+    with pytest.raises(DatasetError, match=r"camera-intrinsics.txt: intrinsics with non-finite values"):
+        load_all(seven)
+
+
 def test_a_missing_depth_partner_is_an_error_not_a_dropped_frame(seven):
     """Bug caught: a frame whose depth PNG is missing silently left out of the stream."""
     (seven / "frame-000001.depth.png").unlink()

@@ -25,7 +25,7 @@ from omegaconf import MISSING
 
 from omnimap_core.errors import DatasetError
 from omnimap_core.hookspecs import hookimpl
-from omnimap_core.posefiles import check_pose, read_matrix, read_text
+from omnimap_core.posefiles import check_pose, read_intrinsics, read_matrix, read_text
 from omnimap_core.registry import PluginSpec
 
 from ._sequence import FileSequenceSource, FrameRecord, SequenceOptions
@@ -83,7 +83,7 @@ class ScanNetSource(FileSequenceSource):
         for name in ("intrinsic_depth.txt", "intrinsic_color.txt"):
             if not (self.root / "intrinsic" / name).is_file():
                 raise DatasetError(f"scannet: missing intrinsics file {self.root / 'intrinsic' / name}")
-        self._K = read_matrix(self.root / "intrinsic" / "intrinsic_depth.txt", 4, 4)[:3, :3].copy()
+        self._K = read_intrinsics(self.root / "intrinsic" / "intrinsic_depth.txt", 4, 4)[:3, :3].copy()
         numbers = sorted(int(p.stem) for p in (self.root / "depth").glob("*.png") if p.stem.isdigit())
         records, skipped = [], []
         for n in numbers:

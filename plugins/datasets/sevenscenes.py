@@ -26,7 +26,7 @@ from omegaconf import MISSING
 
 from omnimap_core.errors import DatasetError
 from omnimap_core.hookspecs import hookimpl
-from omnimap_core.posefiles import check_pose, read_matrix
+from omnimap_core.posefiles import check_pose, read_intrinsics, read_matrix
 from omnimap_core.registry import PluginSpec
 
 from ._sequence import FileSequenceSource, FrameRecord, SequenceOptions
@@ -90,7 +90,7 @@ class SevenScenesSource(FileSequenceSource):
 
     def _read_intrinsics(self):
         path = self.root / "camera-intrinsics.txt"
-        K = read_matrix(path, 3, 3)
+        K = read_intrinsics(path, 3, 3)
         if K[2, 2] != 1 or K[0, 0] <= 0 or K[1, 1] <= 0:
             raise DatasetError(f"{path}: not a pinhole intrinsic matrix: {K.tolist()}")
         return K
