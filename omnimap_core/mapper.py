@@ -46,8 +46,7 @@ from .runtime import retain_freed_memory
 from .semantics.export import exported_instances, write_instance_map
 from .semantics.fusion import InstanceFusion
 from .semantics.masks import postprocess_masks
-from .state import (StateError, find_state, from_json_array, json_array, read_component, read_state_meta, require,
-                    write_state)
+from .state import StateError, find_state, from_json_array, json_array, read_component, read_state_meta, write_state
 from .timing import StageTimer
 
 log = logging.getLogger(__name__)
@@ -413,11 +412,8 @@ class Mapper:
                     *(["camera", "gaussians"] if self.gaussians is not None else [])}
         if set(meta.get("components", [])) != expected:
             raise StateError(f"{state_dir}: saved components {sorted(meta.get('components', []))}, this configuration needs {sorted(expected)}")
-        where = lambda name: f"{state_dir / name}.npz"
         mapper = read_component(state_dir, "mapper")
-        require(mapper, ("camera_frames", "camera_K", "camera_T_world_cam", "camera_size", "new_voxels_per_frame",
-                         "masks_per_semantic_frame", "timer"), where("mapper"))
-        try:
+        try:  # a missing or malformed array of any component is a KeyError / ValueError / ... here
             self.volume.load_state_dict(read_component(state_dir, "volume"))
             if self.fusion is not None:
                 self.fusion.load_state_dict(read_component(state_dir, "instances"))

@@ -24,6 +24,7 @@ Output directory (a public contract; see README "Outputs"):
                    mesh's colours rendered at the same poses as the anchor), the Gaussian count,
                    the model size and the surface coverage
     instances.ply, instances.npz, codebook.npz   the instance map (with a semantic front end)
+    state/         the whole map state, to load or resume (omnimap_core/state.py)
     run.json       written first and last: status (running, finished, failed, interrupted), start
                    and end, version, commit, command line (omnimap_core/rundir.py)
 """
@@ -64,7 +65,7 @@ from .timing import StageTimer
 log = logging.getLogger(__name__)
 
 @contextmanager
-def progress(cfg: DictConfig, phase: str):
+def progress(phase: str):
     """Log the start and the duration of a long phase (beside the frame bar)."""
     log.info("%s ...", phase)
     start = time.perf_counter()
@@ -182,7 +183,7 @@ class MappingPipeline:
                     raise KeyboardInterrupt
         if every and mapper.frames_integrated % every and not mapper.finished:
             self.save_state(work_dir)  # the refinement takes minutes: keep every frame's work
-        with progress(self.cfg, "final refinement"):
+        with progress("final refinement"):
             mapper.finish()
         log.info("mapped %d frames in %.1f s of mapping (%.2f frames/s)", mapper.frames_integrated, mapper.mapping_seconds,
                  mapper.frames_integrated / max(mapper.mapping_seconds, 1e-9))
@@ -225,14 +226,14 @@ class MappingPipeline:
             log.warning("state: not saved: %s", mapper.unsaveable)
         else:
             self.save_state(work_dir)
-        with progress(self.cfg, "writing the map"):
+        with progress("writing the map"):
             products = mapper.write_products(work_dir)
         metrics = {"dataset": self.plugins_name("dataset"), "frames": mapper.frames_integrated, "mesh": None}
         if products.gaussian_stats is not None:
             metrics["gaussians"] = products.gaussian_stats
             metrics["mesh_source"] = self.cfg.mapping.mesh_source
         if self.cfg.eval.enabled:
-            with timer.run_once("evaluation"), progress(self.cfg, "evaluation"):
+            with timer.run_once("evaluation"), progress("evaluation"):
                 metrics.update(self.evaluate_products(products))
         wall = mapper.mapping_seconds + sum(timer.per_frame.get("dataset", []))  # every process's share, on resume
         timings = timer.summary(mapper.frames_integrated, wall)

@@ -145,8 +145,3 @@ def read_component(state_dir: Path, name: str) -> Arrays:
     except Exception as exc:  # zipfile, zlib and numpy's format parser each raise their own types
         raise StateError(f"{path}: not a readable state file ({type(exc).__name__}: {exc})") from None
 
-
-def require(arrays: Arrays, names: tuple[str, ...], where: str) -> None:
-    missing = [name for name in names if name not in arrays]
-    if missing:
-        raise StateError(f"{where}: saved state lacks {', '.join(missing)}")

@@ -58,6 +58,10 @@ def test_multirun_sweeps_voxel_size(tmp_path, launcher):
         for job in (tmp_path / "sweep").iterdir() if (job / "mesh.ply").is_file()
     )
     assert sizes == [0.05, 0.08]
+    if launcher == "joblib":  # two parallel jobs share the cores: each gets half of them (default 2 threads)
+        threads = {yaml.safe_load((job / "config.yaml").read_text())["mapping"]["num_threads"]
+                   for job in (tmp_path / "sweep").iterdir() if (job / "config.yaml").is_file()}
+        assert threads == {min(2, max(1, len(os.sched_getaffinity(0)) // 2))}
 
 
 @pytest.mark.parametrize(

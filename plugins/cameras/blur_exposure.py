@@ -116,7 +116,9 @@ class BlurExposureCamera(CameraModel):
 
     def state_dict(self) -> dict[str, np.ndarray]:
         indices = sorted(self._frames)
-        stack = lambda part: torch.stack([self._frames[i][part].detach() for i in indices]).numpy() if indices else np.zeros((0, 2), np.float32)
+        def stack(part: int) -> np.ndarray:  # 0: the weights, 1: the shift of every frame
+            return torch.stack([self._frames[i][part].detach() for i in indices]).numpy() if indices else np.zeros((0, 2), np.float32)
+
         applied = [i for i in indices if i in self._image_sizes]
         return {"frames": np.array(indices, np.int64), "weights": stack(0), "shift": stack(1),
                 "applied_frames": np.array(applied, np.int64),
