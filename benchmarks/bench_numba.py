@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from omnimap_plugins.rasterizers import cpu_kernel
 
-from omnimap_core.bench import median_ms, random_scene
+from omnimap_apps.bench import median_ms, random_scene
 from results import commit, machine, write_section
 
 ALPHA_THRESHOLD, MAX_ALPHA, TRANSMITTANCE_STOP = 1.0 / 255.0, 0.99, 1e-4

@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/bench_rasterizer.py [--repeats 5] [--threads 2] [--write]
 
-Random scenes of 20k and 100k Gaussians at 160x120 and 320x240 (see omnimap_core/bench.py);
+Random scenes of 20k and 100k Gaussians at 160x120 and 320x240 (see apps/bench.py);
 ``--write`` replaces this benchmark's section of benchmarks/RESULTS.md.
 """
 
@@ -13,7 +13,7 @@ import argparse
 import torch
 from results import HERE, commit, machine, write_section
 
-from omnimap_core.bench import bench_rasterizer
+from omnimap_apps.bench import bench_rasterizer
 
 NAME, TITLE = "rasterizer", "Rasterizer speed"
 

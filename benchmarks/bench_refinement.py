@@ -38,7 +38,7 @@ def main() -> None:
     from hydra import compose, initialize_config_module
 
     from omnimap_core.gaussians.evaluation import is_withheld
-    from omnimap_core.pipeline import MappingPipeline
+    from omnimap_apps.run import MappingPipeline
 
     registry = PluginRegistry()
     register_configs(registry)

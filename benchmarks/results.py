@@ -32,7 +32,7 @@ def run_pipeline(registry, overrides: list[str]):
     from hydra import compose, initialize_config_module
     from hydra.core.global_hydra import GlobalHydra
 
-    from omnimap_core.pipeline import MappingPipeline
+    from omnimap_apps.run import MappingPipeline
 
     GlobalHydra.instance().clear()
     with initialize_config_module(config_module="omnimap_configs", version_base="1.3"):

@@ -4,7 +4,8 @@
 #   omnimap run -m volumetric.voxel_size=0.03,0.05     # Hydra multirun (sweep)
 #   omnimap run experiment=sensor_effects        # presets in experiment/ override everything
 defaults:
-  - omnimap_schema          # structured schema (omnimap_core/config.py): unknown keys fail
+  - omnimap_schema          # structured schema (omnimap_core/config.py): unknown keys fail; the
+                            # mapping, fusion and eval defaults are its dataclasses'
   - _self_
   - detector: none
   - segmenter: none          # datasets with GT instance masks override these two (dataset/synthetic.yaml)
@@ -14,8 +15,6 @@ defaults:
   - gaussians: incremental  # the 3DGS field (gaussians=none: TSDF + instances only)
   - camera: identity
   - fusion: probabilistic
-  - mapping: default
-  - eval: default
   - experiment: null
 
 # null: Hydra's run directory (hydra.run.dir below; multirun: hydra.sweep.dir/<job number>).

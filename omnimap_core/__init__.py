@@ -1,8 +1,10 @@
 """omnimap: online RGB-D mapping with appearance (3DGS), geometry (TSDF) and instance semantics.
 
-The shared core: stage interfaces (:mod:`omnimap_core.interfaces`), the plugin registry
-(:mod:`omnimap_core.registry`), the configuration schema (:mod:`omnimap_core.config`) and the
-mapping pipeline (:mod:`omnimap_core.pipeline`). Concrete stages live in ``omnimap_plugins``.
+The shared core: the plugin SDK (stage interfaces, :mod:`omnimap_core.interfaces`), the plugin
+registry (:mod:`omnimap_core.registry`), the configuration schema (:mod:`omnimap_core.config`), the
+map (:class:`omnimap_core.mapper.Mapper`) and its saved state (:mod:`omnimap_core.state`).
+Concrete stages live in ``omnimap_plugins``; the commands that use the map (``omnimap run``,
+``eval``, ``query``, ``render``, ``report``, ``bench``) in ``omnimap_apps``.
 """
 
 import sys

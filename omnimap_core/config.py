@@ -18,7 +18,7 @@ from typing import Any, List, Optional
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
-from .errors import ConfigError
+from .interfaces.errors import ConfigError
 from .registry import DISABLED, STAGES, PluginRegistry
 from .semantics.fusion import FusionConfig
 
@@ -119,15 +119,23 @@ def _has_yaml(group: str, name: str) -> bool:
     return resources.files("omnimap_configs").joinpath(group, f"{name}.yaml").is_file()
 
 
+#: ConfigStore group of every plugin's dataclass defaults; a preset YAML in ``configs/<stage>/``
+#: starts from them (``- /plugin_defaults/<stage>@_here_: <name>``), so a default lives in one place
+PLUGIN_DEFAULTS = "plugin_defaults"
+
+
 def register_configs(registry: PluginRegistry) -> None:
-    """Store the schema and every YAML-less plugin's defaults in Hydra's ConfigStore."""
+    """Store the schema and every plugin's defaults in Hydra's ConfigStore: as the plugin's option
+    of its stage group where ``configs/`` has no preset YAML for it, and always in
+    :data:`PLUGIN_DEFAULTS` for the presets to extend."""
     cs = ConfigStore.instance()
     cs.store(name=SCHEMA_NAME, node=OmniMapConfig)
     for stage in (s.key for s in STAGES.values() if s.top_level):
         for name, plugin in registry.available(stage).items():
+            node = {"name": name, **OmegaConf.to_container(OmegaConf.structured(plugin.spec.config))}
+            cs.store(group=f"{PLUGIN_DEFAULTS}/{stage}", name=name, node=node)
             if not _has_yaml(stage, name):
-                defaults = OmegaConf.to_container(OmegaConf.structured(plugin.spec.config))
-                cs.store(group=stage, name=name, node={"name": name, **defaults})
+                cs.store(group=stage, name=name, node=node)
 
 
 def reject_targets(cfg: DictConfig | ListConfig) -> None:

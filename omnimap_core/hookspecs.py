@@ -5,19 +5,15 @@ A plugin is a module (or object) named by an entry point in the ``omnimap`` grou
     [project.entry-points.omnimap]
     my_backend = "my_package.my_backend_module"
 
-It implements one or more of the hooks below with ``@omnimap_core.hookspecs.hookimpl``. Each
+It implements one or more of the hooks below with ``@omnimap_core.interfaces.hookimpl``. Each
 hook is called once, when the registry discovers plugins, and returns a list of
-:class:`~omnimap_core.registry.PluginSpec` (name, implementing class, config dataclass). All
+:class:`~omnimap_core.interfaces.PluginSpec` (name, implementing class, config dataclass). All
 results are collected (no hook is first-result). Built-in plugins register exactly this way.
 """
 
 from __future__ import annotations
 
-import pluggy
-
-PROJECT = "omnimap"
-hookspec = pluggy.HookspecMarker(PROJECT)
-hookimpl = pluggy.HookimplMarker(PROJECT)
+from .interfaces.plugin import hookspec
 
 
 # --- input --------------------------------------------------------------------------------

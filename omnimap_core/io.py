@@ -11,7 +11,7 @@ from typing import Callable
 
 import numpy as np
 
-from .errors import OmniMapError
+from .interfaces.errors import OmniMapError
 
 
 def atomic_write(path: Path, write: Callable[[Path], None]) -> Path:

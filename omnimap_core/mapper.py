@@ -33,16 +33,15 @@ from omegaconf import DictConfig, OmegaConf
 
 from . import OPENMP_LOADED_BEFORE, OPENMP_WAIT_POLICY
 from .config import validate
-from .errors import ConfigError
+from .interfaces.errors import ConfigError
 from .gaussians.labels import gaussian_instance_labels
 from .gaussians.mesh import rendered_depth_mesh
 from .gaussians.ply import write_gaussians_ply
-from .gaussians.rasterizers import build_rasterizer
 from .interfaces import Frame, GaussianOptimizer, Gaussians, RenderCamera, VolumetricBackend
 from .io import atomic_write, write_json
 from .keytable import KeyTable, unique_keys
-from .registry import PluginRegistry
-from .runtime import retain_freed_memory
+from .registry import AUTO, STAGES, PluginRegistry
+from .runtime import release_freed_memory, retain_freed_memory
 from .semantics.export import exported_instances, write_instance_map
 from .semantics.fusion import InstanceFusion
 from .semantics.masks import postprocess_masks
@@ -51,6 +50,9 @@ from .timing import StageTimer
 
 log = logging.getLogger(__name__)
 
+#: seconds of mapping between two returns of freed memory to the system (runtime.release_freed_memory):
+#: one costs 5-15 ms here, so this bounds its share of the mapping time to about 1 %
+RELEASE_MEMORY_EVERY_S = 1.0
 #: what mesh.ply can be with the Gaussian stage (mapping.mesh_source)
 MESH_SOURCES = ("tsdf", "rendered_depth")
 #: config keys that may differ between a saved map and the run continuing it: how the run goes,
@@ -173,8 +175,8 @@ class Mapper:
         if self.gaussians is not None:
             if self.camera is None:
                 raise ConfigError("camera: the gaussians stage renders through a camera model; set camera=identity or camera=blur_exposure")
-            requested = getattr(self.plugins["gaussians"][1], "rasterizer", "auto")
-            self.rasterizer_name, rasterizer = build_rasterizer(self.registry, requested)
+            requested = OmegaConf.select(cfg, STAGES["rasterizer"].selected_by, default=AUTO)
+            self.rasterizer_name, rasterizer = self.registry.build_default("rasterizer", requested)
             log.info("gaussians: rasterizer %s", self.rasterizer_name)
             self.gaussians.bind(rasterizer, self.camera)
         self.fusion: InstanceFusion | None = None
@@ -202,6 +204,7 @@ class Mapper:
         self.finished = False
         #: wall seconds spent mapping (integrate + finish), over every process that built this map
         self.mapping_seconds = 0.0
+        self._memory_released_at = 0.0
         #: False while a frame or the final refinement is half applied (an exception stopped it):
         #: such a state is not saved
         self.consistent = True
@@ -249,8 +252,11 @@ class Mapper:
                 self.gaussians.step(frame, update, self.volume)
         self.frames_integrated += 1
         self.stream_position += 1
-        self.mapping_seconds += time.perf_counter() - start
         self.consistent = True
+        if self.mapping_seconds >= self._memory_released_at + RELEASE_MEMORY_EVERY_S:
+            release_freed_memory(int(self.cfg.mapping.retain_freed_memory_mb))
+            self._memory_released_at = self.mapping_seconds
+        self.mapping_seconds += time.perf_counter() - start
 
     def skip(self) -> None:
         """Count a stream frame that is withheld from the map (``mapping.holdout_every``)."""

@@ -3,8 +3,8 @@
 The sources include no torch headers (they take most of a minute to compile), so a library
 builds in about a second with ``torch.utils.cpp_extension.load`` (needs a C++ compiler and
 ninja) into ``${XDG_CACHE_HOME:-~/.cache}/omnimap/torch_extensions/<torch>-<hash>``; the hash
-covers the source, the flags and the CPU (sources are built with ``-march=native``), so an edited
-source, another torch or another CPU rebuilds. cpp_extension's lock file there makes concurrent
+covers the source, the flags and the CPU (sources are built with ``-march=native``, or
+``-march=$OMNIMAP_MARCH``), so an edited source, another torch or another CPU rebuilds. cpp_extension's lock file there makes concurrent
 first uses safe. Every caller keeps a pure Python/torch path for when the build is impossible.
 """
 
@@ -25,8 +25,11 @@ from torch.utils import cpp_extension
 log = logging.getLogger(__name__)
 
 # no -ffast-math: kernels that must round like their torch or numpy reference (and take the same
-# per-pixel decisions in a forward and a backward pass) may not be reassociated or fused
-CFLAGS = ("-O3", "-march=native", "-fopenmp", "-fno-math-errno", "-fno-trapping-math", "-ffp-contract=off")
+# per-pixel decisions in a forward and a backward pass) may not be reassociated or fused.
+#: OMNIMAP_MARCH picks another instruction set than this CPU's (e.g. x86-64-v2, to check that the
+#: kernels' tests hold on older CPUs)
+MARCH = os.environ.get("OMNIMAP_MARCH", "native")
+CFLAGS = ("-O3", f"-march={MARCH}", "-fopenmp", "-fno-math-errno", "-fno-trapping-math", "-ffp-contract=off")
 LDFLAGS = ("-fopenmp",)
 
 #: ctypes argument types, named for readability: every pointer is passed as an address

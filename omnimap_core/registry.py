@@ -13,15 +13,17 @@ import dataclasses
 import importlib.metadata
 import logging
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import pluggy
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from . import hookspecs
-from .errors import ConfigError, PluginError
+from .interfaces.errors import ConfigError, PluginError
+from .interfaces.plugin import PROJECT
 from .interfaces import (
+    PluginSpec,
     CameraModel,
     DatasetSource,
     Detector,
@@ -37,24 +39,8 @@ log = logging.getLogger(__name__)
 ENTRY_POINT_GROUP = "omnimap"
 #: the config value that switches an optional stage off
 DISABLED = "none"
-
-
-@dataclass(frozen=True)
-class PluginSpec:
-    """What a hook returns for one implementation.
-
-    Attributes:
-        name: the name configs select it by (``volumetric: open3d_tsdf``); unique per stage.
-        factory: the implementing class, a subclass of the stage's interface, constructed as
-            ``factory(config)`` with an instance of ``config``.
-        config: a dataclass of the implementation's parameters (types and defaults).
-        description: one line for ``omnimap plugins``.
-    """
-
-    name: str
-    factory: Callable[[Any], Any]
-    config: type
-    description: str = ""
+#: the name that picks the usable implementation with the highest ``PluginSpec.auto_priority``
+AUTO = "auto"
 
 
 @dataclass(frozen=True)
@@ -99,7 +85,7 @@ class PluginRegistry:
     """All stage implementations available in this environment."""
 
     def __init__(self, extra_plugins: tuple = (), load_entry_points: bool = True):
-        self._pm = pluggy.PluginManager(hookspecs.PROJECT)
+        self._pm = pluggy.PluginManager(PROJECT)
         self._pm.add_hookspecs(hookspecs)
         #: id(plugin module) -> "distribution version"
         self._dist_names: dict[int, str] = {}
@@ -207,6 +193,42 @@ class PluginRegistry:
             return str(name), OmegaConf.to_object(merged)
         except OmegaConfBaseException as exc:
             raise ConfigError(f"{stage} plugin '{name}': {exc.msg if hasattr(exc, 'msg') else exc}") from exc
+
+    def unavailable_reason(self, stage: str, name: str) -> str | None:
+        """Why plugin ``name`` cannot run here (its factory's ``unavailable_reason()``), or None."""
+        check = getattr(self.get(stage, name).spec.factory, "unavailable_reason", None)
+        return check() if check is not None else None
+
+    def resolve(self, stage: str, name: str) -> str:
+        """``name`` checked to be registered and able to run here; for ``auto``, the usable plugin
+        with the highest ``auto_priority`` (logging why it skipped the others)."""
+        key = STAGES[stage].selected_by or stage
+        available = self._plugins[stage]
+        if name != AUTO:
+            if name not in available:
+                raise ConfigError(f"{key}: unknown {stage} '{name}'. Available: {', '.join(sorted([AUTO, *available]))}")
+            reason = self.unavailable_reason(stage, name)
+            if reason:
+                raise ConfigError(f"{key}: '{name}' cannot run here: {reason}")
+            return name
+        candidates = sorted((p for p in available.values() if p.spec.auto_priority is not None),
+                            key=lambda p: -p.spec.auto_priority)
+        for plugin in candidates:
+            reason = self.unavailable_reason(stage, plugin.spec.name)
+            if reason:
+                log.info("%s auto: skipping %s (%s)", stage, plugin.spec.name, reason)
+                continue
+            log.info("%s auto: using %s", stage, plugin.spec.name)
+            return plugin.spec.name
+        raise ConfigError(f"{key}: auto found none of {', '.join(p.spec.name for p in candidates) or '(none)'} usable; "
+                          f"installed: {', '.join(sorted(available)) or '(none)'}")
+
+    def build_default(self, stage: str, name: str) -> tuple[str, Any]:
+        """(resolved name, instance with the plugin's default parameters) for ``name`` or ``auto``:
+        components selected inside another stage's section (the rasterizer) and by commands."""
+        name = self.resolve(stage, name)
+        spec = self.get(stage, name).spec
+        return name, spec.factory(spec.config())
 
     def build(self, stage: str, section: DictConfig | dict | None) -> Any:
         """Construct the stage from its config section; None for a switched-off optional stage."""

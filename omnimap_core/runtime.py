@@ -44,6 +44,32 @@ def retain_freed_memory(megabytes: int) -> bool:
     return bool(mallopt(_M_MMAP_THRESHOLD, mmap_threshold)) and trimmed
 
 
+def _libc_function(name: str):
+    try:
+        return getattr(ctypes.CDLL(ctypes.util.find_library("c")), name)
+    except (OSError, AttributeError, TypeError):
+        return None
+
+
+_malloc_trim = _libc_function("malloc_trim")
+
+
+def release_freed_memory(keep_mb: int) -> bool:
+    """Return the freed heap pages beyond ``keep_mb`` MB to the system (glibc ``malloc_trim``).
+
+    The trim threshold only shortens the heap at its top, which a live allocation pins; a mapping
+    run interleaves long-lived allocations (keyframes, cameras, Gaussians) with per-frame
+    temporaries, so without this its resident memory grows with the number of frames although
+    the memory in use does not (benchmarks/RESULTS.md, "Soak"). ``malloc_trim`` also releases
+    the free pages inside the heap. Returns False where the C library has no ``malloc_trim``.
+    """
+    if _malloc_trim is None:
+        return False
+    _malloc_trim.argtypes, _malloc_trim.restype = [ctypes.c_size_t], ctypes.c_int
+    _malloc_trim(keep_mb << 20)
+    return True
+
+
 #: OpenMP wait policy for a busy machine (see :func:`openmp_wait_policy`)
 BUSY_WAIT_POLICY = "PASSIVE"
 

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from . import __version__
-from .errors import OmniMapError
+from .interfaces.errors import OmniMapError
 from .io import read_json, write_json, write_npz, write_text
 
 FORMAT = "omnimap-state"

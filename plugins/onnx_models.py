@@ -6,7 +6,7 @@ from pathlib import Path
 
 import onnxruntime as ort
 
-from omnimap_core.errors import PluginError
+from omnimap_core.interfaces.errors import PluginError
 
 
 def load_session(path: str, providers: list[str], who: str):

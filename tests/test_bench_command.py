@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import re
 
-from omnimap_core.bench import available_rasterizers
+from omnimap_apps.bench import available_rasterizers
 from omnimap_core.registry import PluginRegistry
 
 from .test_cli import omnimap

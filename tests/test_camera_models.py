@@ -12,7 +12,6 @@ from omnimap_core.registry import PluginRegistry
 from omnimap_plugins.cameras.affine_exposure import AffineExposureCamera, AffineExposureCameraConfig
 from omnimap_plugins.cameras.blur_exposure import BlurExposureCamera, BlurExposureCameraConfig
 
-from .conftest import REPO
 
 
 def random_image(height=12, width=16, seed=0):
@@ -237,9 +236,9 @@ def test_affine_exposure_is_per_frame_with_one_group_at_its_learning_rate():
 # --- registration and configs --------------------------------------------------------------
 @pytest.mark.parametrize("name, config_class", [("blur_exposure", BlurExposureCameraConfig),
                                                 ("affine_exposure", AffineExposureCameraConfig)])
-def test_registered_and_yaml_lists_every_parameter_at_its_default(name, config_class):
+def test_registered_and_composed_with_every_parameter_at_its_default(name, config_class, compose_config):
     registry = PluginRegistry()
     assert registry.get("camera", name).spec.config is config_class
-    yaml = OmegaConf.to_container(OmegaConf.load(REPO / "configs" / "camera" / f"{name}.yaml"))
-    assert yaml.pop("name") == name
-    assert yaml == dataclasses.asdict(config_class())
+    section = OmegaConf.to_container(compose_config([f"camera={name}"]).camera)
+    assert section.pop("name") == name
+    assert section == dataclasses.asdict(config_class())

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from omnimap_core.checks import check_array, rigid_transform_problem
-from omnimap_core.errors import StageInputError
+from omnimap_core.interfaces.checks import check_array, rigid_transform_problem
+from omnimap_core.interfaces.errors import StageInputError
 from omnimap_core.geometry import backproject_depth, look_at, quaternion_to_matrix, resize_intrinsics
 from omnimap_core.interfaces import Frame
 

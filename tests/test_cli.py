@@ -16,7 +16,7 @@ from .conftest import REPO
 
 def omnimap(*args: str, cwd: Path, env: dict | None = None) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "omnimap_core.cli", *args],
+        [sys.executable, "-m", "omnimap_apps.cli", *args],
         cwd=cwd, env={**os.environ, **(env or {})}, capture_output=True, text=True, timeout=600,
     )
 

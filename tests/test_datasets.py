@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from omnimap_core.errors import DatasetError
+from omnimap_core.interfaces.errors import DatasetError
 from omnimap_core.geometry import resize_intrinsics
 from omnimap_plugins.datasets.replica import ReplicaConfig, ReplicaSource
 from omnimap_plugins.datasets.scannet import ScanNetConfig, ScanNetSource, read_class_table

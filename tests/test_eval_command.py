@@ -9,9 +9,9 @@ import sys
 import pytest
 import torch
 
-from omnimap_core.errors import ConfigError, OmniMapError
-from omnimap_core.evaluate_map import evaluate_map, format_table
-from omnimap_core.pipeline import MappingPipeline
+from omnimap_core.interfaces.errors import ConfigError, OmniMapError
+from omnimap_apps.evaluate import evaluate_map, format_table
+from omnimap_apps.run import MappingPipeline
 from tests.test_evaluation_metrics import tiny_lpips_state
 
 
@@ -30,7 +30,7 @@ def test_eval_reproduces_the_run_metrics_from_the_saved_files(compose_config, re
 def test_eval_command_prints_a_table(compose_config, registry, tmp_path):
     MappingPipeline(compose_config(["experiment=tiny", "eval.enabled=false"]), registry).run(tmp_path)
     assert json.loads((tmp_path / "metrics.json").read_text())["mesh"] is None
-    out = subprocess.run([sys.executable, "-m", "omnimap_core.cli", "eval", f"map={tmp_path}"],
+    out = subprocess.run([sys.executable, "-m", "omnimap_apps.cli", "eval", f"map={tmp_path}"],
                          capture_output=True, text=True, timeout=300, check=False)
     assert out.returncode == 0, out.stderr[-2000:]
     assert "F-score @ 5 cm (%)" in out.stdout

@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 import torch
 
-from omnimap_core.errors import OmniMapError
+from omnimap_core.interfaces.errors import OmniMapError
 from omnimap_core.gaussians.ply import read_gaussians_ply, write_gaussians_ply
 from omnimap_core.interfaces.rasterizer import Gaussians
 from omnimap_core.io import write_npz
-from omnimap_core.query import load_instance_map
-from omnimap_core.render import load_camera, read_poses
+from omnimap_apps.query import load_instance_map
+from omnimap_apps.render import load_camera, read_poses
 
 MUTATIONS = 500
 TOKENS = [b"nan", b"inf", b"-1", b"0", b"1e308", b"", b" ", b"\n", b"[", b"}", b"\xff\xfe", b"ply", b"end_header",
@@ -75,7 +75,7 @@ def test_splat_ply_reader(tmp_path):
 def test_mesh_reader(tmp_path):
     import trimesh
 
-    from omnimap_core.evaluate_map import read_mesh
+    from omnimap_apps.evaluate import read_mesh
 
     mesh = trimesh.creation.box(extents=(1, 2, 3))
     path = tmp_path / "mesh.ply"

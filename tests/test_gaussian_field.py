@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from omnimap_core.errors import StageInputError
+from omnimap_core.interfaces.errors import StageInputError
 from omnimap_core.gaussians.keyframes import KeyframeSelector
 from omnimap_core.gaussians.labels import gaussian_instance_labels
 from omnimap_core.gaussians.ply import read_gaussians_ply, write_gaussians_ply

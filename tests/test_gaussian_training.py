@@ -14,7 +14,7 @@ import json
 import numpy as np
 import pytest
 
-from omnimap_core.pipeline import MappingPipeline
+from omnimap_apps.run import MappingPipeline
 
 SCENE = ["experiment=sensor_effects", "dataset.width=160", "dataset.height=120", "dataset.focal=130.0",
          "dataset.num_frames=100", "dataset.max_frames=20", "dataset.novel_views=2", "mapping.holdout_every=5",

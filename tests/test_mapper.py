@@ -21,7 +21,7 @@ import pytest
 import trimesh
 
 from omnimap_core.mapper import Mapper
-from omnimap_core.pipeline import MappingPipeline
+from omnimap_apps.run import MappingPipeline
 from omnimap_core.state import PREVIOUS_DIR, STATE_DIR, StateError, find_state
 
 from .test_cli import omnimap
@@ -125,7 +125,7 @@ def test_a_run_killed_after_a_checkpoint_resumes_to_the_same_map(uninterrupted, 
     right after its 2nd checkpoint (every 3 frames), then `omnimap run resume=DIR` finishes it."""
     _, reference = uninterrupted
     out = tmp_path / "map"
-    command = [sys.executable, "-m", "omnimap_core.cli", "run", *MAP, "mapping.checkpoint_every=3", f"output_dir={out}"]
+    command = [sys.executable, "-m", "omnimap_apps.cli", "run", *MAP, "mapping.checkpoint_every=3", f"output_dir={out}"]
     process = subprocess.Popen(command, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 300
     try:
@@ -229,7 +229,7 @@ class NoOpen3D(importlib.abc.MetaPathFinder):
         if name == "open3d" or name.startswith("open3d."):
             raise ModuleNotFoundError("No module named 'open3d' (blocked by the test)")
 sys.meta_path.insert(0, NoOpen3D())
-from omnimap_core.cli import main
+from omnimap_apps.cli import main
 code = main(sys.argv[1:])
 assert "open3d" not in sys.modules
 sys.exit(code)
@@ -251,5 +251,6 @@ def test_torch_tsdf_maps_without_open3d(tmp_path, tiny_frames):
     refused = subprocess.run([sys.executable, "-c", BLOCK_OPEN3D, *args[:4], f"output_dir={tmp_path / 'other'}"], cwd=tmp_path,
                              capture_output=True, text=True, timeout=300)
     said = refused.stdout + refused.stderr
-    assert refused.returncode == 1 and "unknown plugin 'open3d_tsdf'" in said
+    assert refused.returncode == 1 and "'volumetric/open3d_tsdf'" in said
+    assert "omnimap_plugins.volumetric.open3d_tsdf (omnimap" in said and "cannot be imported" in said  # and why
     assert "omnimap_plugins.volumetric.open3d_tsdf (omnimap 0.1.0) cannot be imported: ModuleNotFoundError" in said

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from omnimap_core.errors import PluginError
+from omnimap_core.interfaces.errors import PluginError
 from omnimap_core.interfaces import Detection, Frame
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")  # torch's legacy ONNX exporter

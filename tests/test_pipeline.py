@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from omnimap_core.pipeline import MappingPipeline
+from omnimap_apps.run import MappingPipeline
 
 from .conftest import shared_data
 

@@ -13,9 +13,9 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from omnimap_core.errors import OmniMapError
-from omnimap_core.pipeline import MappingPipeline
-from omnimap_core.query import build_encoder, load_instance_map, rank_by_text
+from omnimap_core.interfaces.errors import OmniMapError
+from omnimap_apps.run import MappingPipeline
+from omnimap_apps.query import build_encoder, load_instance_map, rank_by_text
 
 FOREGROUND = ["table", "chair", "cabinet", "ball", "lamp", "box"]
 
@@ -41,7 +41,7 @@ def semantic_map(tmp_path_factory):
 
 
 def query(*args, cwd):
-    result = subprocess.run([sys.executable, "-m", "omnimap_core.cli", "query", *args], cwd=cwd,
+    result = subprocess.run([sys.executable, "-m", "omnimap_apps.cli", "query", *args], cwd=cwd,
                             capture_output=True, text=True, timeout=300, env=dict(os.environ))
     return result
 

@@ -14,7 +14,6 @@ from omnimap_plugins.rasterizers.torch_reference import TorchRasterizer
 
 from omnimap_core import native
 from omnimap_core.gaussians.projection import project_gaussians
-from omnimap_core.gaussians.rasterizers import build_rasterizer
 from omnimap_core.interfaces import RenderCamera
 from omnimap_core.registry import PluginRegistry
 
@@ -164,7 +163,7 @@ def test_auto_falls_back_to_torch_when_the_build_fails(monkeypatch, caplog):
     cpu_kernel._library.cache_clear()
     try:
         with caplog.at_level(logging.INFO):
-            name, rasterizer = build_rasterizer(PluginRegistry(), "auto")
+            name, rasterizer = PluginRegistry().build_default("rasterizer", "auto")
         reason = CpuKernelRasterizer.unavailable_reason()
     finally:
         monkeypatch.undo()

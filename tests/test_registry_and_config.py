@@ -8,10 +8,9 @@ from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
 
 from omnimap_core.config import validate
-from omnimap_core.errors import ConfigError, PluginError
-from omnimap_core.hookspecs import hookimpl
-from omnimap_core.interfaces import DatasetSource
-from omnimap_core.registry import STAGES, PluginRegistry, PluginSpec
+from omnimap_core.interfaces.errors import ConfigError, PluginError
+from omnimap_core.interfaces import DatasetSource, PluginSpec, hookimpl
+from omnimap_core.registry import STAGES, PluginRegistry
 
 from .conftest import REPO
 
@@ -105,6 +104,61 @@ def test_hook_with_unknown_argument_is_rejected():
 
     with pytest.raises(Exception, match="unexpected"):
         PluginRegistry(extra_plugins=(Wrong(),), load_entry_points=False)
+
+
+def test_the_plugin_sdk_imports_nothing_else_of_the_core():
+    """Catches an interface module importing a core helper (checks, errors, geometry ...): a
+    plugin must need nothing but ``omnimap_core.interfaces``."""
+    import subprocess
+    import sys
+
+    code = ("import sys, omnimap_core.interfaces as sdk; "
+            "print(' '.join(sorted(m for m in sys.modules if m.startswith('omnimap'))))")
+    loaded = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    # the package's __init__ sets the OpenMP policy (omnimap_core.runtime) before torch loads
+    outside = [m for m in loaded if not m.startswith("omnimap_core.interfaces") and m not in ("omnimap_core", "omnimap_core.runtime")]
+    assert not outside and "omnimap_core.interfaces.plugin" in loaded, outside
+    for name in ("PluginSpec", "hookimpl", "ConfigError", "StageInputError", "Rasterizer", "Frame"):
+        assert hasattr(__import__("omnimap_core.interfaces", fromlist=[name]), name)
+
+
+def _rasterizer_plugin(priority, reason):
+    from omnimap_core.interfaces import Rasterizer
+
+    class Custom(Rasterizer):
+        def __init__(self, config):
+            pass
+
+        @classmethod
+        def unavailable_reason(cls):
+            return reason
+
+        def render(self, gaussians, camera, background):
+            raise NotImplementedError
+
+    class Plugin:
+        @hookimpl
+        def omnimap_rasterizers(self):
+            return [PluginSpec("custom", Custom, EmptyConfig, auto_priority=priority)]
+
+    return Plugin()
+
+
+@pytest.mark.parametrize("priority, reason, expected", [
+    (100, None, "custom"),  # a third party's faster rasterizer wins auto
+    (100, "needs its accelerator", None),  # ... unless it cannot run here
+    (None, None, None),  # ... and without a priority it is only chosen by name
+])
+def test_auto_takes_the_usable_rasterizer_with_the_highest_priority(priority, reason, expected):
+    """Catches ``auto`` following a fixed list of built-in names (a third party could never win
+    it) or ignoring the availability check."""
+    registry = PluginRegistry(extra_plugins=(_rasterizer_plugin(priority, reason),))
+    built_in = PluginRegistry().resolve("rasterizer", "auto")
+    assert built_in in ("cpu_kernel", "torch", "gsplat")
+    assert registry.resolve("rasterizer", "auto") == (expected or built_in)
+    if reason:
+        with pytest.raises(ConfigError, match="gaussians.rasterizer: 'custom' cannot run here: needs its accelerator"):
+            registry.resolve("rasterizer", "custom")
 
 
 # --- composed configuration ------------------------------------------------------------
@@ -222,7 +276,7 @@ class FakeFrontEndPlugin:
     ],
 )
 def test_pipeline_refuses_stage_combinations_it_cannot_wire(compose_config, overrides, message):
-    from omnimap_core.pipeline import MappingPipeline
+    from omnimap_apps.run import MappingPipeline
 
     reg = PluginRegistry(extra_plugins=(FakeFrontEndPlugin(),))
     cfg = compose_config(["experiment=tiny", *overrides])
@@ -239,8 +293,8 @@ def test_pipeline_refuses_stage_combinations_it_cannot_wire(compose_config, over
 ])
 def test_out_of_range_numbers_fail_naming_the_key(compose_config, registry, overrides, message):
     """Bug caught: voxel_size=-0.03 mapping into an empty mesh with exit code 0, voxel_size=0 a ZeroDivisionError."""
-    from omnimap_core.errors import ConfigError
-    from omnimap_core.pipeline import MappingPipeline
+    from omnimap_core.interfaces.errors import ConfigError
+    from omnimap_apps.run import MappingPipeline
 
     with pytest.raises(ConfigError, match=re.escape(message)):
         MappingPipeline(compose_config(["experiment=tiny", *overrides]), registry)

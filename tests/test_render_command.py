@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 import torch
 
-from omnimap_core.cli import main
-from omnimap_core.errors import DatasetError
+from omnimap_apps.cli import main
+from omnimap_core.interfaces.errors import DatasetError
 from omnimap_core.gaussians.ply import write_gaussians_ply
 from omnimap_core.interfaces.rasterizer import Gaussians
-from omnimap_core.render import read_poses
+from omnimap_apps.render import read_poses
 
 SH_C0 = 0.28209479177387814
 WIDTH, HEIGHT = 64, 48

@@ -11,10 +11,10 @@ import sys
 import pytest
 from omegaconf import OmegaConf
 
-from omnimap_core.cli import main
-from omnimap_core.errors import ConfigError
-from omnimap_core.pipeline import MappingPipeline
-from omnimap_core.report import write_report
+from omnimap_apps.cli import main
+from omnimap_core.interfaces.errors import ConfigError
+from omnimap_apps.run import MappingPipeline
+from omnimap_apps.report import write_report
 
 #: a seconds-long geometry-only scene: the first 6 frames of the tiny turn at 80x60
 TINY = ["experiment=tiny", "dataset.max_frames=6", "dataset.width=80", "dataset.height=60", "dataset.focal=65"]
@@ -25,7 +25,7 @@ TINY = ["experiment=tiny", "dataset.max_frames=6", "dataset.width=80", "dataset.
 def test_multirun_over_two_voxel_sizes_and_its_report(launcher, tmp_path):
     sweep = tmp_path / "sweep"
     extra = ["hydra.launcher.n_jobs=2"] if launcher == "joblib" else []
-    done = subprocess.run([sys.executable, "-m", "omnimap_core.cli", "run", "-m", f"hydra/launcher={launcher}", *extra, *TINY,
+    done = subprocess.run([sys.executable, "-m", "omnimap_apps.cli", "run", "-m", f"hydra/launcher={launcher}", *extra, *TINY,
                            "volumetric.voxel_size=0.03,0.06", f"hydra.sweep.dir={sweep}"],
                           capture_output=True, text=True, timeout=600, cwd=tmp_path, check=False)
     assert done.returncode == 0, done.stderr[-3000:]

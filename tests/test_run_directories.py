@@ -12,10 +12,10 @@ import sys
 import numpy as np
 import pytest
 
-from omnimap_core.errors import ConfigError, DatasetError
-from omnimap_core.pipeline import MappingPipeline
-from omnimap_core.report import find_runs
-from omnimap_core.rundir import MARKER
+from omnimap_core.interfaces.errors import ConfigError, DatasetError
+from omnimap_apps.run import MappingPipeline
+from omnimap_apps.report import find_runs
+from omnimap_apps.rundir import MARKER
 
 from .test_cli import omnimap
 
@@ -191,7 +191,7 @@ def test_ctrl_c_saves_the_map_so_far_and_exits_cleanly(tmp_path):
     import time
 
     out = tmp_path / "out"
-    command = [sys.executable, "-m", "omnimap_core.cli", "run", "experiment=tiny", "dataset.num_frames=40", "gaussians=incremental",
+    command = [sys.executable, "-m", "omnimap_apps.cli", "run", "experiment=tiny", "dataset.num_frames=40", "gaussians=incremental",
                "gaussians.warmup_iters=20", "gaussians.post_iters=5", "gaussians.rasterizer=cpu_kernel", "mapping.checkpoint_every=2",
                f"output_dir={out}"]
     process = subprocess.Popen(command, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

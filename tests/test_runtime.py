@@ -47,8 +47,8 @@ def test_settings_beyond_a_c_int_of_bytes_are_refused():
 
 @pytest.mark.parametrize("value", [-1, 2048])
 def test_out_of_range_retention_is_a_config_error(compose_config, registry, value):
-    from omnimap_core.errors import ConfigError
-    from omnimap_core.pipeline import MappingPipeline
+    from omnimap_core.interfaces.errors import ConfigError
+    from omnimap_apps.run import MappingPipeline
 
     with pytest.raises(ConfigError, match=rf"mapping.retain_freed_memory_mb: must be 0..2047 MB .*got {value}"):
         MappingPipeline(compose_config(["experiment=tiny", f"mapping.retain_freed_memory_mb={value}"]), registry)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from omnimap_core.errors import PluginError, StageInputError
+from omnimap_core.interfaces.errors import PluginError, StageInputError
 from omnimap_core.interfaces import InstanceMask
 from omnimap_core.semantics.masks import postprocess_masks
 from omnimap_plugins.segmenters.dataset_masks import DatasetMasks, DatasetMasksConfig, color_word

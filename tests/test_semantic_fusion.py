@@ -295,7 +295,7 @@ def test_incremental_instance_sizes_match_a_full_recount():
 
 
 def test_bad_fusion_settings_name_their_key():
-    from omnimap_core.errors import ConfigError
+    from omnimap_core.interfaces.errors import ConfigError
 
     with pytest.raises(ConfigError, match="fusion.strategy: must be 'probabilistic' or 'iou', got 'vote'"):
         InstanceFusion(FusionConfig(strategy="vote"), embedding_dim=3)

@@ -120,7 +120,7 @@ def test_novel_views_are_off_the_trajectory():
 
 
 def test_bad_synthetic_config():
-    from omnimap_core.errors import DatasetError
+    from omnimap_core.interfaces.errors import DatasetError
 
     with pytest.raises(DatasetError, match="num_frames >= 1"):
         SyntheticSource(SyntheticConfig(num_frames=0))

@@ -1,10 +1,11 @@
-# GT instance masks without their ids + class-name captions, with a seeded front-end failure model.
-# The noise defaults are a moderate front end (project choice, not from the paper); turn them off
-# with experiment=clean_masks.
+# GT instance masks without their ids + class-name captions (plugins/segmenters/dataset_masks.py),
+# with a moderate front-end failure model (project choice, not from the paper; the plugin's own
+# defaults are perfect masks, as experiment=clean_masks selects).
+defaults:
+  - /plugin_defaults/segmenter@_here_: dataset_masks
+  - _self_
+
 name: dataset_masks
-seed: 0
-color_words: false
-exclude_classes: [unlabeled]
 miss_prob: 0.1            # a mask is not detected
 split_prob: 0.1           # over-segmentation: cut in two
 merge_prob: 0.1           # under-segmentation: merged with a neighbour

@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from pytorch_msssim import ssim
 
-from ..errors import OmniMapError
+from ..interfaces.errors import OmniMapError
 from ..interfaces import CameraModel, DatasetSource, Gaussians, NovelView, Rasterizer, RenderCamera
 
 
@@ -88,10 +88,10 @@ def render_quality(rasterizer: Rasterizer, gaussians: Gaussians, views: list[Ref
     def render(view: ReferenceView):
         height, width = view.depth.shape
         out = rasterizer.render(gaussians, RenderCamera.from_numpy(view.K, view.T_world_cam, width, height), background)
-        rgb = out.rgb
+        rgb = out.rgb.cpu()  # the camera model's parameters live on the CPU
         if view.frame_index is not None and str(view.frame_index) in fitted:
             rgb = sensor.apply(rgb, view.frame_index)
-        return rgb.cpu(), out.depth.cpu(), out.alpha.cpu()
+        return rgb, out.depth.cpu(), out.alpha.cpu()
 
     return score_views(views, render)
 

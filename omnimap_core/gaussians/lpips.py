@@ -26,7 +26,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-from ..errors import ConfigError
+from ..interfaces.errors import ConfigError
 
 #: LPIPS's ScalingLayer: inputs in [-1, 1] are shifted and scaled by these per-channel constants
 SHIFT = (-0.030, -0.088, -0.188)

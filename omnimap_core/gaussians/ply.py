@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..errors import StageInputError
+from ..interfaces.errors import StageInputError
 from ..interfaces.rasterizer import Gaussians
 from ..io import write_ply_vertices
 

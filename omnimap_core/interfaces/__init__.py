@@ -1,15 +1,19 @@
-"""Abstract stage interfaces and the dataclasses that flow between stages.
+"""The plugin SDK: abstract stage interfaces, the dataclasses that flow between stages, the
+registration types (:class:`PluginSpec`, :data:`hookimpl`) and the error types.
 
 Every stage of the map is one of these interfaces; concrete implementations are plugins
 (:mod:`omnimap_core.hookspecs`). Shapes, dtypes, units and frames are documented on each
-definition and checked at stage boundaries.
+definition and checked at stage boundaries (:mod:`.checks`). This package imports nothing from
+the rest of ``omnimap_core``: a plugin needs nothing else.
 """
 
 from .camera import CameraModel
 from .dataset import DatasetSource
 from .detector import Detector
 from .encoder import TextEncoder
+from .errors import ConfigError, DatasetError, OmniMapError, PluginError, StageInputError
 from .gaussians import GaussianOptimizer
+from .plugin import PluginSpec, hookimpl
 from .rasterizer import Gaussians, Rasterizer, RenderCamera, RenderOutput
 from .segmenter import SegmenterCaptioner
 from .types import (
@@ -24,6 +28,13 @@ from .types import (
 from .volumetric import VolumetricBackend
 
 __all__ = [
+    "ConfigError",
+    "DatasetError",
+    "OmniMapError",
+    "PluginError",
+    "PluginSpec",
+    "StageInputError",
+    "hookimpl",
     "CameraModel",
     "DatasetSource",
     "Detection",

@@ -13,7 +13,7 @@ class DatasetSource(ABC):
     """Delivers frames online: each frame once, in order, validated by the pipeline.
 
     Implementations take their config dataclass in ``__init__`` and should fail there (with a
-    :class:`~omnimap_core.errors.DatasetError` naming the file) when the data on disk is
+    :class:`~omnimap_core.interfaces.errors.DatasetError` naming the file) when the data on disk is
     unusable, before any frame is mapped.
     """
 

@@ -101,6 +101,9 @@ class RenderOutput:
 class Rasterizer(ABC):
     """Differentiable renderer of :class:`Gaussians`; gradients reach every Gaussian tensor."""
 
+    #: the device its input tensors live on where it needs one ("cuda"); "cpu" for the others
+    device: str = "cpu"
+
     @classmethod
     def unavailable_reason(cls) -> str | None:
         """Why this rasterizer cannot run here (e.g. "needs CUDA"), or None when it can."""

@@ -16,8 +16,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..checks import check_array, check_finite, check_range, rigid_transform_problem
-from ..errors import StageInputError
+from .checks import check_array, check_finite, check_range, rigid_transform_problem
+from .errors import StageInputError
 
 
 @dataclass

@@ -26,7 +26,7 @@ from abc import ABC, abstractmethod
 import numpy as np
 import trimesh
 
-from ..checks import check_array
+from .checks import check_array
 from .types import Frame, VoxelUpdate, VoxelValues
 
 

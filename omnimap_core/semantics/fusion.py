@@ -19,7 +19,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 import torch
 
-from ..errors import ConfigError
+from ..interfaces.errors import ConfigError
 from ..interfaces import Frame, InstanceMask, VolumetricBackend
 from ..keytable import KeyTable, pack_keys
 from . import fusion_kernel

@@ -26,9 +26,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from omnimap_core.hookspecs import hookimpl
-from omnimap_core.interfaces import CameraModel
-from omnimap_core.registry import PluginSpec
+from omnimap_core.interfaces import CameraModel, PluginSpec, hookimpl
 
 #: the paper's initial [ω_raw, ω_trans] and [x_trans, y_trans]
 INITIAL_WEIGHTS = (0.5, 0.5)

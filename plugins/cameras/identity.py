@@ -6,9 +6,7 @@ from dataclasses import dataclass
 
 import torch
 
-from omnimap_core.hookspecs import hookimpl
-from omnimap_core.interfaces import CameraModel
-from omnimap_core.registry import PluginSpec
+from omnimap_core.interfaces import CameraModel, PluginSpec, hookimpl
 
 
 @dataclass

@@ -17,7 +17,7 @@ from typing import Iterator, List, Optional
 import cv2
 import numpy as np
 
-from omnimap_core.errors import DatasetError
+from omnimap_core.interfaces.errors import DatasetError
 from omnimap_core.geometry import register_depth, resize_intrinsics
 from omnimap_core.interfaces import DatasetSource, Frame
 

@@ -23,10 +23,9 @@ from typing import Optional
 import numpy as np
 from omegaconf import MISSING
 
-from omnimap_core.errors import DatasetError
-from omnimap_core.hookspecs import hookimpl
-from omnimap_core.posefiles import check_pose, read_intrinsics, read_matrix, read_text
-from omnimap_core.registry import PluginSpec
+from omnimap_core.interfaces.errors import DatasetError
+from omnimap_core.interfaces import PluginSpec, hookimpl
+from .posefiles import check_pose, read_intrinsics, read_matrix, read_text
 
 from ._sequence import FileSequenceSource, FrameRecord, SequenceOptions
 

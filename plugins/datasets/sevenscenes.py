@@ -24,10 +24,9 @@ from typing import List, Optional
 import numpy as np
 from omegaconf import MISSING
 
-from omnimap_core.errors import DatasetError
-from omnimap_core.hookspecs import hookimpl
-from omnimap_core.posefiles import check_pose, read_intrinsics, read_matrix
-from omnimap_core.registry import PluginSpec
+from omnimap_core.interfaces.errors import DatasetError
+from omnimap_core.interfaces import PluginSpec, hookimpl
+from .posefiles import check_pose, read_intrinsics, read_matrix
 
 from ._sequence import FileSequenceSource, FrameRecord, SequenceOptions
 

@@ -19,10 +19,9 @@ from typing import Optional
 import numpy as np
 from omegaconf import MISSING
 
-from omnimap_core.errors import DatasetError
-from omnimap_core.hookspecs import hookimpl
-from omnimap_core.posefiles import read_timestamped, tum_pose
-from omnimap_core.registry import PluginSpec
+from omnimap_core.interfaces.errors import DatasetError
+from omnimap_core.interfaces import PluginSpec, hookimpl
+from .posefiles import read_timestamped, tum_pose
 
 from ._sequence import FileSequenceSource, FrameRecord, SequenceOptions
 

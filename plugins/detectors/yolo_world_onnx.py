@@ -17,10 +17,8 @@ import cv2
 import numpy as np
 from omegaconf import MISSING
 
-from omnimap_core.errors import PluginError
-from omnimap_core.hookspecs import hookimpl
-from omnimap_core.interfaces import Detection, Detector, Frame
-from omnimap_core.registry import PluginSpec
+from omnimap_core.interfaces.errors import PluginError
+from omnimap_core.interfaces import Detection, Detector, Frame, PluginSpec, hookimpl
 from omnimap_plugins.onnx_models import load_session
 
 LETTERBOX_FILL = 114 / 255.0

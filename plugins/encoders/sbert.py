@@ -16,10 +16,8 @@ from typing import Optional
 
 import numpy as np
 
-from omnimap_core.errors import PluginError
-from omnimap_core.hookspecs import hookimpl
-from omnimap_core.interfaces import TextEncoder
-from omnimap_core.registry import PluginSpec
+from omnimap_core.interfaces.errors import PluginError
+from omnimap_core.interfaces import PluginSpec, TextEncoder, hookimpl
 
 
 @dataclass

@@ -35,10 +35,11 @@ from torch.profiler import record_function
 from omnimap_core.gaussians.keyframes import KeyframeSelector
 from omnimap_core.gaussians.losses import LossWeights, mapping_loss
 from omnimap_core.gaussians.normals import normals_from_depth
-from omnimap_core.hookspecs import hookimpl
-from omnimap_core.interfaces import Frame, GaussianOptimizer, Gaussians, RenderCamera, VolumetricBackend, VoxelUpdate
+from omnimap_core.interfaces import (
+    Frame, GaussianOptimizer, Gaussians, PluginSpec, RenderCamera, VolumetricBackend, VoxelUpdate,
+    hookimpl,
+)
 from omnimap_core.keytable import KeyTable, pack_keys, unique_keys
-from omnimap_core.registry import PluginSpec
 from omnimap_core.state import generator_array, load_optimizer_arrays, optimizer_arrays
 
 log = logging.getLogger(__name__)
@@ -84,8 +85,9 @@ class IncrementalGaussiansConfig:
     window_size: int = 19
     #: final refinement after the stream: ``post_iters`` iterations, each over ``post_views``
     #: random keyframes (losses summed, one Adam step, camera model included). The official
-    #: refinement is 500 iterations of ``window_size`` (19) keyframes; 1 view an iteration is
-    #: how 3DGS trains
+    #: refinement is 500 iterations of ``window_size`` (19) keyframes (the paper_* presets); 1 view
+    #: an iteration is how 3DGS trains. 4000 x 1 was chosen on views it never trains on
+    #: (benchmarks/RESULTS.md "Refinement")
     post_iters: int = 4000
     post_views: int = 1
     #: Adam learning rates (official OmniMap / MonoGS values)

@@ -24,10 +24,8 @@ import torch
 
 from omnimap_core.gaussians.normals import normals_from_depth
 from omnimap_core.gaussians.projection import FOV_CLAMP, ProjectedGaussians, appearance
-from omnimap_core.hookspecs import hookimpl
-from omnimap_core.interfaces import Gaussians, Rasterizer, RenderCamera, RenderOutput
+from omnimap_core.interfaces import Gaussians, PluginSpec, Rasterizer, RenderCamera, RenderOutput, hookimpl
 from omnimap_core.native import INT, INT64, POINTER, cached_loader
-from omnimap_core.registry import PluginSpec
 
 SOURCE = Path(__file__).with_name("cpu_kernel.cpp")
 
@@ -195,4 +193,5 @@ class CpuKernelRasterizer(Rasterizer):
 @hookimpl
 def omnimap_rasterizers():
     return [PluginSpec("cpu_kernel", CpuKernelRasterizer, CpuKernelRasterizerConfig,
-                       "compiled multi-threaded CPU rasterizer (C++ / OpenMP, exact as torch)")]
+                       "compiled multi-threaded CPU rasterizer (C++ / OpenMP, exact as torch)",
+                       auto_priority=20)]  # auto: after gsplat (CUDA), before the torch reference

@@ -31,9 +31,7 @@ from dataclasses import dataclass
 import torch
 
 from omnimap_core.gaussians.normals import normals_from_depth
-from omnimap_core.hookspecs import hookimpl
-from omnimap_core.interfaces import Gaussians, Rasterizer, RenderCamera, RenderOutput
-from omnimap_core.registry import PluginSpec
+from omnimap_core.interfaces import Gaussians, PluginSpec, Rasterizer, RenderCamera, RenderOutput, hookimpl
 
 
 @dataclass
@@ -44,6 +42,8 @@ class GsplatRasterizerConfig:
 
 
 class GsplatRasterizer(Rasterizer):
+    device = "cuda"
+
     def __init__(self, config: GsplatRasterizerConfig | None = None):
         self.config = config or GsplatRasterizerConfig()
 
@@ -148,4 +148,5 @@ class GsplatRasterizer(Rasterizer):
 
 @hookimpl
 def omnimap_rasterizers():
-    return [PluginSpec("gsplat", GsplatRasterizer, GsplatRasterizerConfig, "nerfstudio gsplat CUDA rasterizer")]
+    return [PluginSpec("gsplat", GsplatRasterizer, GsplatRasterizerConfig, "nerfstudio gsplat CUDA rasterizer",
+                       auto_priority=30)]  # auto: the fastest where CUDA is

@@ -20,14 +20,12 @@ import torch
 
 from omnimap_core.gaussians.normals import normals_from_depth
 from omnimap_core.gaussians.projection import ProjectedGaussians, project_gaussians
-from omnimap_core.hookspecs import hookimpl
-from omnimap_core.interfaces import Gaussians, Rasterizer, RenderCamera, RenderOutput
+from omnimap_core.interfaces import Gaussians, PluginSpec, Rasterizer, RenderCamera, RenderOutput, hookimpl
 from omnimap_core.interfaces.rasterizer import (
     ALPHA_THRESHOLD,
     MAX_ALPHA,
     TRANSMITTANCE_STOP,
 )
-from omnimap_core.registry import PluginSpec
 
 
 @dataclass
@@ -190,4 +188,5 @@ def _zero_from(gaussians: Gaussians) -> torch.Tensor:
 
 @hookimpl
 def omnimap_rasterizers():
-    return [PluginSpec("torch", TorchRasterizer, TorchRasterizerConfig, "exact pure-torch reference (CPU / CUDA)")]
+    return [PluginSpec("torch", TorchRasterizer, TorchRasterizerConfig, "exact pure-torch reference (CPU / CUDA)",
+                       auto_priority=10, reference=True)]  # auto: the last resort, runs everywhere

@@ -21,10 +21,8 @@ from typing import List
 import cv2
 import numpy as np
 
-from omnimap_core.errors import StageInputError
-from omnimap_core.hookspecs import hookimpl
-from omnimap_core.interfaces import Detection, Frame, InstanceMask, SegmenterCaptioner
-from omnimap_core.registry import PluginSpec
+from omnimap_core.interfaces.errors import StageInputError
+from omnimap_core.interfaces import Detection, Frame, InstanceMask, PluginSpec, SegmenterCaptioner, hookimpl
 
 #: hue ranges (degrees) of the colour words
 HUES = [(15, "red"), (45, "orange"), (70, "yellow"), (165, "green"), (200, "cyan"), (260, "blue"), (320, "purple"), (345, "pink"), (360, "red")]

@@ -21,10 +21,8 @@ import cv2
 import numpy as np
 from omegaconf import MISSING
 
-from omnimap_core.errors import PluginError
-from omnimap_core.hookspecs import hookimpl
-from omnimap_core.interfaces import Detection, Frame, InstanceMask, SegmenterCaptioner
-from omnimap_core.registry import PluginSpec
+from omnimap_core.interfaces.errors import PluginError
+from omnimap_core.interfaces import Detection, Frame, InstanceMask, PluginSpec, SegmenterCaptioner, hookimpl
 from omnimap_plugins.onnx_models import load_session
 
 SAM_SIZE = 1024

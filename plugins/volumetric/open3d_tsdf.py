@@ -27,11 +27,9 @@ import torch
 import trimesh
 from torch.utils.dlpack import from_dlpack
 
-from omnimap_core.checks import check_positive
-from omnimap_core.hookspecs import hookimpl
-from omnimap_core.interfaces import Frame, VolumetricBackend, VoxelUpdate, VoxelValues
+from omnimap_core.interfaces.checks import check_positive
+from omnimap_core.interfaces import Frame, PluginSpec, VolumetricBackend, VoxelUpdate, VoxelValues, hookimpl
 from omnimap_core.keytable import pack_keys
-from omnimap_core.registry import PluginSpec
 
 ATTRIBUTES = ("tsdf", "weight", "color")
 

@@ -21,11 +21,9 @@ import torch
 import trimesh
 from skimage.measure import marching_cubes
 
-from omnimap_core.checks import check_positive
-from omnimap_core.hookspecs import hookimpl
-from omnimap_core.interfaces import Frame, VolumetricBackend, VoxelUpdate, VoxelValues
+from omnimap_core.interfaces.checks import check_positive
+from omnimap_core.interfaces import Frame, PluginSpec, VolumetricBackend, VoxelUpdate, VoxelValues, hookimpl
 from omnimap_core.keytable import KeyTable, pack_keys, unique_keys
-from omnimap_core.registry import PluginSpec
 
 
 @dataclass

@@ -16,11 +16,9 @@ from typing import Iterator
 
 import numpy as np
 
-from omnimap_core.errors import DatasetError
+from omnimap_core.interfaces.errors import DatasetError
 from omnimap_core.geometry import look_at
-from omnimap_core.hookspecs import hookimpl
-from omnimap_core.interfaces import DatasetSource, Frame, NovelView, SceneGroundTruth
-from omnimap_core.registry import PluginSpec
+from omnimap_core.interfaces import DatasetSource, Frame, NovelView, PluginSpec, SceneGroundTruth, hookimpl
 
 from .._sequence import SequenceOptions, apply_resize_and_trunc, select_frames
 from .scene import CLASS_NAMES, SceneRenderer, build_room

@@ -31,8 +31,9 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from omegaconf import OmegaConf
 
-from .errors import ConfigError
-from .io import atomic_write, read_json, write_text
+from omnimap_core.interfaces.errors import ConfigError
+from omnimap_core.io import atomic_write, read_json, write_text
+
 from .rundir import MARKER, describe, warn_if_unfinished
 
 log = logging.getLogger(__name__)

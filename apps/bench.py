@@ -16,13 +16,11 @@ import time
 
 import torch
 
-from .interfaces import Gaussians, Rasterizer, RenderCamera
-from .registry import PluginRegistry
+from omnimap_core.interfaces import Gaussians, Rasterizer, RenderCamera
+from omnimap_core.registry import PluginRegistry
 
 #: (Gaussians, width, height) of the default scenes
 DEFAULT_SIZES = ((20_000, 160, 120), (20_000, 320, 240), (100_000, 160, 120), (100_000, 320, 240))
-#: the reference first: the others are compared with it
-ORDER = ("torch", "cpu_kernel", "gsplat")
 
 
 def random_scene(n: int, width: int, height: int, seed: int = 0) -> tuple[Gaussians, RenderCamera]:
@@ -79,8 +77,10 @@ def time_rasterizer(rasterizer: Rasterizer, gaussians: Gaussians, camera: Render
 
 
 def available_rasterizers(registry: PluginRegistry) -> list[str]:
-    plugins = registry.available("rasterizer")
-    return [name for name in ORDER if name in plugins and plugins[name].spec.factory.unavailable_reason() is None]
+    """The rasterizers that can run here, the reference (``PluginSpec.reference``) first."""
+    plugins = registry.available("rasterizer").values()
+    ordered = sorted(plugins, key=lambda p: (not p.spec.reference, p.spec.name))
+    return [p.spec.name for p in ordered if registry.unavailable_reason("rasterizer", p.spec.name) is None]
 
 
 def bench_rasterizer(sizes=DEFAULT_SIZES, repeats: int = 5, registry: PluginRegistry | None = None) -> str:
@@ -98,12 +98,12 @@ def bench_rasterizer(sizes=DEFAULT_SIZES, repeats: int = 5, registry: PluginRegi
         for name in names:
             plugin = registry.get("rasterizer", name)
             rasterizer = plugin.spec.factory(plugin.spec.config())
-            forward, both = time_rasterizer(rasterizer, gaussians, camera, repeats,
-                                            device="cuda" if name == "gsplat" else "cpu")
-            if name == "torch":
+            forward, both = time_rasterizer(rasterizer, gaussians, camera, repeats, device=rasterizer.device)
+            is_reference = plugin.spec.reference
+            if is_reference:
                 reference = (forward, both)
             speedups = ("", "") if reference is None else (reference[0] / forward, reference[1] / both)
-            if reference is not None and name != "torch":
+            if reference is not None and not is_reference:
                 min_speedup = min(min_speedup, speedups[1])
             lines.append(f"| {name} | {n} | {width}x{height} | {forward:.1f} | {both:.1f} | "
                          + " | ".join(f"{s:.1f}x" if s else "" for s in speedups) + " |")

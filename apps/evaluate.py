@@ -23,6 +23,8 @@ and ``eval.rasterizer`` (``auto`` by default). The entries above replace those o
 
 from __future__ import annotations
 
+import dataclasses
+import logging
 import math
 from dataclasses import fields
 from pathlib import Path
@@ -32,19 +34,23 @@ import torch
 import trimesh
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
-from .config import EvalConfig, validate
-from .errors import ConfigError, OmniMapError
-from .gaussians.evaluation import TRAIN_VIEW_STRIDE, ReferenceView, novel_reference, render_quality, stream_views
-from .gaussians.lpips import AlexLPIPS
-from .gaussians.ply import read_gaussians_ply
-from .gaussians.rasterizers import AUTO, build_rasterizer
-from .interfaces import DatasetSource, Gaussians, Rasterizer, RenderCamera, RenderOutput, SceneGroundTruth
-from .io import read_json, write_json
-from .metrics import evaluate_mesh
+from omnimap_core.config import EvalConfig, validate
+from omnimap_core.gaussians.evaluation import TRAIN_VIEW_STRIDE, ReferenceView, novel_reference, render_quality, score_views, stream_views
+from omnimap_core.gaussians.lpips import AlexLPIPS
+from omnimap_core.gaussians.ply import read_gaussians_ply
+from omnimap_core.interfaces import CameraModel, DatasetSource, Gaussians, Rasterizer, RenderCamera, RenderOutput, SceneGroundTruth
+from omnimap_core.interfaces.errors import ConfigError, OmniMapError
+from omnimap_core.io import read_json, write_json
+from omnimap_core.metrics import evaluate_mesh
+from omnimap_core.registry import AUTO, PluginRegistry
+from omnimap_core.semantics.evaluation import semantic_metrics
+from omnimap_core.state import StateError, find_state, read_component
+
+from .mesh_render import MeshRenderer
 from .query import build_encoder, load_instance_map
-from .registry import PluginRegistry
 from .rundir import warn_if_unfinished
-from .semantics.evaluation import semantic_metrics
+
+log = logging.getLogger(__name__)
 
 #: ``eval.*`` options only ``omnimap eval`` reads, with their defaults
 EVAL_ONLY_OPTIONS = {"lpips_weights": None, "rasterizer": AUTO}
@@ -53,14 +59,19 @@ LPIPS_HINT = ("give eval.lpips_weights=PATH (AlexNet conv1..conv5 + LPIPS lin0..
 PEAK_MEMORY_HINT = "timings.json does not record peak memory (peak_memory.rss_mb)"
 
 
-def evaluate_map(directory: str | Path, overrides: list[str] = (), registry: PluginRegistry | None = None) -> dict:
+def evaluate_map(directory: str | Path, overrides: list[str] = (), registry: PluginRegistry | None = None,
+                 dataset: DatasetSource | None = None, during_run: bool = False) -> dict:
+    """Every metric of the map saved in ``directory``, merged into its ``metrics.json`` (see the
+    module docstring). ``omnimap run`` calls this on the directory it has just written (``dataset``:
+    its source, not built twice; ``during_run``: the map is not finished yet, by design)."""
     directory = Path(directory)
     cfg = load_run_config(directory, overrides)
-    warn_if_unfinished(directory, "eval")
+    if not during_run:
+        warn_if_unfinished(directory, "eval")
     lpips = AlexLPIPS.from_files(_paths(cfg.eval.lpips_weights)) if cfg.eval.lpips_weights else None  # fail before any work
     registry = registry or PluginRegistry()
     validate(cfg, registry)
-    dataset = registry.build("dataset", cfg.dataset)
+    dataset = dataset or registry.build("dataset", cfg.dataset)
     gt = dataset.ground_truth()
     metrics_path = directory / "metrics.json"
     metrics = read_json(metrics_path) if metrics_path.is_file() else {}
@@ -80,11 +91,11 @@ def evaluate_map(directory: str | Path, overrides: list[str] = (), registry: Plu
             metrics["semantics"] = semantic_metrics(
                 instances.centers, instances.voxel_ids, instances.instance_ids, instances.embeddings, gt,
                 build_encoder(instances, registry).encode, list(cfg.eval.semantic_exclude), cfg.eval.label_transfer_k)
+            log_semantics(metrics["semantics"])
     splats = None
     if (directory / "gaussians.ply").is_file():
         splats = read_gaussians_ply(directory / "gaussians.ply")
-        metrics["rendering"] = evaluate_rendering(directory, splats, dataset, gt, lpips, str(cfg.eval.rasterizer), registry,
-                                                  int(OmegaConf.select(cfg, "mapping.holdout_every", default=0) or 0))
+        metrics["rendering"] = evaluate_rendering(directory, splats, dataset, gt, lpips, cfg, registry)
     metrics["efficiency"] = efficiency(directory, splats)
     write_json(metrics_path, metrics)
     return metrics
@@ -142,6 +153,9 @@ def mesh_quality(path: Path, gt: SceneGroundTruth, eval_cfg: DictConfig) -> dict
         at.f_score_threshold = threshold
         results.append(evaluate_mesh(mesh, gt, at))
     main = results[0]
+    log.info("%s vs visible GT: accuracy %.2f cm, completion %.2f cm, completion ratio %.1f %%, F-score %.1f %% @ %.0f cm",
+             Path(path).name, main["accuracy_cm"], main["completion_cm"], 100 * main["completion_ratio"],
+             100 * main["f_score"], main["threshold_cm"])
     if len(results) > 1:
         main["at_thresholds"] = [{key: r[key] for key in ("threshold_cm", "precision", "completion_ratio", "f_score")}
                                  for r in results]
@@ -164,31 +178,78 @@ class _ScoreLPIPS(Rasterizer):
 
 
 def evaluate_rendering(directory: Path, splats: Gaussians, dataset: DatasetSource, gt: SceneGroundTruth | None,
-                       lpips: AlexLPIPS | None, rasterizer_name: str, registry: PluginRegistry, holdout_every: int = 0) -> dict:
-    """``render_quality`` of the saved field on the training and novel views, plus LPIPS where given."""
+                       lpips: AlexLPIPS | None, cfg: DictConfig, registry: PluginRegistry) -> dict:
+    """``render_quality`` of the saved field on the training views (raw and through the saved
+    camera model), the novel views and the held-out frames (with the TSDF mesh rendered at the
+    held-out poses as the anchor), plus LPIPS where given."""
     cameras_path = directory / "cameras.json"
     if not cameras_path.is_file():
         raise OmniMapError(f"eval: {cameras_path} is missing (a Gaussian map needs the poses it was built from)")
     cameras = read_json(cameras_path)
-    name, rasterizer = build_rasterizer(registry, rasterizer_name)
+    holdout_every = int(OmegaConf.select(cfg, "mapping.holdout_every", default=0) or 0)
+    name, rasterizer = registry.build_default("rasterizer", str(cfg.eval.rasterizer))
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")  # as `omnimap render`
     splats = Gaussians(**{k: None if v is None else v.to(device) for k, v in vars(splats).items()})
-    background = torch.zeros(3, device=device)  # the pipeline evaluates over black too
+    background = torch.zeros(3, device=device)  # the mapping renders over black too
+    sensor, sensor_reason = saved_camera_model(directory, cfg, registry)
     novel = [novel_reference(f"novel_{i}", v) for i, v in enumerate(gt.novel_views)] if gt else []
-    result = {}
     train, heldout = stream_views(dataset, cameras, holdout_every)
-    for split, views in (("train", train), ("novel", novel), ("heldout", heldout)):
-        scorer = _ScoreLPIPS(rasterizer, lpips, views) if lpips else None
-        quality = render_quality(scorer or rasterizer, splats, views, background)
+    result = {}
+    for split, views, through in (("train", train, None), ("train_camera_model", train, sensor),
+                                  ("novel", novel, None), ("heldout", heldout, None)):
+        if split == "train_camera_model" and sensor is None:
+            result[split], result[f"{split}_reason"] = None, sensor_reason
+            continue
+        scorer = _ScoreLPIPS(rasterizer, lpips, views) if lpips and through is None else None
+        quality = render_quality(scorer or rasterizer, splats, views, background, sensor=through)
         if quality is not None:
             quality["lpips"] = float(np.mean(scorer.scores)) if scorer else None
             for view, score in zip(views, scorer.scores if scorer else []):
                 quality["per_view"][view.name]["lpips"] = score
         result[split] = quality
+    if heldout:
+        result["heldout_tsdf_mesh"] = score_views(heldout, mesh_view_renderer(read_mesh(directory / "mesh_tsdf.ply")))
+        if gt is not None and gt.surface_vertices is not None:
+            # a held-out frame's sensor depth carries the sensor's noise: also score against the GT surface's depth
+            exact = mesh_view_renderer(trimesh.Trimesh(gt.surface_vertices, gt.surface_faces, process=False))
+            truth = [dataclasses.replace(view, depth=exact(view)[1].numpy()) for view in heldout]
+            result["heldout"]["depth_l1_gt_cm"] = render_quality(rasterizer, splats, truth, background)["depth_l1_cm"]
     result.update(train_view_stride=TRAIN_VIEW_STRIDE, holdout_every=holdout_every, rasterizer=name)
     if lpips is None:
         result["lpips_reason"] = f"no LPIPS weights: {LPIPS_HINT}"
+    for split in ("train", "train_camera_model", "novel", "heldout", "heldout_tsdf_mesh"):
+        if result.get(split):
+            log.info("rendering (%s, %d views): PSNR %.2f dB, SSIM %.3f, depth L1 %.2f cm", split, result[split]["views"],
+                     result[split]["psnr"], result[split]["ssim"], result[split]["depth_l1_cm"])
     return result
+
+
+def mesh_view_renderer(mesh: trimesh.Trimesh):
+    """A :data:`ViewRenderer` of a coloured mesh (rgb, depth, alpha per reference view)."""
+    renderer = MeshRenderer(mesh)
+    return lambda view: renderer.render(view.K, view.T_world_cam, view.depth.shape[1], view.depth.shape[0])
+
+
+def saved_camera_model(directory: Path, cfg: DictConfig, registry: PluginRegistry) -> tuple[CameraModel | None, str | None]:
+    """(the camera model as the map saved it in ``state/camera.npz``, None) or (None, why not)."""
+    camera = registry.build("camera", cfg.camera)
+    if camera is None:
+        return None, "the map has no camera model (camera=none)"
+    try:
+        state_dir = find_state(directory)
+    except StateError as error:
+        return None, str(error)
+    try:
+        camera.load_state_dict(read_component(state_dir, "camera"))
+    except (KeyError, IndexError, ValueError, TypeError, RuntimeError) as exc:
+        raise StateError(f"{state_dir / 'camera.npz'}: cannot restore the camera model ({type(exc).__name__}: {exc})") from None
+    return camera, None
+
+
+def log_semantics(result: dict | None) -> None:
+    if result is not None:
+        log.info("semantics (%s): mIoU %.1f %%, fIoU %.1f %%, mAcc %.1f %%, fAcc %.1f %%", ", ".join(result["evaluated_classes"]),
+                 100 * result["mIoU"], 100 * result["fIoU"], 100 * result["mAcc"], 100 * result["fAcc"])
 
 
 def _paths(value) -> list[str]:

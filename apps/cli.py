@@ -39,11 +39,12 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 
-from .config import register_configs
-from .errors import ConfigError, OmniMapError
-from .pipeline import MappingPipeline
-from .registry import DISABLED, STAGES, PluginRegistry
+from omnimap_core.config import register_configs
+from omnimap_core.interfaces.errors import ConfigError, OmniMapError
+from omnimap_core.registry import DISABLED, STAGES, PluginRegistry
+
 from . import rundir
+from .run import MappingPipeline
 from .rundir import check_output_dir, publish, staging_dir, warn_if_unfinished
 
 log = logging.getLogger("omnimap")
@@ -57,8 +58,14 @@ USAGE = __doc__.split("\n", 2)[2]
 _staged: tuple[Path, Path] | None = None
 
 
+#: whether Hydra composed a run config (a failed composition never reaches run_app)
+_composed = False
+
+
 @hydra.main(config_path=f"pkg://{CONFIG_MODULE}", config_name="config", version_base="1.3")
 def run_app(cfg: DictConfig) -> None:
+    global _composed
+    _composed = True
     limit_threads_per_job(cfg)
     try:
         pipeline = MappingPipeline(cfg)
@@ -172,7 +179,7 @@ def plugins_command(overrides: list[str]) -> int:
 
 
 def eval_command(args: list[str]) -> int:
-    from .evaluate_map import evaluate_map, format_table
+    from .evaluate import evaluate_map, format_table
 
     maps = [a.split("=", 1)[1] for a in args if a.startswith("map=")]
     if len(maps) != 1:
@@ -309,9 +316,16 @@ def main(argv: list[str] | None = None) -> int:
             return report_command(rest)
         if command == "run":
             rundir.command_line = ["omnimap", *argv]
-            register_configs(PluginRegistry())
+            registry = PluginRegistry()
+            register_configs(registry)
             sys.argv = ["omnimap run", *route_output_dir(rest)]
-            run_app()
+            try:
+                run_app()
+            except SystemExit as stop:
+                if stop.code and not _composed and registry.unavailable:  # e.g. the default open3d_tsdf without Open3D
+                    print("omnimap run: these plugin modules could not be imported, so their options are missing:\n  "
+                          + "\n  ".join(registry.unavailable.values()), file=sys.stderr)
+                raise
             return 0
     except OmniMapError as exc:
         print(f"omnimap {command}: {exc}", file=sys.stderr)

@@ -15,9 +15,9 @@ import numpy as np
 import trimesh
 from omegaconf import OmegaConf
 
-from .errors import OmniMapError
-from .io import write_ply_vertices
-from .registry import PluginRegistry
+from omnimap_core.interfaces.errors import OmniMapError
+from omnimap_core.io import write_ply_vertices
+from omnimap_core.registry import PluginRegistry
 
 
 @dataclass

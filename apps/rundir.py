@@ -23,9 +23,9 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
-from . import __version__
-from .errors import ConfigError, OmniMapError
-from .io import read_json, write_json
+from omnimap_core import __version__
+from omnimap_core.interfaces.errors import ConfigError, OmniMapError
+from omnimap_core.io import read_json, write_json
 
 log = logging.getLogger(__name__)
 

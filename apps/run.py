@@ -26,12 +26,11 @@ Output directory (a public contract; see README "Outputs"):
     instances.ply, instances.npz, codebook.npz   the instance map (with a semantic front end)
     state/         the whole map state, to load or resume (omnimap_core/state.py)
     run.json       written first and last: status (running, finished, failed, interrupted), start
-                   and end, version, commit, command line (omnimap_core/rundir.py)
+                   and end, version, commit, command line (apps/rundir.py)
 """
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import resource
 import signal
@@ -44,23 +43,19 @@ from typing import Iterator
 
 import numpy as np
 import torch
-import trimesh
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
-from .config import validate
-from .gaussians.evaluation import TRAIN_VIEW_STRIDE, ReferenceView, is_withheld, novel_reference, render_quality, score_views, stream_views
-from .interfaces import DatasetSource, SceneGroundTruth
-from .io import write_json, write_text
-from .mapper import MapState, Mapper, Products
-from .mesh_render import MeshRenderer
-from .metrics import evaluate_mesh
-from .registry import PluginRegistry
+from omnimap_core.config import validate
+from omnimap_core.gaussians.evaluation import is_withheld
+from omnimap_core.interfaces import DatasetSource
+from omnimap_core.io import write_json, write_text
+from omnimap_core.mapper import MapState, Mapper
+from omnimap_core.registry import PluginRegistry
+from omnimap_core.timing import StageTimer
+
+from .evaluate import evaluate_map
 from .rundir import FAILED, FINISHED, INTERRUPTED, RunMarker, check_output_dir, lock_run_dir, publish, staging_dir
-from .semantics.evaluation import semantic_metrics
-from .semantics.export import labelled_voxels
-from .semantics.fusion import InstanceFusion
-from .timing import StageTimer
 
 log = logging.getLogger(__name__)
 
@@ -139,7 +134,7 @@ class MappingPipeline:
         """Map the dataset into ``output_dir``; ``run.json`` there says how the run ended.
 
         A directory holding another run's map is refused unless ``overwrite`` (the run then writes
-        into a sibling that replaces it once complete, :mod:`omnimap_core.rundir`) or ``resume``
+        into a sibling that replaces it once complete, :mod:`omnimap_apps.rundir`) or ``resume``
         (the run continues from the state saved there, with the frames not yet integrated).
         """
         target = Path(output_dir)
@@ -219,7 +214,8 @@ class MappingPipeline:
             log.error("run: %s still holds the earlier map; this run's partial output is in %s", kept, work_dir)
 
     def write_outputs(self, work_dir: Path) -> RunResult:
-        """The final state, the map's files, metrics.json and timings.json (written in that order)."""
+        """The final state, the map's files, timings.json, then metrics.json: the evaluation of the
+        saved directory, the same code as ``omnimap eval`` (:func:`omnimap_apps.evaluate.evaluate_map`)."""
         mapper, timer = self.mapper, self.mapper.timer
         self.writing = True
         if mapper.unsaveable:
@@ -228,13 +224,20 @@ class MappingPipeline:
             self.save_state(work_dir)
         with progress("writing the map"):
             products = mapper.write_products(work_dir)
-        metrics = {"dataset": self.plugins_name("dataset"), "frames": mapper.frames_integrated, "mesh": None}
+        metrics = {"dataset": self.mapper.plugins["dataset"][0], "frames": mapper.frames_integrated, "mesh": None}
         if products.gaussian_stats is not None:
             metrics["gaussians"] = products.gaussian_stats
             metrics["mesh_source"] = self.cfg.mapping.mesh_source
+        write_json(work_dir / "metrics.json", metrics)
+        timings = self.write_timings(work_dir)
         if self.cfg.eval.enabled:
             with timer.run_once("evaluation"), progress("evaluation"):
-                metrics.update(self.evaluate_products(products))
+                metrics = evaluate_map(work_dir, registry=self.registry, dataset=self.dataset, during_run=True)
+            timings = self.write_timings(work_dir)
+        return RunResult(work_dir, mapper.state, timings, metrics)
+
+    def write_timings(self, work_dir: Path) -> dict:
+        mapper, timer = self.mapper, self.mapper.timer
         wall = mapper.mapping_seconds + sum(timer.per_frame.get("dataset", []))  # every process's share, on resume
         timings = timer.summary(mapper.frames_integrated, wall)
         timings["memory"] = mapper.volume.memory_stats()
@@ -245,69 +248,4 @@ class MappingPipeline:
             timings["semantic_frames"] = {"frames": len(counts), "masks_mean": float(np.mean(counts)) if counts else 0.0,
                                           "instances": len(mapper.fusion.codebook)}
         write_json(work_dir / "timings.json", timings)
-        write_json(work_dir / "metrics.json", metrics)
-        return RunResult(work_dir, mapper.state, timings, metrics)
-
-    def plugins_name(self, stage: str) -> str:
-        return self.mapper.plugins[stage][0]
-
-    def evaluate_products(self, products: Products) -> dict:
-        gt = self.dataset.ground_truth()
-        metrics = self.evaluate(products.mesh, gt)
-        if products.splats is not None:
-            metrics["mesh_tsdf"] = self.evaluate(products.tsdf_mesh, gt)["mesh"]
-            if products.rendered_mesh is not None:
-                metrics["mesh_rendered"] = self.evaluate(products.rendered_mesh, gt)["mesh"]
-            poses = {"frames": {str(i): c.T_world_cam.numpy() for i, c in self.mapper.cameras.items()}}
-            train, heldout = stream_views(self.dataset, poses, int(self.cfg.mapping.holdout_every))
-            metrics["rendering"] = self.evaluate_rendering(products.splats, train, heldout, products.tsdf_mesh, gt)
-        if self.mapper.fusion is not None:
-            metrics["semantics"] = self.evaluate_semantics(self.mapper.fusion, products.exported_instances, gt)
-        return metrics
-
-    def evaluate_rendering(self, splats, train_views: list[ReferenceView], heldout_views: list[ReferenceView],
-                           tsdf_mesh, gt: SceneGroundTruth | None) -> dict:
-        background = torch.zeros(3)
-        rasterizer, camera = self.mapper.gaussians.rasterizer, self.mapper.camera
-        novel = [novel_reference(f"novel_{i}", v) for i, v in enumerate(gt.novel_views)] if gt else []
-        result = {"train": render_quality(rasterizer, splats, train_views, background),
-                  "train_camera_model": render_quality(rasterizer, splats, train_views, background, sensor=camera),
-                  "novel": render_quality(rasterizer, splats, novel, background),
-                  "heldout": render_quality(rasterizer, splats, heldout_views, background),
-                  "train_view_stride": TRAIN_VIEW_STRIDE, "holdout_every": int(self.cfg.mapping.holdout_every)}
-        if heldout_views:
-            mesh_renderer = MeshRenderer(tsdf_mesh)
-            result["heldout_tsdf_mesh"] = score_views(
-                heldout_views, lambda view: mesh_renderer.render(view.K, view.T_world_cam, view.depth.shape[1], view.depth.shape[0]))
-            if gt is not None and gt.surface_vertices is not None:
-                # the sensor depth of a held-out frame carries the sensor's noise: also score against the GT surface's depth
-                gt_renderer = MeshRenderer(trimesh.Trimesh(gt.surface_vertices, gt.surface_faces, process=False))
-                exact = [dataclasses.replace(view, depth=gt_renderer.render(view.K, view.T_world_cam, view.depth.shape[1],
-                                                                             view.depth.shape[0])[1].numpy()) for view in heldout_views]
-                result["heldout"]["depth_l1_gt_cm"] = render_quality(rasterizer, splats, exact, background)["depth_l1_cm"]
-        for split in ("train", "train_camera_model", "novel", "heldout", "heldout_tsdf_mesh"):
-            if result.get(split):
-                log.info("rendering (%s, %d views): PSNR %.2f dB, SSIM %.3f, depth L1 %.2f cm", split, result[split]["views"],
-                         result[split]["psnr"], result[split]["ssim"], result[split]["depth_l1_cm"])
-        return result
-
-    def evaluate_semantics(self, fusion: InstanceFusion, keep: np.ndarray, gt: SceneGroundTruth | None) -> dict | None:
-        centres, ids, _ = labelled_voxels(fusion, self.mapper.volume.voxel_size, keep)
-        result = semantic_metrics(centres, ids, keep, fusion.codebook.embeddings[keep - 1].numpy() if len(keep) else
-                                  np.zeros((0, fusion.codebook.dim)), gt, self.mapper.encoder.encode,
-                                  list(self.cfg.eval.semantic_exclude), self.cfg.eval.label_transfer_k)
-        if result is not None:
-            log.info("semantics (%s): mIoU %.1f %%, fIoU %.1f %%, mAcc %.1f %%, fAcc %.1f %%", ", ".join(result["evaluated_classes"]),
-                     100 * result["mIoU"], 100 * result["fIoU"], 100 * result["mAcc"], 100 * result["fAcc"])
-        return result
-
-    def evaluate(self, mesh, gt: SceneGroundTruth | None) -> dict:
-        if gt is None:
-            return {"mesh": None, "mesh_reason": "the dataset provides no ground truth"}
-        result = evaluate_mesh(mesh, gt, self.cfg.eval)
-        log.info(
-            "mesh vs visible GT: accuracy %.2f cm, completion %.2f cm, completion ratio %.1f %%, F-score %.1f %% @ %.0f cm",
-            result["accuracy_cm"], result["completion_cm"], 100 * result["completion_ratio"],
-            100 * result["f_score"], result["threshold_cm"],
-        )
-        return {"mesh": result}
+        return timings

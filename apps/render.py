@@ -17,14 +17,15 @@ import cv2
 import numpy as np
 import torch
 
-from .errors import ConfigError, DatasetError, OmniMapError
-from .gaussians.ply import read_gaussians_ply
-from .gaussians.rasterizers import AUTO, build_rasterizer
-from .geometry import resize_intrinsics
-from .interfaces.rasterizer import Gaussians, RenderCamera, RenderOutput
-from .io import atomic_write, read_json
-from .posefiles import check_pose, read_matrix, read_pose_lines, read_text, read_timestamped, tum_pose  # the dataset sources' own parsers
-from .registry import PluginRegistry
+from omnimap_core.gaussians.ply import read_gaussians_ply
+from omnimap_core.geometry import resize_intrinsics
+from omnimap_core.interfaces.errors import ConfigError, DatasetError, OmniMapError
+from omnimap_core.interfaces.rasterizer import Gaussians, RenderCamera, RenderOutput
+from omnimap_core.io import atomic_write, read_json
+from omnimap_core.registry import AUTO, PluginRegistry
+
+from omnimap_plugins.datasets.posefiles import check_pose, read_matrix, read_pose_lines, read_text, read_timestamped, tum_pose  # the dataset sources' own parsers
+
 from .rundir import publish, staging_dir, warn_if_unfinished
 
 log = logging.getLogger(__name__)
@@ -173,7 +174,7 @@ def render_views(map_dir: str | Path, poses: list[tuple[str, np.ndarray]], out_d
     if "instance" in modalities and len(ids) and (int(ids.min()) < 0 or int(ids.max()) > 65535):
         raise DatasetError(f"{ply_path}: instance ids outside 0..65535 do not fit a 16-bit instance PNG")
     warn_if_unfinished(map_dir, "render")
-    rasterizer_name, renderer = build_rasterizer(registry or PluginRegistry(), rasterizer)
+    rasterizer_name, renderer = (registry or PluginRegistry()).build_default("rasterizer", rasterizer)
     if out_dir.exists() and (not out_dir.is_dir() or (any(out_dir.iterdir()) and not overwrite)):
         raise ConfigError(f"render: out={out_dir} " + ("is a file; give a directory" if not out_dir.is_dir() else
                                                        "is not empty; choose a new directory or pass overwrite=true to replace it"))

@@ -6,9 +6,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .checks import rigid_transform_problem
-from .errors import DatasetError
-from .geometry import quaternion_to_matrix
+from omnimap_core.interfaces.checks import rigid_transform_problem
+from omnimap_core.interfaces.errors import DatasetError
+from omnimap_core.geometry import quaternion_to_matrix
 
 
 def read_text(path: Path) -> str:

@@ -1,2 +1,0 @@
-# Sensor image = raw render (no blur / exposure model): the paper's "w/o camera model" ablation.
-name: identity
