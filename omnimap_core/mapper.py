@@ -21,6 +21,7 @@ dataset noise) is seeded per frame, so it has no state to save.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field
@@ -128,6 +129,15 @@ def _saved_config(state_dir: Path) -> DictConfig:
     if not isinstance(cfg, DictConfig):
         raise StateError(f"{state_dir / 'config.yaml'}: not a run config")
     return cfg
+
+
+def effective_config(cfg: DictConfig, registry: PluginRegistry) -> DictConfig:
+    """``cfg`` with each stage section as its plugin reads it (unset parameters at their defaults),
+    so that configs written before a parameter was listed compare equal to today's."""
+    full = OmegaConf.to_container(cfg, resolve=True)
+    for stage, (name, config) in validate(cfg, registry).items():
+        full[stage] = {"name": name, **(dataclasses.asdict(config) if config is not None else {})}
+    return OmegaConf.create(full)
 
 
 def config_differences(saved: DictConfig, current: DictConfig) -> list[str]:
@@ -409,7 +419,8 @@ class Mapper:
         saved map was built with another configuration (outside RUN_ONLY_KEYS)."""
         state_dir = find_state(Path(directory))
         meta = read_state_meta(state_dir)
-        differences = config_differences(_saved_config(state_dir), self.cfg)
+        differences = config_differences(effective_config(_saved_config(state_dir), self.registry),
+                                         effective_config(self.cfg, self.registry))
         if differences:
             raise StateError(f"{state_dir}: the saved map was built with another configuration: {'; '.join(differences)}")
         if self.frames_integrated or self.stream_position:

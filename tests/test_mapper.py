@@ -19,6 +19,7 @@ import time
 import numpy as np
 import pytest
 import trimesh
+from omegaconf import OmegaConf
 
 from omnimap_core.mapper import Mapper
 from omnimap_apps.run import MappingPipeline
@@ -220,6 +221,22 @@ def test_a_state_of_another_version_or_configuration_is_refused(uninterrupted, r
         Mapper.load(copy, registry)
     with pytest.raises(StateError, match="no saved map state"):
         Mapper.load(tmp_path, registry)
+
+
+def test_a_saved_config_without_a_parameter_at_its_default_still_matches(uninterrupted, registry, tmp_path):
+    """Bug caught: comparing the saved config.yaml as written, so that a map saved before a
+    parameter was listed (the same value, by its default) is refused as another configuration."""
+    cfg, reference = uninterrupted
+    copy = tmp_path / "copy"
+    (copy / STATE_DIR).mkdir(parents=True)
+    for path in (reference / STATE_DIR).iterdir():
+        (copy / STATE_DIR / path.name).write_bytes(path.read_bytes())
+    saved = OmegaConf.load(copy / STATE_DIR / "config.yaml")
+    del saved.volumetric["block_resolution"]  # 8, the default
+    OmegaConf.save(saved, copy / STATE_DIR / "config.yaml")
+    resumed = Mapper(cfg, registry, MappingPipeline(cfg, registry).dataset.class_names)  # as resume=DIR builds it
+    resumed.restore(copy)
+    assert resumed.frames_integrated == FRAMES
 
 
 BLOCK_OPEN3D = """
