@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 
@@ -26,6 +28,28 @@ def backproject_depth(depth: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray,
     y = (v - K[1, 2]) / K[1, 1] * z
     points_cam = np.stack([x, y, z], axis=1)
     return points_cam @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
+
+
+@functools.lru_cache(maxsize=8)
+def _camera_rays(height: int, width: int, K_bytes: bytes) -> tuple[np.ndarray, np.ndarray]:
+    K = np.frombuffer(K_bytes, np.float64).reshape(3, 3)
+    v, u = np.mgrid[0:height, 0:width].astype(np.float32)
+    return ((u - K[0, 2]) / K[0, 0]).ravel(), ((v - K[1, 2]) / K[1, 1]).ravel()
+
+
+def pixel_voxel_keys(depth: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray, volume) -> np.ndarray:
+    """int64 [H * W, 3]: the key (``volume.point_keys``) of the voxel holding each pixel's
+    back-projected depth point; pixels without depth get the camera centre's key (mask them with
+    ``depth > 0``). float32 arithmetic, camera rays cached per intrinsics: the Mapper computes this
+    once per frame (``VoxelUpdate.pixel_keys``) for the instance fusion and the keyframe selection."""
+    height, width = depth.shape
+    rx, ry = _camera_rays(height, width, np.ascontiguousarray(K, np.float64).tobytes())
+    z = depth.ravel()
+    T = T_world_cam.astype(np.float32)
+    points = np.empty((len(z), 3), np.float32)
+    for axis in range(3):  # elementwise: a [N, 3] @ [3, 3] product is slower at this size
+        points[:, axis] = z * (T[axis, 0] * rx + T[axis, 1] * ry + T[axis, 2]) + T[axis, 3]
+    return volume.point_keys(points)
 
 
 def quaternion_to_matrix(qx: float, qy: float, qz: float, qw: float) -> np.ndarray:

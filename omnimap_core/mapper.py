@@ -34,6 +34,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from . import OPENMP_LOADED_BEFORE, OPENMP_WAIT_POLICY
 from .config import validate
+from .geometry import pixel_voxel_keys
 from .interfaces.errors import ConfigError
 from .gaussians.labels import gaussian_instance_labels
 from .gaussians.mesh import rendered_depth_mesh
@@ -253,9 +254,11 @@ class Mapper:
         self.consistent = False
         with timer.frame("volumetric"):
             update = self.volume.integrate(frame)
+            if self.fusion is not None or self.gaussians is not None:  # the frame's one back-projection
+                update.pixel_keys = pixel_voxel_keys(frame.depth, frame.K, frame.T_world_cam, self.volume)
         self.new_voxels_per_frame.append(len(update.new_voxel_keys))
         if self.fusion is not None and frame.index % self.cfg.fusion.instance_skip == 0:
-            self.masks_per_semantic_frame.append(self._fuse_semantics(frame))
+            self.masks_per_semantic_frame.append(self._fuse_semantics(frame, update.pixel_keys))
         if self.gaussians is not None:
             self.cameras[frame.index] = RenderCamera.from_numpy(frame.K, frame.T_world_cam, frame.width, frame.height)
             with timer.frame("gaussians"):
@@ -282,7 +285,7 @@ class Mapper:
             self.consistent = True
         self.finished = True
 
-    def _fuse_semantics(self, frame: Frame) -> int:
+    def _fuse_semantics(self, frame: Frame, pixel_keys: np.ndarray) -> int:
         """Front end, encoder and fusion for one frame; returns the number of masks fused."""
         stage, timer = f"segmenter:{self.plugins['segmenter'][0]}", self.timer
         with timer.frame("segmenter"):
@@ -294,7 +297,7 @@ class Mapper:
             for mask, embedding in zip(masks, embeddings):
                 mask.embedding = embedding
         with timer.frame("fusion"):
-            self.fusion.integrate(frame, masks, self.volume)
+            self.fusion.integrate(frame, masks, self.volume, pixel_keys)
         return len(masks)
 
     # --- products -----------------------------------------------------------------------------

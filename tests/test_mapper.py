@@ -271,3 +271,32 @@ def test_torch_tsdf_maps_without_open3d(tmp_path, tiny_frames):
     assert refused.returncode == 1 and "'volumetric/open3d_tsdf'" in said
     assert "omnimap_plugins.volumetric.open3d_tsdf (omnimap" in said and "cannot be imported" in said  # and why
     assert "omnimap_plugins.volumetric.open3d_tsdf (omnimap 0.1.0) cannot be imported: ModuleNotFoundError" in said
+
+
+def test_a_frame_is_back_projected_once_and_its_keys_reach_the_fusion_and_the_keyframes(registry, tiny_frames, monkeypatch):
+    """Bug caught: the instance fusion or the keyframe selection back-projecting the depth again
+    (in another precision) instead of using the keys the Mapper computed for the frame."""
+    import omnimap_core.mapper as mapper_module
+    import omnimap_core.semantics.fusion as fusion_module
+    import omnimap_plugins.gaussians.incremental as incremental_module
+    from omnimap_core.geometry import pixel_voxel_keys
+
+    source, frames = tiny_frames
+    mapper = Mapper.from_overrides(["experiment=tiny", "segmenter=dataset_masks", "encoder=sbert", "fusion.instance_skip=1",
+                                    "gaussians=incremental", "gaussians.warmup_iters=1", "gaussians.window_size=1",
+                                    "gaussians.post_iters=0"], registry, source.class_names)
+    calls = []
+
+    def counted(*args):
+        calls.append(1)
+        return pixel_voxel_keys(*args)
+
+    def forbidden(*args):
+        raise AssertionError("a stage back-projected the frame again")
+
+    monkeypatch.setattr(mapper_module, "pixel_voxel_keys", counted)
+    monkeypatch.setattr(fusion_module, "pixel_voxel_keys", forbidden)
+    monkeypatch.setattr(incremental_module, "pixel_voxel_keys", forbidden)
+    for frame in frames[:3]:
+        mapper.integrate(frame)
+    assert len(calls) == 3 and len(mapper.fusion.codebook) > 0 and len(mapper.gaussians.keyframe_indices()) >= 1

@@ -131,10 +131,14 @@ class VoxelUpdate:
         new_voxel_keys: int64 [M, 3] keys of the voxels this frame first observed (their weight
             went from 0 to > 0), whether or not their block was newly allocated.
         new_block_count: number of 8^3 blocks allocated for this frame.
+        pixel_keys: int64 [H * W, 3] voxel key of each pixel's back-projected depth point (rows of
+            pixels without depth are meaningless), added by the Mapper when a later stage needs it
+            (:func:`omnimap_core.geometry.pixel_voxel_keys`), so that a frame is back-projected once.
     """
 
     new_voxel_keys: np.ndarray
     new_block_count: int
+    pixel_keys: np.ndarray | None = None
 
 
 @dataclass

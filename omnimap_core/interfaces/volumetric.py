@@ -48,7 +48,8 @@ class VolumetricBackend(ABC):
 
     @abstractmethod
     def integrate(self, frame: Frame) -> VoxelUpdate:
-        """Fuse one frame's depth and colour (TSDF running average); report first-observed voxels."""
+        """Fuse one frame's depth and colour (TSDF running average); report first-observed voxels.
+        The caller validated ``frame`` (``Frame.validate``; the Mapper does, once per frame)."""
 
     @abstractmethod
     def lookup_values(self, keys: np.ndarray) -> VoxelValues:

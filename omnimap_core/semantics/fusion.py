@@ -19,8 +19,9 @@ from dataclasses import dataclass, fields
 import numpy as np
 import torch
 
-from ..interfaces.errors import ConfigError
+from ..geometry import pixel_voxel_keys
 from ..interfaces import Frame, InstanceMask, VolumetricBackend
+from ..interfaces.errors import ConfigError
 from ..keytable import KeyTable, pack_keys
 from . import fusion_kernel
 from .codebook import Codebook
@@ -130,7 +131,6 @@ class InstanceFusion:
         self.codebook = Codebook(embedding_dim)
         self.kernel = fusion_kernel.library()[0] if self.config.compiled else None
         self.voxels = InstanceVoxelMap(config.slots, self.kernel) if config.strategy == "probabilistic" else HardLabelVoxelMap()
-        self._rays_key, self._rays = None, None
 
     def state_dict(self) -> dict[str, np.ndarray]:
         """The voxels' instance evidence (``voxel.*``) and the codebook (``codebook.*``)."""
@@ -143,28 +143,16 @@ class InstanceFusion:
         self.codebook.load_state_dict(part("codebook."))
 
     # --- Eq. (pixel2voxel) ----------------------------------------------------------------
-    def pixel_voxels(self, frame: Frame, volume: VolumetricBackend) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The voxel of every pixel's back-projected depth point, as a linear index int64 [H * W] into
-        the frame's voxel bounding box (-1 where depth is 0), with the box's lowest key and extent.
-
-        Computed for the whole frame once (float32, camera rays cached per intrinsics); a mask's
-        voxels are then a lookup, and (mask, voxel) pairs fit one int64 for a single unique.
+    def pixel_voxels(self, frame: Frame, volume: VolumetricBackend, pixel_keys: np.ndarray | None = None
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The voxel of every pixel's back-projected depth point (``pixel_keys``, the frame's
+        :func:`~omnimap_core.geometry.pixel_voxel_keys`, computed here where not given), as a linear
+        index int64 [H * W] into the frame's voxel bounding box (-1 where depth is 0), with the
+        box's lowest key and extent: a mask's voxels are then a lookup, and (mask, voxel) pairs fit
+        one int64 for a single unique.
         """
-        height, width = frame.depth.shape
-        cache_key = (height, width, frame.K.tobytes())
-        if self._rays_key != cache_key:
-            v, u = np.mgrid[0:height, 0:width].astype(np.float32)
-            K = frame.K
-            self._rays = (((u - K[0, 2]) / K[0, 0]).ravel(), ((v - K[1, 2]) / K[1, 1]).ravel())
-            self._rays_key = cache_key
-        depth = frame.depth.ravel()
-        valid = depth > 0
-        rx, ry = self._rays
-        T = frame.T_world_cam.astype(np.float32)
-        points = np.empty((len(depth), 3), np.float32)
-        for axis in range(3):  # elementwise: a [N, 3] @ [3, 3] product is slower at this size
-            points[:, axis] = depth * (T[axis, 0] * rx + T[axis, 1] * ry + T[axis, 2]) + T[axis, 3]
-        keys = volume.point_keys(points)
+        keys = pixel_voxel_keys(frame.depth, frame.K, frame.T_world_cam, volume) if pixel_keys is None else pixel_keys
+        valid = frame.depth.ravel() > 0
         # the box of all pixels' keys (those without depth sit at the camera centre): it holds the valid ones
         columns = [np.ascontiguousarray(keys[:, axis]) for axis in range(3)]
         low = np.array([c.min() for c in columns])
@@ -172,7 +160,8 @@ class InstanceFusion:
         linear = ((columns[0] - low[0]) * extent[1] + columns[1] - low[1]) * extent[2] + columns[2] - low[2]
         return np.where(valid, linear, -1), low, extent
 
-    def mask_regions(self, frame: Frame, masks: list[InstanceMask], volume: VolumetricBackend) -> tuple[np.ndarray, np.ndarray]:
+    def mask_regions(self, frame: Frame, masks: list[InstanceMask], volume: VolumetricBackend,
+                     pixel_keys: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """V_m of every mask at once: packed voxel codes int64 [N] and the mask index of each int64 [N],
         sorted by mask, unique within a mask.
 
@@ -182,7 +171,7 @@ class InstanceFusion:
         """
         if not masks:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        linear, low, extent = self.pixel_voxels(frame, volume)
+        linear, low, extent = self.pixel_voxels(frame, volume, pixel_keys)
         box_size = int(np.prod(extent))
         if self.kernel is not None:
             pairs = fusion_kernel.mask_regions(self.kernel, [m.mask for m in masks], frame.depth, linear, box_size,
@@ -211,21 +200,24 @@ class InstanceFusion:
         return pairs[np.r_[True, pairs[1:] != pairs[:-1]]] if len(pairs) else pairs
 
     # --- Algorithm 1 + Algorithm 2 --------------------------------------------------------
-    def integrate(self, frame: Frame, masks: list[InstanceMask], volume: VolumetricBackend) -> list[Association]:
-        """Associate all masks against M_{t-1} (batched over masks), then evolve the map."""
+    def integrate(self, frame: Frame, masks: list[InstanceMask], volume: VolumetricBackend,
+                  pixel_keys: np.ndarray | None = None) -> list[Association]:
+        """Associate all masks against M_{t-1} (batched over masks), then evolve the map.
+        ``pixel_keys``: the frame's per-pixel voxel keys where the caller has them (``VoxelUpdate.pixel_keys``)."""
         # Many small tensor ops: on 2 cores one torch thread is faster than two (the thread
         # hand-off costs more than it saves at these sizes; benchmarks/RESULTS.md, notes).
         threads = torch.get_num_threads()
         torch.set_num_threads(1)
         try:
-            return self._integrate(frame, masks, volume)
+            return self._integrate(frame, masks, volume, pixel_keys)
         finally:
             torch.set_num_threads(threads)
 
-    def _integrate(self, frame: Frame, masks: list[InstanceMask], volume: VolumetricBackend) -> list[Association]:
+    def _integrate(self, frame: Frame, masks: list[InstanceMask], volume: VolumetricBackend,
+                   pixel_keys: np.ndarray | None) -> list[Association]:
         if not masks:
             return []
-        codes, owner = self.mask_regions(frame, masks, volume)
+        codes, owner = self.mask_regions(frame, masks, volume, pixel_keys)
         region_voxels = np.bincount(owner, minlength=len(masks))
         large = region_voxels >= self.config.min_region_voxels
         used = np.flatnonzero(large)

@@ -33,6 +33,7 @@ import torch
 from torch.profiler import record_function
 
 from omnimap_core.gaussians.keyframes import KeyframeSelector
+from omnimap_core.geometry import pixel_voxel_keys
 from omnimap_core.gaussians.losses import LossWeights, mapping_loss
 from omnimap_core.gaussians.normals import normals_from_depth
 from omnimap_core.interfaces import (
@@ -152,7 +153,7 @@ class IncrementalGaussians(GaussianOptimizer):
     def step(self, frame: Frame, update: VoxelUpdate, volume: VolumetricBackend) -> None:
         with record_function("gaussians.keyframes_and_insertion"):
             view = self._training_view(frame)
-            observed = self._observed_keys(frame, volume)
+            observed = self._observed_keys(frame, update, volume)
             decision = self.keyframer.observe(frame.index, observed)
             first_frame = len(self.views) == 0 and decision.reason == "first"
             candidates = unique_keys(torch.cat([torch.from_numpy(update.new_voxel_keys).long(), observed]))
@@ -246,16 +247,15 @@ class IncrementalGaussians(GaussianOptimizer):
         return TrainingView(frame.index, camera, torch.from_numpy(frame.rgb).to(self.device), depth,
                             normals_from_depth(depth, camera.K))
 
-    def _observed_keys(self, frame: Frame, volume: VolumetricBackend) -> torch.Tensor:
-        """Unique int64 [M, 3] keys of the voxels of the frame's depth points (every stride-th pixel)."""
+    def _observed_keys(self, frame: Frame, update: VoxelUpdate, volume: VolumetricBackend) -> torch.Tensor:
+        """Unique int64 [M, 3] keys of the voxels of the frame's depth points (every stride-th pixel),
+        from the frame's per-pixel keys (``update.pixel_keys``; computed here where not given)."""
+        keys = update.pixel_keys
+        if keys is None:
+            keys = pixel_voxel_keys(frame.depth, frame.K, frame.T_world_cam, volume)
         s = self.config.keyframe_pixel_stride
-        depth = frame.depth[::s, ::s]
-        v, u = np.nonzero(depth > 0)
-        z = depth[v, u].astype(np.float64)
-        K = frame.K
-        points = np.stack([(u * s - K[0, 2]) / K[0, 0] * z, (v * s - K[1, 2]) / K[1, 1] * z, z], axis=1)
-        points = points @ frame.T_world_cam[:3, :3].T + frame.T_world_cam[:3, 3]
-        return unique_keys(torch.from_numpy(volume.point_keys(points)))
+        sampled = keys.reshape(frame.height, frame.width, 3)[::s, ::s][frame.depth[::s, ::s] > 0]
+        return unique_keys(torch.from_numpy(sampled))
 
     def _random_keyframes(self, count: int, exclude: int | None) -> list[TrainingView]:
         candidates = [i for i in self.views if i != exclude]

@@ -86,7 +86,6 @@ class Open3DTSDF(VolumetricBackend):
 
     # --- interface ------------------------------------------------------------------------
     def integrate(self, frame: Frame) -> VoxelUpdate:
-        frame.validate("volumetric:open3d_tsdf")
         depth = o3d.t.geometry.Image(self._tensor(frame.depth))
         color = o3d.t.geometry.Image(self._tensor(frame.rgb))
         K = self._tensor(frame.K)

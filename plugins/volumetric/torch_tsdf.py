@@ -86,7 +86,6 @@ class TorchTSDF(VolumetricBackend):
         return unique_keys(blocks)
 
     def integrate(self, frame: Frame) -> VoxelUpdate:
-        frame.validate("volumetric:torch_tsdf")
         depth = torch.from_numpy(frame.depth)
         depth = torch.where(depth <= self.config.depth_max, depth, torch.zeros_like(depth))
         T = torch.from_numpy(frame.T_world_cam).float()
