@@ -136,3 +136,30 @@ def test_saved_map_state_reader(compose_config, registry, tiny_frames, tmp_path,
     mapper.save(tmp_path)
     outcomes = fuzz(tmp_path / "state" / name, lambda: Mapper(cfg, registry).restore(tmp_path), seed=6)
     assert outcomes["refused"] > 0
+
+
+DATASET_FILES = [("sevenscenes", "camera-intrinsics.txt"), ("sevenscenes", "frame-000000.pose.txt"),
+                 ("sevenscenes", "frame-000000.depth.png"), ("sevenscenes", "frame-000001.color.png"),
+                 ("scannet", "intrinsic/intrinsic_depth.txt"), ("scannet", "color/0.jpg"), ("scannet", "labels.tsv"),
+                 ("scannet", "instance-filt/1.png"), ("tum", "rgb.txt"), ("tum", "depth.txt"), ("tum", "groundtruth.txt"),
+                 ("replica", "traj.txt")]
+
+
+@pytest.mark.parametrize("layout, name", DATASET_FILES)
+def test_dataset_layout_readers(tmp_path, tiny_frames, layout, name):
+    """A dataset source built on a layout with one mutated file, and every frame read."""
+    from omnimap_plugins.datasets.replica import ReplicaConfig, ReplicaSource
+    from omnimap_plugins.datasets.scannet import ScanNetConfig, ScanNetSource
+    from omnimap_plugins.datasets.sevenscenes import SevenScenesConfig, SevenScenesSource
+    from omnimap_plugins.datasets.tum import TUMConfig, TUMSource
+
+    from .test_datasets import write_replica, write_scannet, write_sevenscenes, write_tum
+
+    writers = {"sevenscenes": (write_sevenscenes, lambda root: SevenScenesSource(SevenScenesConfig(root=root, color_intrinsics=None))),
+               "scannet": (write_scannet, lambda root: ScanNetSource(ScanNetConfig(root=root))),
+               "tum": (write_tum, lambda root: TUMSource(TUMConfig(root=root, preset="fr1"))),
+               "replica": (write_replica, lambda root: ReplicaSource(ReplicaConfig(root=root)))}
+    write, source = writers[layout]
+    root = write(tmp_path / layout, tiny_frames[1][:2])
+    outcomes = fuzz(root / name, lambda: list(source(str(root))), seed=7)
+    assert outcomes["ok"] + outcomes["refused"] == MUTATIONS
