@@ -8,7 +8,7 @@ blur / exposure camera model, probabilistic instance fusion with the room's GT-m
 one component removed per ablation: the camera model (``camera=identity``), the normal loss
 (``gaussians.loss_normal=0``), the keyframe buffer (``gaussians.window_size=0``: only the current
 frame is optimised) and the probabilistic fusion (``fusion=iou``). Every row keeps the schedule of
-``configs/gaussians/incremental.yaml``. Reported: PSNR on the training views (every 5th frame,
+the incremental plugin's defaults (``IncrementalGaussiansConfig``). Reported: PSNR on the training views (every 5th frame,
 all pixels, through the frame's camera model, against the blurred / exposure-varying inputs) and
 on the clean novel views, mesh F-score at 5 cm (mesh.ply), foreground mIoU and frames/s of the
 whole run.

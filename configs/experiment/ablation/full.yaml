@@ -2,7 +2,7 @@
 # The paper's ablation study (Table "ablation"), row "full model", on the synthetic blur / exposure
 # sequence: experiment=sensor_effects's dataset, the incremental 3DGS field with the blur /
 # exposure camera model, probabilistic instance fusion with the room's GT-mask front end.
-# The Gaussian schedule is configs/gaussians/incremental.yaml's, whatever it is.
+# The Gaussian schedule is the incremental plugin's defaults (IncrementalGaussiansConfig), whatever they are.
 #   omnimap run experiment=ablation/full        (benchmarks/bench_ablation.py runs all rows)
 defaults:
   - /experiment/sensor_effects
