@@ -10,12 +10,14 @@ metric is recomputed from the map's files (docs/EVALUATION.md gives the protocol
   all of them ``at_thresholds``;
 * ``semantics`` (the instance map): mIoU, fIoU, mAcc, fAcc over the foreground classes;
 * ``rendering`` (``gaussians.ply`` rendered from the poses in ``cameras.json``): PSNR, SSIM,
-  LPIPS and depth L1 on the training views (every ``TRAIN_VIEW_STRIDE``-th frame of the stream,
-  as the pipeline picks them) and on the dataset's novel views;
+  LPIPS and depth L1 on the training views (every ``TRAIN_VIEW_STRIDE``-th mapped frame), raw and
+  through the camera model saved in ``state/camera.npz``, on the dataset's novel views and on
+  the frames withheld from mapping (with ``mesh_tsdf.ply`` rendered at their poses as the anchor);
 * ``efficiency`` (``timings.json``, ``gaussians.ply``): frames/s of the run and per stage,
   Gaussian count, model size, peak memory where the run recorded it.
 
-Two options exist only here, not in ``omnimap run``'s schema: ``eval.lpips_weights`` (a file, or a
+``omnimap run`` ends by calling :func:`evaluate_map` on its own directory: there is one
+evaluation. Two options exist only here, not in ``omnimap run``'s schema: ``eval.lpips_weights`` (a file, or a
 list of files, with the AlexNet backbone and LPIPS's lin0..lin4 layers; LPIPS is null without it)
 and ``eval.rasterizer`` (``auto`` by default). The entries above replace those of the map's
 ``metrics.json``; the others are kept.

@@ -223,10 +223,10 @@ class MappingPipeline:
         else:
             self.save_state(work_dir)
         with progress("writing the map"):
-            products = mapper.write_products(work_dir)
+            gaussian_stats = mapper.write_products(work_dir)
         metrics = {"dataset": self.mapper.plugins["dataset"][0], "frames": mapper.frames_integrated, "mesh": None}
-        if products.gaussian_stats is not None:
-            metrics["gaussians"] = products.gaussian_stats
+        if gaussian_stats is not None:
+            metrics["gaussians"] = gaussian_stats
             metrics["mesh_source"] = self.cfg.mapping.mesh_source
         write_json(work_dir / "metrics.json", metrics)
         timings = self.write_timings(work_dir)

@@ -24,7 +24,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -75,19 +75,6 @@ class MapState:
     frames_integrated: int
     stream_position: int  # frames consumed from the stream, withheld ones included
     finished: bool
-
-
-@dataclass
-class Products:
-    """What :meth:`Mapper.write_products` wrote, for evaluation."""
-
-    mesh: trimesh.Trimesh
-    tsdf_mesh: trimesh.Trimesh
-    rendered_mesh: trimesh.Trimesh | None = None
-    splats: Gaussians | None = None
-    exported_instances: np.ndarray | None = None
-    gaussian_stats: dict | None = None
-    files: list[str] = field(default_factory=list)
 
 
 def write_mesh(path: Path, mesh) -> None:
@@ -252,12 +239,13 @@ class Mapper:
         frame.validate(source)
         timer, start = self.timer, time.perf_counter()
         self.consistent = False
+        semantic = self.fusion is not None and frame.index % self.cfg.fusion.instance_skip == 0
         with timer.frame("volumetric"):
             update = self.volume.integrate(frame)
-            if self.fusion is not None or self.gaussians is not None:  # the frame's one back-projection
+            if semantic or self.gaussians is not None:  # the frame's one back-projection, for the stages that use it
                 update.pixel_keys = pixel_voxel_keys(frame.depth, frame.K, frame.T_world_cam, self.volume)
         self.new_voxels_per_frame.append(len(update.new_voxel_keys))
-        if self.fusion is not None and frame.index % self.cfg.fusion.instance_skip == 0:
+        if semantic:
             self.masks_per_semantic_frame.append(self._fuse_semantics(frame, update.pixel_keys))
         if self.gaussians is not None:
             self.cameras[frame.index] = RenderCamera.from_numpy(frame.K, frame.T_world_cam, frame.width, frame.height)
@@ -301,32 +289,31 @@ class Mapper:
         return len(masks)
 
     # --- products -----------------------------------------------------------------------------
-    def write_products(self, directory: str | Path, rendered_mesh: bool = True) -> Products:
+    def write_products(self, directory: str | Path, rendered_mesh: bool = True) -> dict | None:
         """The map's files for other tools (README "Outputs"): meshes, instance map, splats,
         cameras, camera model. ``rendered_mesh=False`` skips the rendered-depth mesh (mesh.ply is
-        then the TSDF mesh), for a quick save of a partial map."""
+        then the TSDF mesh), for a quick save of a partial map. Returns the Gaussian field's
+        summary (``metrics.json`` ``gaussians``), None without the Gaussian stage."""
         directory = Path(directory)
         timer, m = self.timer, self.cfg.mapping
         with timer.run_once("mesh_extraction"):
             tsdf_mesh = self.volume.extract_mesh(m.mesh_weight_threshold)
         write_mesh(directory / ("mesh.ply" if self.gaussians is None else "mesh_tsdf.ply"), tsdf_mesh)
-        products = Products(mesh=tsdf_mesh, tsdf_mesh=tsdf_mesh)
+        keep = None
         if self.fusion is not None:
             keep = exported_instances(self.fusion, self.cfg.fusion.min_observations, self.cfg.fusion.min_voxels)
             write_instance_map(directory, self.fusion, self.volume.voxel_size, keep)
             log.info("instances: %d fused, %d exported", len(self.fusion.codebook), len(keep))
-            products.exported_instances = keep
         if self.gaussians is None:
-            return products
-        splats = self._labelled_gaussians(products.exported_instances)
+            return None
+        splats = self._labelled_gaussians(keep)
         write_gaussians_ply(directory / "gaussians.ply", splats)
-        products.splats = splats
-        products.gaussian_stats = {
+        stats = {
             "count": len(splats), "model_size_mb": (directory / "gaussians.ply").stat().st_size / 2**20,
             "keyframes": len(self.gaussians.keyframe_indices()), "rasterizer": self.rasterizer_name,
             "surface_coverage": self.surface_coverage()}
-        log.info("gaussians: %d in %.1f MB, %d keyframes -> %s", len(splats), products.gaussian_stats["model_size_mb"],
-                 products.gaussian_stats["keyframes"], directory / "gaussians.ply")
+        log.info("gaussians: %d in %.1f MB, %d keyframes -> %s", len(splats), stats["model_size_mb"], stats["keyframes"],
+                 directory / "gaussians.ply")
         if self.cameras:
             write_cameras(directory / "cameras.json", self.cameras, self.gaussians.keyframe_indices())
         if self.camera.state():  # the frames the model was applied to in training
@@ -334,17 +321,16 @@ class Mapper:
         mesh = tsdf_mesh
         if rendered_mesh and self.gaussians.keyframe_indices():
             with timer.run_once("rendered_mesh"):
-                products.rendered_mesh = rendered_depth_mesh(
+                rendered = rendered_depth_mesh(
                     self.gaussians.rasterizer, splats, [self.cameras[i] for i in self.gaussians.keyframe_indices()],
                     self.registry.build("volumetric", {**OmegaConf.to_container(self.cfg.volumetric, resolve=True),
                                                        "voxel_size": m.render_mesh_voxel_size}),
                     background=torch.zeros(3), weight_threshold=0.0, max_depth_jump=m.render_mesh_max_depth_jump)
-            write_mesh(directory / "mesh_rendered.ply", products.rendered_mesh)
+            write_mesh(directory / "mesh_rendered.ply", rendered)
             if m.mesh_source == "rendered_depth":
-                mesh = products.rendered_mesh
+                mesh = rendered
         write_mesh(directory / "mesh.ply", mesh)
-        products.mesh = mesh
-        return products
+        return stats
 
     def _labelled_gaussians(self, keep: np.ndarray | None) -> Gaussians:
         """The field with each Gaussian's instance id from the exported voxel instance map."""

@@ -17,6 +17,19 @@ _M_MMAP_THRESHOLD = -3
 MAX_RETAINED_MB = (2**31 - 1) >> 20
 
 
+def _libc_function(name: str, restype, argtypes: list):
+    """The C library's function ``name`` with its signature set, or None where it has none (not glibc)."""
+    try:
+        function = getattr(ctypes.CDLL(ctypes.util.find_library("c")), name)
+    except (OSError, AttributeError, TypeError):
+        return None
+    function.restype, function.argtypes = restype, argtypes
+    return function
+
+
+_malloc_trim = _libc_function("malloc_trim", ctypes.c_int, [ctypes.c_size_t])
+
+
 def retain_freed_memory(megabytes: int) -> bool:
     """Keep up to ``megabytes`` of freed heap memory in the process instead of returning it at once.
 
@@ -32,26 +45,13 @@ def retain_freed_memory(megabytes: int) -> bool:
         raise ValueError(f"must be 0..{MAX_RETAINED_MB} MB (mallopt takes a C int of bytes; 0 keeps the defaults), got {megabytes}")
     if megabytes == 0:
         return False
-    name = ctypes.util.find_library("c")
-    try:
-        mallopt = ctypes.CDLL(name).mallopt
-    except (OSError, AttributeError, TypeError):
-        log.info("runtime: no mallopt in the C library (%s); freed memory is returned as the allocator decides", name)
+    mallopt = _libc_function("mallopt", ctypes.c_int, [ctypes.c_int, ctypes.c_int])
+    if mallopt is None:
+        log.info("runtime: no mallopt in the C library; freed memory is returned as the allocator decides")
         return False
-    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
     mmap_threshold = min(32, megabytes) << 20  # glibc's largest dynamic threshold on 64-bit systems
     trimmed = bool(mallopt(_M_TRIM_THRESHOLD, megabytes << 20))
     return bool(mallopt(_M_MMAP_THRESHOLD, mmap_threshold)) and trimmed
-
-
-def _libc_function(name: str):
-    try:
-        return getattr(ctypes.CDLL(ctypes.util.find_library("c")), name)
-    except (OSError, AttributeError, TypeError):
-        return None
-
-
-_malloc_trim = _libc_function("malloc_trim")
 
 
 def release_freed_memory(keep_mb: int) -> bool:
@@ -65,7 +65,6 @@ def release_freed_memory(keep_mb: int) -> bool:
     """
     if _malloc_trim is None:
         return False
-    _malloc_trim.argtypes, _malloc_trim.restype = [ctypes.c_size_t], ctypes.c_int
     _malloc_trim(keep_mb << 20)
     return True
 

@@ -39,6 +39,34 @@ def test_retained_memory_is_reused_instead_of_page_faulting_anew():
     assert retained < default / 5
 
 
+# A heap whose top is pinned by a small long-lived allocation after each freed temporary, as a
+# Gaussian run's keyframes and cameras pin it; prints the RSS (MB) after the frees and after release.
+PINNED_HEAP = """
+import sys
+import numpy as np
+from omnimap_core.runtime import release_freed_memory, retain_freed_memory
+retain_freed_memory(256)
+def rss():
+    return int(open("/proc/self/statm").read().split()[1]) * 4096 / 2**20
+kept, temporaries = [], []
+for _ in range(200):
+    temporaries.append(np.ones(2**17))  # 1 MB, below the raised mmap threshold: from the heap
+    kept.append(np.ones(16))
+del temporaries
+freed = rss()
+print(release_freed_memory(int(sys.argv[1])), freed, rss())
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="malloc_trim is glibc's")
+def test_released_memory_leaves_the_process_although_the_heap_top_is_pinned():
+    """Catches the soak's growth (RSS rising with the frames while the memory in use does not):
+    freed heap pages below a live allocation stay resident unless malloc_trim returns them."""
+    result = subprocess.run([sys.executable, "-c", PINNED_HEAP, "0"], capture_output=True, text=True, check=True)
+    released, freed, after = result.stdout.split()
+    assert released == "True" and float(freed) - float(after) > 150  # of the 200 MB freed
+
+
 def test_settings_beyond_a_c_int_of_bytes_are_refused():
     """mallopt takes an int: 4096 MB would wrap to a 0-byte threshold (trim on every free)."""
     with pytest.raises(ValueError, match="must be 0..2047 MB"):
