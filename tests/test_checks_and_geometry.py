@@ -64,6 +64,30 @@ def test_backproject_depth_hand_computed_pixel():
     np.testing.assert_allclose(points, [[10.04, 0.04, 2.0]])
 
 
+def test_pixel_voxel_keys_match_a_float64_back_projection(tiny_frames):
+    """The Mapper's one float32 back-projection to voxel keys against the float64 reference: the
+    same key wherever the float64 point is not within float32 rounding of a voxel boundary.
+    Catches swapped fx / fy, a lost cx offset, a transposed rotation (each made once: fails)."""
+    from omnimap_core.geometry import pixel_voxel_keys
+
+    class Voxels:  # the VolumetricBackend.point_keys rule at 3 cm
+        voxel_size = 0.03
+
+        def point_keys(self, points):
+            return np.floor(points / self.voxel_size + 0.5).astype(np.int64)
+
+    for frame in tiny_frames[1][:3]:
+        K = frame.K @ np.diag([1.0, 0.85, 1.0])  # fx != fy, cx != cy: every entry matters
+        K[0, 2] += 3.0
+        valid = frame.depth.ravel() > 0
+        keys = pixel_voxel_keys(frame.depth, K, frame.T_world_cam, Voxels())[valid]
+        scaled = backproject_depth(frame.depth, K, frame.T_world_cam, frame.depth > 0) / 0.03 + 0.5
+        reference = np.floor(scaled).astype(np.int64)
+        near_boundary = (np.abs(scaled - np.round(scaled)) < 1e-4).any(axis=1)  # float32 error of ~1e-6 m / 3 cm, with margin
+        assert len(keys) == len(reference) > 10_000
+        assert np.array_equal(keys[~near_boundary], reference[~near_boundary]) and near_boundary.mean() < 0.05  # planes on voxel boundaries
+
+
 def test_resize_intrinsics_keeps_pixel_centre_convention():
     # Replica: width 1200, cx 599.5 (image centre with integer pixel centres) -> 600 wide: 299.5
     K = np.array([[600.0, 0, 599.5], [0, 600.0, 339.5], [0, 0, 1]])
