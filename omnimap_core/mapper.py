@@ -60,7 +60,8 @@ MESH_SOURCES = ("tsdf", "rendered_depth")
 #: config keys that may differ between a saved map and the run continuing it: how the run goes,
 #: not what the map is
 RUN_ONLY_KEYS = ("output_dir", "overwrite", "resume", "eval", "mapping.num_threads", "mapping.progress_bar",
-                 "mapping.retain_freed_memory_mb", "mapping.checkpoint_every")
+                 "mapping.retain_freed_memory_mb", "mapping.checkpoint_every", "gaussians.keyframe_memory_mb",
+                 "gaussians.keyframe_spill_dir")
 
 
 @dataclass

@@ -120,6 +120,31 @@ def test_load_and_more_frames_equals_one_longer_run(uninterrupted, registry, tmp
     assert_same_map(tmp_path, reference)
 
 
+def test_a_map_whose_keyframes_live_on_disk_is_the_same_map(uninterrupted, registry, tmp_path, compose_config):
+    """Bug caught: a keyframe read back from disk that differs from the one written (dtype,
+    layout, another frame's file), lost, or drawn in another order; or a state save or load
+    that misses the keyframes on disk. A budget of a few bytes keeps only the newest keyframe
+    in memory, so every other draw reads a file; the map must equal the in-memory run's."""
+    cfg = compose_config([*MAP, "gaussians.keyframe_memory_mb=1e-6", f"gaussians.keyframe_spill_dir={tmp_path}"])
+    first, frames = mapper_after(cfg, registry, 6)
+    store = first.gaussians.views
+    assert store.spilled == len(store) - 1 >= 2 and store.memory_bytes == store[list(store)[-1]].nbytes
+    first.save(tmp_path / "map")
+    spill_dirs = [p for p in tmp_path.iterdir() if p.name.startswith("omnimap-keyframes-")]
+    assert len(spill_dirs) == 1 and any(spill_dirs[0].iterdir())
+    del first, store
+    mapper = Mapper.load(tmp_path / "map", registry)
+    for frame in frames:
+        mapper.integrate(frame)
+    mapper.finish()
+    assert mapper.gaussians.views.spilled == len(mapper.gaussians.views) - 1
+    mapper.save(tmp_path / "map")
+    mapper.write_products(tmp_path / "map")
+    assert_same_map(tmp_path / "map", uninterrupted[1])
+    mapper.gaussians.views.close()
+    assert not any(p.name.startswith("omnimap-keyframes-") for p in tmp_path.iterdir())
+
+
 def test_a_run_killed_after_a_checkpoint_resumes_to_the_same_map(uninterrupted, tmp_path):
     """Bug caught: resume re-integrating frames the checkpoint already holds (or skipping ones it
     does not), or a checkpoint taken in the middle of a frame. The run is killed with SIGKILL

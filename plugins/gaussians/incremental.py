@@ -26,12 +26,13 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
-from typing import List
+from typing import List, Optional
 
 import numpy as np
 import torch
 from torch.profiler import record_function
 
+from omnimap_core.gaussians.keyframe_store import KeyframeStore, TrainingView
 from omnimap_core.gaussians.keyframes import KeyframeSelector
 from omnimap_core.geometry import pixel_voxel_keys
 from omnimap_core.gaussians.losses import LossWeights, mapping_loss
@@ -84,6 +85,12 @@ class IncrementalGaussiansConfig:
     #: iterations per frame (official frame_itr 1), each over the frame + window_size keyframes (19)
     frame_iters: int = 1
     window_size: int = 19
+    #: memory for the keyframe buffer's images (MB, 0 = unbounded); older keyframes beyond it are
+    #: kept on disk and read back when drawn (:mod:`omnimap_core.gaussians.keyframe_store`).
+    #: This project's bound: ~240 keyframes at 640x480, several times a room-sized run's buffer
+    keyframe_memory_mb: float = 2048.0
+    #: where the on-disk keyframes go (a private temporary directory made inside it; null: $TMPDIR)
+    keyframe_spill_dir: Optional[str] = None
     #: final refinement after the stream: ``post_iters`` iterations, each over ``post_views``
     #: random keyframes (losses summed, one Adam step, camera model included). The official
     #: refinement is 500 iterations of ``window_size`` (19) keyframes (the paper_* presets); 1 view
@@ -106,17 +113,6 @@ class IncrementalGaussiansConfig:
     #: RGB behind the Gaussians
     background: List[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     seed: int = 0
-
-
-@dataclass
-class TrainingView:
-    """What a keyframe keeps for supervision (tensors on the optimiser's device)."""
-
-    frame_index: int
-    camera: RenderCamera
-    rgb: torch.Tensor  # [H, W, 3]
-    depth: torch.Tensor  # [H, W], 0 = invalid
-    normals: torch.Tensor  # [H, W, 3] from the sensor depth
 
 
 class IncrementalGaussians(GaussianOptimizer):
@@ -147,7 +143,9 @@ class IncrementalGaussians(GaussianOptimizer):
         self.source_keys = np.zeros((0, 3), dtype=np.int64)
         #: voxels that received a Gaussian (kept when it is pruned: a voxel is seeded once)
         self.seeded = KeyTable()
-        self.views: dict[int, TrainingView] = {}
+        if config.keyframe_memory_mb < 0:
+            raise ValueError(f"gaussians.keyframe_memory_mb: must be >= 0 (0 = unbounded), got {config.keyframe_memory_mb}")
+        self.views = KeyframeStore(config.keyframe_memory_mb, self.device, config.keyframe_spill_dir)
 
     # --- GaussianOptimizer ----------------------------------------------------------------
     def step(self, frame: Frame, update: VoxelUpdate, volume: VolumetricBackend) -> None:
@@ -160,7 +158,7 @@ class IncrementalGaussians(GaussianOptimizer):
             unseeded = candidates[self.seeded.find(candidates) < 0].numpy()
             self._add_gaussians(unseeded, volume, self.config.init_scale_first if first_frame else self.config.init_scale)
         if decision.is_keyframe:
-            self.views[frame.index] = view
+            self.views.add(view)
             if self.config.seed_scan_at_keyframes:
                 with record_function("gaussians.keyframes_and_insertion"):
                     surface = torch.from_numpy(volume.surface_voxel_keys(self.config.surface_band * volume.voxel_size, min_weight=1e-6))
@@ -231,14 +229,14 @@ class IncrementalGaussians(GaussianOptimizer):
         self.generator.set_state(torch.from_numpy(state["generator"]))
         self.keyframer.restore(torch.from_numpy(state["registered_keys"]).long().reshape(-1, 3),
                                state["keyframer_keyframes"].tolist(), int(state["keyframer_frames_since"]))
-        self.views = {}
+        self.views.clear()
         for index in state["keyframes"].tolist():
             prefix = f"keyframe.{index}"
             width, height = (int(x) for x in state[f"{prefix}.size"])
             camera = RenderCamera.from_numpy(state[f"{prefix}.K"], state[f"{prefix}.T_world_cam"], width, height)
             depth = torch.from_numpy(state[f"{prefix}.depth"]).to(self.device)
-            self.views[index] = TrainingView(index, camera, torch.from_numpy(state[f"{prefix}.rgb"]).to(self.device), depth,
-                                             normals_from_depth(depth, camera.K))
+            self.views.add(TrainingView(index, camera, torch.from_numpy(state[f"{prefix}.rgb"]).to(self.device), depth,
+                                        normals_from_depth(depth, camera.K)))
 
     # --- frames and keyframes -------------------------------------------------------------
     def _training_view(self, frame: Frame) -> TrainingView:
