@@ -11,6 +11,11 @@ Commands:
                 omnimap query map=DIR text="red chair" [top_k=5]     -> JSON, best match first
                 omnimap query map=DIR labels=[chair,table] out=FILE.ply
                     -> every map point labelled with its best-matching label (-1: none)
+    measure   an object's size and place, or the distance between two objects (metres, map frame):
+                omnimap measure map=DIR object="table" [up=[0,0,1]] [min_similarity=0.5]
+                omnimap measure map=DIR from="ball" to="lamp"
+                    -> JSON: dimensions_m, obb, centroid, height_above_floor_m, footprint_m2
+                       (+ centroid_distance_m, surface_distance_m)
     render    render a saved Gaussian map from poses (ScanNet pose/ dir, NICE-SLAM traj.txt or TUM file):
                 omnimap render map=DIR poses=P out=OUT [depth=true] [normal=true] [instance=true]
                     [video=true] [fps=10] [width=W height=H] [fx= fy= cx= cy=] [rasterizer=auto]
@@ -224,6 +229,29 @@ def query_command(args: list[str]) -> int:
     return 0
 
 
+def measure_command(args: list[str]) -> int:
+    from .measure import measure
+
+    options = parse_options("measure", args, literal=("map", "object", "from", "to"))
+    known = {"map", "object", "from", "to", "up", "min_similarity"}
+    if set(options) - known:
+        raise ConfigError(f"measure: unknown option(s) {sorted(set(options) - known)}; options: {', '.join(sorted(known))}")
+    one, two = "object" in options, ("from" in options, "to" in options)
+    if "map" not in options or one == any(two) or (any(two) and not all(two)):
+        raise ConfigError('measure: give map=DIR and either object="..." or from="..." to="..."')
+    for key in ("object", "from", "to"):
+        if key in options and not options[key].strip():
+            raise ConfigError(f'measure: {key}= is empty; give the words to search for, e.g. {key}="table"')
+    threshold = options.get("min_similarity")
+    if threshold is not None and (isinstance(threshold, bool) or not isinstance(threshold, (int, float)) or not -1 <= threshold <= 1):
+        raise ConfigError(f"measure: min_similarity must be a number in [-1, 1], got {threshold!r}")
+    warn_if_unfinished(options["map"], "measure")
+    result = measure(options["map"], options.get("object"), options.get("from"), options.get("to"),
+                     up=options.get("up"), min_similarity=threshold)
+    print(json.dumps(result, indent=2))
+    return 0
+
+
 def parse_options(command: str, args: list[str], literal: tuple[str, ...]) -> dict:
     """``key=value`` arguments: values of ``literal`` keys exactly as typed (text is never YAML:
     ``text=on`` searches for "on", not True); the others typed as YAML scalars."""
@@ -306,6 +334,8 @@ def main(argv: list[str] | None = None) -> int:
             return query_command(rest)
         if command == "eval":
             return eval_command(rest)
+        if command == "measure":
+            return measure_command(rest)
         if command == "render":
             return render_command(rest)
         if command == "bench":
@@ -330,7 +360,7 @@ def main(argv: list[str] | None = None) -> int:
     except OmniMapError as exc:
         print(f"omnimap {command}: {exc}", file=sys.stderr)
         return 1
-    print(f"omnimap: unknown command '{command}'. Commands: run, plugins, eval, query, render, bench, report", file=sys.stderr)
+    print(f"omnimap: unknown command '{command}'. Commands: run, plugins, eval, query, measure, render, bench, report", file=sys.stderr)
     return 2
 
 

@@ -72,7 +72,7 @@ class MapState:
     instances: InstanceFusion | None  # voxel instance tuples + codebook
     gaussians: GaussianOptimizer | None  # the 3DGS field, its optimiser and keyframes
     camera: object | None  # the camera model (per-frame parameters)
-    cameras: dict[int, RenderCamera]  # mapped frame index -> pose and intrinsics (Gaussian runs)
+    cameras: dict[int, RenderCamera]  # mapped frame index -> pose and intrinsics (every mapped frame)
     frames_integrated: int
     stream_position: int  # frames consumed from the stream, withheld ones included
     finished: bool
@@ -246,10 +246,10 @@ class Mapper:
             if semantic or self.gaussians is not None:  # the frame's one back-projection, for the stages that use it
                 update.pixel_keys = pixel_voxel_keys(frame.depth, frame.K, frame.T_world_cam, self.volume)
         self.new_voxels_per_frame.append(len(update.new_voxel_keys))
+        self.cameras[frame.index] = RenderCamera.from_numpy(frame.K, frame.T_world_cam, frame.width, frame.height)
         if semantic:
             self.masks_per_semantic_frame.append(self._fuse_semantics(frame, update.pixel_keys))
         if self.gaussians is not None:
-            self.cameras[frame.index] = RenderCamera.from_numpy(frame.K, frame.T_world_cam, frame.width, frame.height)
             with timer.frame("gaussians"):
                 self.gaussians.step(frame, update, self.volume)
         self.frames_integrated += 1
@@ -305,6 +305,8 @@ class Mapper:
             keep = exported_instances(self.fusion, self.cfg.fusion.min_observations, self.cfg.fusion.min_voxels)
             write_instance_map(directory, self.fusion, self.volume.voxel_size, keep)
             log.info("instances: %d fused, %d exported", len(self.fusion.codebook), len(keep))
+        if self.cameras:
+            write_cameras(directory / "cameras.json", self.cameras, [] if self.gaussians is None else self.gaussians.keyframe_indices())
         if self.gaussians is None:
             return None
         splats = self._labelled_gaussians(keep)
@@ -315,8 +317,6 @@ class Mapper:
             "surface_coverage": self.surface_coverage()}
         log.info("gaussians: %d in %.1f MB, %d keyframes -> %s", len(splats), stats["model_size_mb"], stats["keyframes"],
                  directory / "gaussians.ply")
-        if self.cameras:
-            write_cameras(directory / "cameras.json", self.cameras, self.gaussians.keyframe_indices())
         if self.camera.state():  # the frames the model was applied to in training
             write_json(directory / "camera_model.json", {"model": self.plugins["camera"][0], "frames": self.camera.state()})
         mesh = tsdf_mesh

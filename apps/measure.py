@@ -1,0 +1,59 @@
+"""``omnimap measure``: an object's size and place, or the distance between two objects, in metres.
+
+    omnimap measure map=DIR object="table"                 -> its box, dimensions, height, footprint
+    omnimap measure map=DIR from="ball" to="lamp"          -> both objects and their distances
+
+Everything is taken from the object's surface points (:mod:`omnimap_apps.objects`): the box is
+the smallest-area box with one axis along gravity (objects stand on floors), its ``extents`` the
+object's dimensions (horizontal ones first, the larger first; then the height).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .objects import MapObject, SavedMap, surface_distance, upright_box
+
+
+def measure_object(saved: SavedMap, obj: MapObject, up: np.ndarray, floor: float) -> dict:
+    box = upright_box(obj.surface, up)
+    order = np.argsort(-box.extents[:2])  # the longer horizontal side first
+    rotation = np.concatenate([box.rotation[:, :2][:, order], box.rotation[:, 2:]], axis=1)
+    extents = np.concatenate([box.extents[:2][order], box.extents[2:]])
+    if np.linalg.det(rotation) < 0:  # keep a right-handed frame after the swap
+        rotation[:, 1] *= -1
+    return {
+        "object": obj.summary(),
+        "centroid": obj.surface.mean(axis=0).tolist(),
+        "dimensions_m": extents.tolist(),
+        "obb": {"center": box.center.tolist(), "rotation": rotation.tolist(), "extents": extents.tolist()},
+        "height_above_floor_m": box.bottom - floor,
+        "top_above_floor_m": box.top - floor,
+        "footprint_m2": box.footprint_m2,
+        "surface_points": int(len(obj.surface)),
+    }
+
+
+def measure_between(first: MapObject, second: MapObject) -> dict:
+    distance, on_first, on_second = surface_distance(first, second)
+    return {
+        "centroid_distance_m": float(np.linalg.norm(first.surface.mean(axis=0) - second.surface.mean(axis=0))),
+        "surface_distance_m": distance,
+        "closest_points": [on_first.tolist(), on_second.tolist()],
+    }
+
+
+def measure(directory, object_text: str | None = None, from_text: str | None = None, to_text: str | None = None,
+            up=None, min_similarity: float | None = None, registry=None) -> dict:
+    """What ``omnimap measure`` prints: one object (``object_text``) or two (``from_text``, ``to_text``)."""
+    saved = SavedMap(directory, registry)
+    find = (lambda text: saved.find(text)) if min_similarity is None else (lambda text: saved.find(text, min_similarity))
+    objects = [find(object_text)] if object_text is not None else [find(from_text), find(to_text)]
+    axis = saved.up_axis(up)
+    floor = saved.floor_height(axis)
+    frame = {"up": axis.tolist(), "floor_height_m": floor}
+    if object_text is not None:
+        return {**measure_object(saved, objects[0], axis, floor), "map_frame": frame}
+    first, second = objects
+    return {"from": measure_object(saved, first, axis, floor), "to": measure_object(saved, second, axis, floor),
+            **measure_between(first, second), "map_frame": frame}

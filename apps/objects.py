@@ -1,0 +1,233 @@
+"""Objects of a saved map, found by text: the retrieval and the geometry the application commands
+(``measure``, and those built on it) share.
+
+An object is an exported instance of the map's codebook. Its *voxels* are the instance map's
+voxels whose argmax instance it is; its *surface* is the mesh's vertices (``mesh.ply``: the TSDF's
+zero crossing, or the rendered-depth mesh of a Gaussian run) whose nearest labelled voxel is one of
+its voxels, no farther than one voxel. Surface points are where the sensor saw the object, to
+the mesh's accuracy, not the voxel lattice's: sizes and distances are taken from them.
+
+The gravity axis comes from the map's cameras (``cameras.json``): a camera is rarely rolled, so
+the mean of the cameras' up directions (OpenCV: -y) is close to "up"; the floor is then the lowest
+height at which many upward-facing surface points lie. ``up=`` overrides the detection.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+
+import cv2
+import numpy as np
+import trimesh
+from omegaconf import OmegaConf
+from scipy.spatial import cKDTree
+
+from omnimap_core.interfaces.errors import OmniMapError
+from omnimap_core.registry import PluginRegistry
+
+from .query import InstanceMap, build_encoder, load_instance_map
+
+#: the lowest text-to-instance cosine similarity that counts as a match: above what unrelated
+#: words reach against the synthetic room's class names with all-MiniLM-L6-v2, below what
+#: paraphrases of them reach (RESULTS.md "Applications: measure")
+MIN_SIMILARITY = 0.5
+#: surface points facing up: normals within ~25 degrees of the gravity axis
+UP_FACING_COS = 0.9
+#: the floor is the lowest height bin holding at least this share of the fullest bin's up-facing points
+FLOOR_BIN_SHARE = 0.25
+
+
+@dataclass
+class MapObject:
+    instance: int
+    similarity: float | None  # None when chosen by instance id
+    captions: dict[str, int]
+    voxels: np.ndarray  # float64 [M, 3] centres of the voxels labelled with the instance
+    surface: np.ndarray  # float64 [P, 3] the mesh's surface points belonging to it
+
+    def summary(self) -> dict:
+        return {"instance": self.instance, "similarity": self.similarity, "captions": self.captions}
+
+
+class SavedMap:
+    """Read-only access to an ``omnimap run`` directory for the application commands."""
+
+    def __init__(self, directory: str | Path, registry: PluginRegistry | None = None):
+        self.directory = Path(directory)
+        if not self.directory.is_dir():
+            raise OmniMapError(f"map: {self.directory} is not a directory")
+        self.registry = registry
+
+    @cached_property
+    def instances(self) -> InstanceMap:
+        instances = load_instance_map(self.directory)
+        if len(instances.instance_ids) == 0:
+            raise OmniMapError(f"{self.directory / 'codebook.npz'}: the map has no instances")
+        return instances
+
+    @cached_property
+    def voxel_size(self) -> float:
+        path = self.directory / "config.yaml"
+        try:
+            size = OmegaConf.select(OmegaConf.load(path), "volumetric.voxel_size")
+        except Exception as exc:  # YAML and OmegaConf errors
+            raise OmniMapError(f"{path}: not a readable run config ({type(exc).__name__}: {exc})") from None
+        if not isinstance(size, (int, float)) or not size > 0:
+            raise OmniMapError(f"{path}: volumetric.voxel_size must be a number > 0, got {size!r}")
+        return float(size)
+
+    @cached_property
+    def mesh(self) -> trimesh.Trimesh:
+        path = self.directory / "mesh.ply"
+        if not path.is_file():
+            raise OmniMapError(f"{path} is missing: the map has no surface to measure")
+        try:
+            mesh = trimesh.load(path, process=False, force="mesh")
+        except Exception as exc:  # trimesh's PLY parser raises many types
+            raise OmniMapError(f"{path}: not a readable mesh ({type(exc).__name__}: {exc})") from None
+        if len(mesh.vertices) == 0 or len(mesh.faces) == 0 or not np.isfinite(mesh.vertices).all():
+            raise OmniMapError(f"{path}: the mesh is empty or has non-finite vertices")
+        return mesh
+
+    @cached_property
+    def vertex_instances(self) -> np.ndarray:
+        """int64 [V]: the instance of each mesh vertex's nearest labelled voxel within one voxel (-1: none)."""
+        labelled = self.instances.voxel_ids >= 0
+        tree = cKDTree(self.instances.centers[labelled])
+        distance, nearest = tree.query(self.mesh.vertices, distance_upper_bound=self.voxel_size)
+        ids = self.instances.voxel_ids[labelled]
+        found = np.isfinite(distance)
+        return np.where(found, ids[np.minimum(nearest, len(ids) - 1)], -1)
+
+    @cached_property
+    def camera_poses(self) -> np.ndarray | None:
+        """float64 [N, 4, 4] camera-to-world poses of the mapped frames (``cameras.json``), or None."""
+        path = self.directory / "cameras.json"
+        if not path.is_file():
+            return None
+        try:
+            poses = np.array(list(json.loads(path.read_text())["frames"].values()), np.float64)
+        except (ValueError, KeyError, TypeError) as exc:
+            raise OmniMapError(f"{path}: not an `omnimap run` cameras.json ({type(exc).__name__}: {exc})") from None
+        if poses.ndim != 3 or poses.shape[1:] != (4, 4) or not np.isfinite(poses).all():
+            raise OmniMapError(f"{path}: frames must be finite 4x4 poses, got shape {poses.shape}")
+        return poses
+
+    # --- objects --------------------------------------------------------------------------
+    def find(self, text: str, min_similarity: float = MIN_SIMILARITY) -> MapObject:
+        """The exported instance whose embedding is nearest ``text``; an error below ``min_similarity``."""
+        instances = self.instances
+        embedding = build_encoder(instances, self.registry).encode([text])[0]
+        similarity = _cosine(instances.embeddings, embedding)
+        best = int(np.argmax(similarity))
+        if similarity[best] < min_similarity:
+            closest = max(instances.captions[best], key=instances.captions[best].get, default="?")
+            raise OmniMapError(f"no object matches {text!r}: the closest, instance {int(instances.instance_ids[best])} "
+                               f"({closest!r}), has similarity {similarity[best]:.2f} < {min_similarity}")
+        return self._object(best, float(similarity[best]))
+
+    def by_instance(self, instance: int) -> MapObject:
+        rows = np.flatnonzero(self.instances.instance_ids == instance)
+        if len(rows) == 0:
+            raise OmniMapError(f"the map has no exported instance {instance} (instances: {self.instances.instance_ids.tolist()})")
+        return self._object(int(rows[0]), None)
+
+    def _object(self, row: int, similarity: float | None) -> MapObject:
+        instance = int(self.instances.instance_ids[row])
+        voxels = self.instances.centers[self.instances.voxel_ids == instance]
+        surface = self.mesh.vertices[self.vertex_instances == instance]
+        if len(surface) < 4:
+            raise OmniMapError(f"instance {instance} has {len(surface)} surface points on {self.directory / 'mesh.ply'}: "
+                               "too few to measure")
+        return MapObject(instance, similarity, self.instances.captions[row], voxels, np.asarray(surface, np.float64))
+
+    # --- gravity and floor ----------------------------------------------------------------
+    def up_axis(self, given=None) -> np.ndarray:
+        """Unit gravity axis ("up") of the map frame: ``given`` (3 numbers), else from the cameras."""
+        if given is not None:
+            up = np.asarray(given, np.float64).reshape(-1)
+            if up.shape != (3,) or not np.isfinite(up).all() or np.linalg.norm(up) == 0:
+                raise OmniMapError(f"up: need three numbers, not all zero, got {given!r}")
+            return up / np.linalg.norm(up)
+        poses = self.camera_poses
+        if poses is None:
+            raise OmniMapError(f"{self.directory / 'cameras.json'} is missing: give the gravity axis, e.g. up=[0,0,1]")
+        up = -poses[:, :3, 1].mean(axis=0)
+        if np.linalg.norm(up) < 0.5:
+            raise OmniMapError("the cameras' up directions disagree (rolled or upside-down cameras): give up=[x,y,z]")
+        return up / np.linalg.norm(up)
+
+    def floor_height(self, up: np.ndarray) -> float:
+        """Height along ``up`` of the floor: the lowest height bin (one voxel) of up-facing surface points
+        holding at least FLOOR_BIN_SHARE of the fullest bin's."""
+        mesh = self.mesh
+        facing = mesh.vertex_normals @ up > UP_FACING_COS
+        if facing.sum() < 10:
+            raise OmniMapError(f"{self.directory / 'mesh.ply'}: no upward-facing surface to take as the floor")
+        heights = mesh.vertices[facing] @ up
+        bins = np.floor(heights / self.voxel_size).astype(np.int64)
+        values, counts = np.unique(bins, return_counts=True)
+        floor_bin = values[np.flatnonzero(counts >= FLOOR_BIN_SHARE * counts.max())[0]]
+        in_bin = heights[bins == floor_bin]
+        return float(np.median(in_bin))
+
+
+def _cosine(embeddings: np.ndarray, query: np.ndarray) -> np.ndarray:
+    a = embeddings / np.linalg.norm(embeddings, axis=1, keepdims=True).clip(min=1e-12)
+    return a @ (query / max(np.linalg.norm(query), 1e-12))
+
+
+def horizontal_basis(up: np.ndarray) -> np.ndarray:
+    """[2, 3]: two unit vectors spanning the plane perpendicular to ``up``."""
+    helper = np.eye(3)[int(np.argmin(np.abs(up)))]
+    first = np.cross(up, helper)
+    first /= np.linalg.norm(first)
+    return np.stack([first, np.cross(up, first)])
+
+
+@dataclass
+class UprightBox:
+    """A box with one axis along gravity: ``rotation`` columns are its axes (the third = up)."""
+
+    center: np.ndarray  # [3]
+    rotation: np.ndarray  # [3, 3]
+    extents: np.ndarray  # [3] full side lengths along the columns of rotation
+    footprint_m2: float  # area of the points' convex hull seen from above
+    bottom: float  # lowest and highest height along up
+    top: float
+
+    def as_dict(self) -> dict:
+        return {"center": self.center.tolist(), "rotation": self.rotation.tolist(), "extents": self.extents.tolist()}
+
+
+def upright_box(points: np.ndarray, up: np.ndarray) -> UprightBox:
+    """The smallest-area gravity-aligned box around ``points`` (OpenCV's rotating calipers on the
+    points seen from above; float64 throughout, OpenCV takes float32 points, so the 2-D
+    coordinates are taken relative to their mean first)."""
+    basis = horizontal_basis(up)
+    flat = points @ basis.T
+    origin = flat.mean(axis=0)
+    hull = cv2.convexHull((flat - origin).astype(np.float32))
+    rect = cv2.minAreaRect(hull)
+    corners = cv2.boxPoints(rect).astype(np.float64)  # consecutive corners: two edges give the axes
+    edges = np.stack([corners[1] - corners[0], corners[2] - corners[1]])
+    width, depth = np.linalg.norm(edges, axis=1)
+    axis_a = (edges[0] / max(width, 1e-12)) @ basis
+    axis_b = np.cross(up, axis_a)
+    cx, cy = corners.mean(axis=0)
+    heights = points @ up
+    bottom, top = float(heights.min()), float(heights.max())
+    center = (origin[0] + cx) * basis[0] + (origin[1] + cy) * basis[1] + 0.5 * (bottom + top) * up
+    return UprightBox(center=center, rotation=np.stack([axis_a, axis_b, up], axis=1),
+                      extents=np.array([width, depth, top - bottom], np.float64),
+                      footprint_m2=float(cv2.contourArea(hull)), bottom=bottom, top=top)
+
+
+def surface_distance(a: MapObject, b: MapObject) -> tuple[float, np.ndarray, np.ndarray]:
+    """The smallest distance between two objects' surface points, and the two closest points."""
+    distance, nearest = cKDTree(b.surface).query(a.surface)
+    i = int(np.argmin(distance))
+    return float(distance[i]), a.surface[i], b.surface[int(nearest[i])]
