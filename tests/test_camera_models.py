@@ -242,3 +242,46 @@ def test_registered_and_composed_with_every_parameter_at_its_default(name, confi
     section = OmegaConf.to_container(compose_config([f"camera={name}"]).camera)
     assert section.pop("name") == name
     assert section == dataclasses.asdict(config_class())
+
+
+# --- the exposure gauge ---------------------------------------------------------------------
+def _trained_models():
+    """A blur_exposure and an affine_exposure model with four trained frames of known gains."""
+    blur = BlurExposureCamera(BlurExposureCameraConfig())
+    affine = AffineExposureCamera(AffineExposureCameraConfig())
+    gains = [0.8, 1.1, 1.3, 0.95]  # median (1.1 + 0.95) / 2 = 1.025
+    image = random_image()
+    for frame, gain in enumerate(gains):
+        weights, shift = blur.param_groups(frame)[0]["params"][0], blur.param_groups(frame)[1]["params"][0]
+        log_gain, offset = affine.param_groups(frame)[0]["params"]
+        with torch.no_grad():
+            weights.copy_(torch.tensor([0.3 * gain, 0.7 * gain]))
+            shift.copy_(torch.tensor([0.1 * frame, -0.05]))
+            log_gain.fill_(math.log(gain))
+            offset.copy_(torch.tensor([0.01, -0.02, 0.03]) * frame)
+        blur.apply(image, frame), affine.apply(image, frame)
+    return (blur, affine), gains, image
+
+
+def test_normalising_the_exposure_keeps_every_training_image_and_centres_the_gains():
+    """Bug caught: the gains divided but the returned factor not their median (the field's colours
+    then scaled by another amount than the gains lost, so the modelled training images change),
+    the blur's weight ratio changed, or the offsets of affine_exposure rescaled."""
+    models, gains, image = _trained_models()
+    for camera in models:
+        before = [camera.apply(image, frame).detach() for frame in range(len(gains))]
+        factor = camera.normalise_exposure()
+        assert factor == pytest.approx(1.025, rel=1e-6)
+        for frame in range(len(gains)):
+            torch.testing.assert_close(camera.apply(factor * image, frame).detach(), before[frame], rtol=1e-6, atol=1e-6)
+        assert camera.normalise_exposure() == pytest.approx(1.0, rel=1e-6)  # already centred
+    blur, affine = models
+    assert [v[1] / v[0] for v in blur.state().values()] == pytest.approx([0.7 / 0.3] * 4, rel=1e-6)
+
+
+def test_a_model_without_gains_or_frames_leaves_the_field_alone():
+    from omnimap_plugins.cameras.identity import IdentityCamera, IdentityCameraConfig
+
+    assert BlurExposureCamera(BlurExposureCameraConfig()).normalise_exposure() == 1.0
+    assert AffineExposureCamera(AffineExposureCameraConfig()).normalise_exposure() == 1.0
+    assert IdentityCamera(IdentityCameraConfig()).normalise_exposure() == 1.0

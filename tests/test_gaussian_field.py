@@ -197,3 +197,29 @@ def test_without_the_keyframe_scan_the_frames_depth_points_still_seed_late_entri
     surface = {tuple(k) for k in volume.surface_voxel_keys(0.025, min_weight=1e-6)}
     keys = {tuple(k) for k in optimizer.source_voxel_keys()}
     assert len(surface & keys) >= 0.95 * len(surface)
+
+
+@pytest.mark.parametrize("degree", [0, 2])
+def test_fixing_the_exposure_gauge_scales_every_colour_by_the_factor(degree):
+    """Bug caught: only the DC term scaled (view-dependent colour then changes hue), or the DC
+    term scaled without the 0.5 offset of the SH colour (rgb = 0.5 + SH·coefficients), so the
+    raw render is not the factor times the old one and the modelled training images change."""
+    from omnimap_core.gaussians.projection import sh_to_rgb
+    from omnimap_plugins.gaussians.incremental import IncrementalGaussians, IncrementalGaussiansConfig
+
+    class Gain:
+        def normalise_exposure(self):
+            return 1.3
+
+    optimizer = IncrementalGaussians(IncrementalGaussiansConfig(sh_degree=degree, device="cpu"))
+    generator = torch.Generator().manual_seed(0)
+    rest = (degree + 1) ** 2 - 1
+    optimizer.params["sh_dc"] = torch.nn.Parameter(0.3 * torch.randn(50, 1, 3, generator=generator))
+    optimizer.params["sh_rest"] = torch.nn.Parameter(0.05 * torch.randn(50, rest, 3, generator=generator))
+    optimizer.camera = Gain()
+    directions = torch.nn.functional.normalize(torch.randn(50, 3, generator=generator), dim=1)
+    sh = lambda: torch.cat([optimizer.params["sh_dc"], optimizer.params["sh_rest"]], dim=1).detach()
+    before = sh_to_rgb(sh(), directions)
+    assert (before > 0).all()  # away from the clamp, where scaling is exact
+    optimizer._fix_exposure_gauge()
+    torch.testing.assert_close(sh_to_rgb(sh(), directions), 1.3 * before, rtol=1e-6, atol=1e-6)

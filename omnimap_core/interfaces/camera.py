@@ -25,6 +25,18 @@ class CameraModel(ABC):
         """torch.optim parameter groups (``{"params": [...], "lr": ...}``) of ``frame_index``'s
         parameters, to be added to the optimiser once when the frame first trains (possibly empty)."""
 
+    def normalise_exposure(self) -> float:
+        """Fix the brightness gauge, and return the factor for the field's colours.
+
+        A per-frame gain g and the field's colours c enter the training images only as g · c, so
+        the field's brightness is free: the gains can drift together while the field darkens or
+        brightens to match, and novel views (the raw render) come out too dark or too bright.
+        A model with gains divides every trained frame's gain by their median m and returns m;
+        the caller multiplies the field's colours by m, which leaves every modelled training image
+        as it was and makes the raw render show the scene at the median frame's exposure.
+        Models without a gain return 1.0 and change nothing."""
+        return 1.0
+
     def state(self) -> dict[str, list[float]]:
         """Per-frame parameter values for the run's outputs (frame index -> values); {} if none."""
         return {}

@@ -7,6 +7,7 @@ exposure compensation of the official OmniMap implementation, without the blur t
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,6 +46,16 @@ class AffineExposureCamera(CameraModel):
 
     def param_groups(self, frame_index: int) -> list[dict]:
         return [{"params": list(self._parameters(frame_index)), "lr": self.config.lr}]
+
+    def normalise_exposure(self) -> float:
+        """The gain is exp(a): every frame's a is lowered by the log of the median gain."""
+        if not self._frames:
+            return 1.0
+        median = float(np.median([math.exp(float(a.detach()[0])) for a, _ in self._frames.values()]))
+        with torch.no_grad():
+            for log_gain, _ in self._frames.values():
+                log_gain -= math.log(median)
+        return median
 
     def state(self) -> dict[str, list[float]]:
         return {str(index): [float(x) for x in torch.cat([log_gain, offset]).detach()]

@@ -100,6 +100,20 @@ class BlurExposureCamera(CameraModel):
             {"params": [shift], "lr": self.config.lr_shift},
         ]
 
+    def normalise_exposure(self) -> float:
+        """The gain is ω_raw + ω_trans: both weights of every trained frame are divided by the
+        median gain (their ratio, the blur, is unchanged)."""
+        trained = [self._frames[i][0] for i in self._image_sizes]
+        if not trained:
+            return 1.0
+        median = float(np.median([float(w.detach().sum()) for w in trained]))
+        if not median > 0:
+            return 1.0
+        with torch.no_grad():
+            for weights in trained:
+                weights /= median
+        return median
+
     def state(self) -> dict[str, list[float]]:
         """[ω_raw, ω_trans, x_trans, y_trans] with the shift in pixels, for every frame the model
         was applied to (frames whose parameters were only created are left out)."""

@@ -182,6 +182,19 @@ class IncrementalGaussians(GaussianOptimizer):
             self._iterate(self._random_keyframes(self.config.post_views, exclude=None))
             if done % max(total // 10, 1) == 0 or done == total:
                 log.info("refinement: %d / %d iterations (%.0f s)", done, total, time.perf_counter() - start)
+        self._fix_exposure_gauge()
+
+    def _fix_exposure_gauge(self) -> None:
+        """Show the field at the median trained frame's exposure (CameraModel.normalise_exposure):
+        the colours are multiplied by the factor the camera model took out of its gains,
+        rgb = 0.5 + C0·dc + Σ rest terms becoming m·rgb, exactly."""
+        factor = self.camera.normalise_exposure()
+        if factor == 1.0:
+            return
+        with torch.no_grad():
+            self.params["sh_dc"].mul_(factor).add_(0.5 * (factor - 1.0) / SH_C0)
+            self.params["sh_rest"].mul_(factor)
+        log.info("exposure: the field's colours scaled by %.4f (the median frame's gain)", factor)
 
     def gaussians(self) -> Gaussians:
         return self._as_gaussians({k: v.detach() for k, v in self.params.items()})
