@@ -59,3 +59,14 @@ def test_a_view_larger_than_the_budget_stays_in_memory_and_zero_means_unbounded(
         KeyframeStore(memory_budget_mb=-1, device=torch.device("cpu"))
     tight.clear()
     assert len(tight) == 0 and tight.spilled == 0 and not any(tmp_path.iterdir())
+
+
+def test_a_failed_write_keeps_the_view_and_names_the_fix(tmp_path):
+    """Bug caught: the view dropped from memory before its files were written, so a full disk
+    loses a keyframe the map then cannot save."""
+    store = KeyframeStore(memory_budget_mb=1e-9, device=torch.device("cpu"), spill_dir=str(tmp_path / "missing"))
+    store.add(view(0))
+    with pytest.raises(OSError, match="keyframe_spill_dir"):
+        store.add(view(1))
+    assert list(store) == [0, 1] and store.spilled == 0
+    assert torch.equal(store[0].rgb, view(0).rgb)

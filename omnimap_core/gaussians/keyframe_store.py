@@ -115,11 +115,18 @@ class KeyframeStore:
             self._directory = None
 
     def _spill(self, index: int) -> None:
-        if self._directory is None:
-            self._directory = tempfile.TemporaryDirectory(prefix="omnimap-keyframes-", dir=self.spill_dir)
-        view = self._in_memory.pop(index)
-        for name in IMAGES:
-            np.save(self._path(index, name), getattr(view, name).cpu().numpy(), allow_pickle=False)
+        """Write the view's images, then drop them from memory (a failed write keeps the view)."""
+        view = self._in_memory[index]
+        try:
+            if self._directory is None:
+                self._directory = tempfile.TemporaryDirectory(prefix="omnimap-keyframes-", dir=self.spill_dir)
+            for name in IMAGES:
+                np.save(self._path(index, name), getattr(view, name).cpu().numpy(), allow_pickle=False)
+        except OSError as exc:
+            raise OSError(f"keyframe buffer: cannot write keyframe {index} to disk in "
+                          f"{self._directory.name if self._directory else self.spill_dir or tempfile.gettempdir()} ({exc}); "
+                          "give gaussians.keyframe_spill_dir a directory with space, or raise gaussians.keyframe_memory_mb") from exc
+        del self._in_memory[index]
         self._on_disk[index] = view.camera
         self._memory_bytes -= view.nbytes
 
