@@ -4,7 +4,7 @@
 An object is an exported instance of the map's codebook. Its *voxels* are the instance map's
 voxels whose argmax instance it is; its *surface* is the mesh's vertices (``mesh.ply``: the TSDF's
 zero crossing, or the rendered-depth mesh of a Gaussian run) whose nearest labelled voxel is one of
-its voxels, no farther than one voxel. Surface points are where the sensor saw the object, to
+its voxels, no farther than ``LABEL_RADIUS_VOXELS``. Surface points are where the sensor saw the object, to
 the mesh's accuracy, not the voxel lattice's: sizes and distances are taken from them.
 
 The gravity axis comes from the map's cameras (``cameras.json``): a camera is rarely rolled, so
@@ -34,6 +34,11 @@ from .query import InstanceMap, build_encoder, load_instance_map
 #: words reach against the synthetic room's class names with all-MiniLM-L6-v2, below what
 #: paraphrases of them reach (RESULTS.md "Applications: measure")
 MIN_SIMILARITY = 0.5
+#: a mesh vertex takes the instance of the nearest labelled voxel within this many voxels: its
+#: own voxel's centre is at most 0.87 voxel away, and where that voxel holds no label (mask edges,
+#: rejected outliers) a neighbour's gives it. 1.5 was chosen against 1.0 and 2.0 on the synthetic
+#: room with seed 1 (RESULTS.md "Applications: measure" reports seed 0)
+LABEL_RADIUS_VOXELS = 1.5
 #: surface points facing up: normals within ~25 degrees of the gravity axis
 UP_FACING_COS = 0.9
 #: the floor is the lowest height bin holding at least this share of the fullest bin's up-facing points
@@ -94,10 +99,10 @@ class SavedMap:
 
     @cached_property
     def vertex_instances(self) -> np.ndarray:
-        """int64 [V]: the instance of each mesh vertex's nearest labelled voxel within one voxel (-1: none)."""
+        """int64 [V]: the instance of each mesh vertex's nearest labelled voxel within LABEL_RADIUS_VOXELS (-1: none)."""
         labelled = self.instances.voxel_ids >= 0
         tree = cKDTree(self.instances.centers[labelled])
-        distance, nearest = tree.query(self.mesh.vertices, distance_upper_bound=self.voxel_size)
+        distance, nearest = tree.query(self.mesh.vertices, distance_upper_bound=LABEL_RADIUS_VOXELS * self.voxel_size)
         ids = self.instances.voxel_ids[labelled]
         found = np.isfinite(distance)
         return np.where(found, ids[np.minimum(nearest, len(ids) - 1)], -1)
