@@ -39,7 +39,7 @@ from .interfaces.errors import ConfigError
 from .gaussians.labels import gaussian_instance_labels
 from .gaussians.mesh import rendered_depth_mesh
 from .gaussians.ply import write_gaussians_ply
-from .interfaces import Frame, GaussianOptimizer, Gaussians, RenderCamera, VolumetricBackend
+from .interfaces import Frame, GaussianOptimizer, Gaussians, VolumetricBackend
 from .io import atomic_write, write_json
 from .keytable import KeyTable, unique_keys
 from .registry import AUTO, STAGES, PluginRegistry
@@ -49,6 +49,7 @@ from .semantics.fusion import InstanceFusion
 from .semantics.masks import postprocess_masks
 from .state import StateError, find_state, from_json_array, json_array, read_component, read_state_meta, write_state
 from .timing import StageTimer
+from .trajectory import CameraTrack
 
 log = logging.getLogger(__name__)
 
@@ -72,7 +73,7 @@ class MapState:
     instances: InstanceFusion | None  # voxel instance tuples + codebook
     gaussians: GaussianOptimizer | None  # the 3DGS field, its optimiser and keyframes
     camera: object | None  # the camera model (per-frame parameters)
-    cameras: dict[int, RenderCamera]  # mapped frame index -> pose and intrinsics (every mapped frame)
+    cameras: CameraTrack  # mapped frame index -> pose and intrinsics (every mapped frame)
     frames_integrated: int
     stream_position: int  # frames consumed from the stream, withheld ones included
     finished: bool
@@ -86,11 +87,13 @@ def write_mesh(path: Path, mesh) -> None:
     log.info("mesh: %d vertices, %d triangles -> %s", len(mesh.vertices), len(mesh.faces), path)
 
 
-def write_cameras(path: Path, cameras: dict[int, RenderCamera], keyframes: list[int]) -> None:
-    first = cameras[min(cameras)]
+def write_cameras(path: Path, cameras: CameraTrack, keyframes: list[int]) -> None:
+    arrays = cameras.arrays()
+    order = np.argsort(arrays["indices"], kind="stable")
+    first = order[0]
     write_json(path, {
-        "width": first.width, "height": first.height, "K": first.K.tolist(),
-        "frames": {str(i): c.T_world_cam.tolist() for i, c in sorted(cameras.items())},
+        "width": int(arrays["size"][first, 0]), "height": int(arrays["size"][first, 1]), "K": arrays["K"][first].tolist(),
+        "frames": {str(arrays["indices"][i]): arrays["T_world_cam"][i].tolist() for i in order},
         "keyframes": list(keyframes),
     })
 
@@ -197,7 +200,7 @@ class Mapper:
         self.unsaveable = f"{', '.join(missing)} cannot save its state (no state_dict)" if missing else None
         if self.unsaveable and m.checkpoint_every:
             raise ConfigError(f"mapping.checkpoint_every: {self.unsaveable}; set mapping.checkpoint_every=0")
-        self.cameras: dict[int, RenderCamera] = {}
+        self.cameras = CameraTrack()
         self.frames_integrated = 0
         self.stream_position = 0
         self.finished = False
@@ -246,7 +249,7 @@ class Mapper:
             if semantic or self.gaussians is not None:  # the frame's one back-projection, for the stages that use it
                 update.pixel_keys = pixel_voxel_keys(frame.depth, frame.K, frame.T_world_cam, self.volume)
         self.new_voxels_per_frame.append(len(update.new_voxel_keys))
-        self.cameras[frame.index] = RenderCamera.from_numpy(frame.K, frame.T_world_cam, frame.width, frame.height)
+        self.cameras.add(frame.index, frame.K, frame.T_world_cam, frame.width, frame.height)
         if semantic:
             self.masks_per_semantic_frame.append(self._fuse_semantics(frame, update.pixel_keys))
         if self.gaussians is not None:
@@ -367,12 +370,13 @@ class Mapper:
             raise StateError("mapper: a frame or the final refinement was stopped half-way; this state cannot be saved "
                              "(the last saved state stands)")
         start = time.perf_counter()
-        indices = sorted(self.cameras)
+        cameras = self.cameras.arrays()
+        order = np.argsort(cameras["indices"], kind="stable")
         mapper = {
-            "camera_frames": np.array(indices, np.int64),
-            "camera_K": np.array([self.cameras[i].K.numpy() for i in indices], np.float64).reshape(-1, 3, 3),
-            "camera_T_world_cam": np.array([self.cameras[i].T_world_cam.numpy() for i in indices], np.float64).reshape(-1, 4, 4),
-            "camera_size": np.array([(self.cameras[i].width, self.cameras[i].height) for i in indices], np.int64).reshape(-1, 2),
+            "camera_frames": cameras["indices"][order],
+            "camera_K": cameras["K"][order],
+            "camera_T_world_cam": cameras["T_world_cam"][order],
+            "camera_size": cameras["size"][order],
             "new_voxels_per_frame": np.array(self.new_voxels_per_frame, np.int64),
             "masks_per_semantic_frame": np.array(self.masks_per_semantic_frame, np.int64),
             "timer": json_array({"per_frame": self.timer.per_frame, "once": self.timer.once}),
@@ -430,8 +434,9 @@ class Mapper:
             frames = mapper["camera_frames"]
             if not len(frames) == len(mapper["camera_K"]) == len(mapper["camera_T_world_cam"]) == len(mapper["camera_size"]):
                 raise ValueError("camera arrays of different lengths")
-            self.cameras = {int(i): RenderCamera.from_numpy(K, T, int(w), int(h)) for i, K, T, (w, h) in
-                            zip(frames, mapper["camera_K"], mapper["camera_T_world_cam"], mapper["camera_size"])}
+            self.cameras = CameraTrack()
+            for i, K, T, (w, h) in zip(frames, mapper["camera_K"], mapper["camera_T_world_cam"], mapper["camera_size"]):
+                self.cameras.add(int(i), K, T, int(w), int(h))
             self.new_voxels_per_frame = [int(n) for n in mapper["new_voxels_per_frame"]]
             self.masks_per_semantic_frame = [int(n) for n in mapper["masks_per_semantic_frame"]]
             timer = from_json_array(mapper["timer"])
