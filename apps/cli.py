@@ -16,6 +16,9 @@ Commands:
                 omnimap measure map=DIR from="ball" to="lamp"
                     -> JSON: dimensions_m, obb, centroid, height_above_floor_m, footprint_m2
                        (+ centroid_distance_m, surface_distance_m)
+    grasp     a parallel-gripper grasp of an object, and where to put it down (map frame, metres):
+                omnimap grasp map=DIR object="box" [place_on="table"] [approach=top|side] [max_width=0.08]
+                    -> JSON: grasp.{position, approach, closing_axis, width_m}, place.{position, surface_normal}
     render    render a saved Gaussian map from poses (ScanNet pose/ dir, NICE-SLAM traj.txt or TUM file):
                 omnimap render map=DIR poses=P out=OUT [depth=true] [normal=true] [instance=true]
                     [video=true] [fps=10] [width=W height=H] [fx= fy= cx= cy=] [rasterizer=auto]
@@ -252,6 +255,27 @@ def measure_command(args: list[str]) -> int:
     return 0
 
 
+def grasp_command(args: list[str]) -> int:
+    from .grasp import grasp
+
+    options = parse_options("grasp", args, literal=("map", "object", "place_on", "approach"))
+    known = {"map", "object", "place_on", "approach", "max_width", "up"}
+    if set(options) - known:
+        raise ConfigError(f"grasp: unknown option(s) {sorted(set(options) - known)}; options: {', '.join(sorted(known))}")
+    if "map" not in options or "object" not in options:
+        raise ConfigError('grasp: give map=DIR object="..." [place_on="..."]')
+    for key in ("object", "place_on"):
+        if key in options and not options[key].strip():
+            raise ConfigError(f'grasp: {key}= is empty; give the words to search for, e.g. {key}="box"')
+    width = options.get("max_width")
+    if width is not None and (isinstance(width, bool) or not isinstance(width, (int, float)) or not width > 0):
+        raise ConfigError(f"grasp: max_width must be a number > 0 (metres), got {width!r}")
+    warn_if_unfinished(options["map"], "grasp")
+    print(json.dumps(grasp(options["map"], options["object"], options.get("place_on"), options.get("approach", "top"),
+                           width, up=options.get("up")), indent=2))
+    return 0
+
+
 def parse_options(command: str, args: list[str], literal: tuple[str, ...]) -> dict:
     """``key=value`` arguments: values of ``literal`` keys exactly as typed (text is never YAML:
     ``text=on`` searches for "on", not True); the others typed as YAML scalars."""
@@ -336,6 +360,8 @@ def main(argv: list[str] | None = None) -> int:
             return eval_command(rest)
         if command == "measure":
             return measure_command(rest)
+        if command == "grasp":
+            return grasp_command(rest)
         if command == "render":
             return render_command(rest)
         if command == "bench":
@@ -360,7 +386,7 @@ def main(argv: list[str] | None = None) -> int:
     except OmniMapError as exc:
         print(f"omnimap {command}: {exc}", file=sys.stderr)
         return 1
-    print(f"omnimap: unknown command '{command}'. Commands: run, plugins, eval, query, measure, render, bench, report", file=sys.stderr)
+    print(f"omnimap: unknown command '{command}'. Commands: run, plugins, eval, query, measure, grasp, render, bench, report", file=sys.stderr)
     return 2
 
 

@@ -52,6 +52,7 @@ class MapObject:
     captions: dict[str, int]
     voxels: np.ndarray  # float64 [M, 3] centres of the voxels labelled with the instance
     surface: np.ndarray  # float64 [P, 3] the mesh's surface points belonging to it
+    normals: np.ndarray | None = None  # float64 [P, 3] their unit outward normals (the mesh's vertex normals)
 
     def summary(self) -> dict:
         return {"instance": self.instance, "similarity": self.similarity, "captions": self.captions}
@@ -143,11 +144,13 @@ class SavedMap:
     def _object(self, row: int, similarity: float | None) -> MapObject:
         instance = int(self.instances.instance_ids[row])
         voxels = self.instances.centers[self.instances.voxel_ids == instance]
-        surface = self.mesh.vertices[self.vertex_instances == instance]
+        mine = self.vertex_instances == instance
+        surface = self.mesh.vertices[mine]
         if len(surface) < 4:
             raise OmniMapError(f"instance {instance} has {len(surface)} surface points on {self.directory / 'mesh.ply'}: "
                                "too few to measure")
-        return MapObject(instance, similarity, self.instances.captions[row], voxels, np.asarray(surface, np.float64))
+        return MapObject(instance, similarity, self.instances.captions[row], voxels, np.asarray(surface, np.float64),
+                         np.asarray(self.mesh.vertex_normals[mine], np.float64))
 
     # --- gravity and floor ----------------------------------------------------------------
     def up_axis(self, given=None) -> np.ndarray:

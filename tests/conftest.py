@@ -59,3 +59,44 @@ def random_rotation(rng: np.random.Generator) -> np.ndarray:
     from omnimap_core.geometry import quaternion_to_matrix
 
     return quaternion_to_matrix(*q)
+
+
+@pytest.fixture
+def omnimap_command(capsys):
+    """omnimap(*args) -> (exit code, stdout, stderr) of the command run in this process."""
+
+    def run(*args: str):
+        from omnimap_apps import cli
+
+        code = cli.main(list(args))
+        out, err = capsys.readouterr()
+        return code, out, err
+
+    return run
+
+
+# --- the synthetic room, mapped once for the application commands' tests ----------------------
+@pytest.fixture(scope="session")
+def room_map(registry, tmp_path_factory):
+    """The synthetic room mapped at 320x240 (100 frames) with the oracle masks and no mask
+    errors, without the Gaussian field: mesh.ply is the TSDF mesh (3 cm voxels)."""
+    from hydra import compose, initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+
+    from omnimap_apps.run import MappingPipeline
+
+    GlobalHydra.instance().clear()
+    with initialize_config_module(config_module="omnimap_configs", version_base="1.3"):
+        cfg = compose(config_name="config", overrides=["gaussians=none", "experiment=clean_masks", "fusion.instance_skip=1",
+                                                       "eval.enabled=false", "mapping.progress_bar=false"])
+    GlobalHydra.instance().clear()
+    out = tmp_path_factory.mktemp("room") / "map"
+    MappingPipeline(cfg, registry).run(out)
+    return out
+
+
+@pytest.fixture(scope="session")
+def room_truth():
+    from omnimap_plugins.datasets.synthetic import SyntheticConfig, SyntheticSource
+
+    return SyntheticSource(SyntheticConfig()).ground_truth()

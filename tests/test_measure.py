@@ -10,23 +10,10 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from omnimap_apps import cli
 from omnimap_apps.objects import MapObject, SavedMap, surface_distance, upright_box
 
 #: the synthetic room's classes that stand free in it (walls, floor and ceiling are not objects)
 FOREGROUND_CLASSES = {4: "table", 5: "chair", 6: "cabinet", 7: "ball", 8: "lamp", 9: "box"}
-
-
-@pytest.fixture
-def omnimap(capsys):
-    """omnimap(*args) -> (exit code, stdout, stderr) of the command run in this process."""
-
-    def run(*args: str):
-        code = cli.main(list(args))
-        out, err = capsys.readouterr()
-        return code, out, err
-
-    return run
 
 
 def box_surface(extents, yaw_deg: float, center, count: int, rng) -> np.ndarray:
@@ -82,33 +69,7 @@ def test_the_surface_distance_is_the_closest_pair():
     assert np.linalg.norm(on_a - on_b) == pytest.approx(distance, rel=1e-12)
 
 
-# --- the synthetic room ---------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def room_map(registry, tmp_path_factory):
-    """The synthetic room mapped at 320x240 (100 frames) with the oracle masks and no mask
-    errors, without the Gaussian field: mesh.ply is the TSDF mesh (3 cm voxels)."""
-    from hydra import compose, initialize_config_module
-    from hydra.core.global_hydra import GlobalHydra
-
-    from omnimap_apps.run import MappingPipeline
-
-    GlobalHydra.instance().clear()
-    with initialize_config_module(config_module="omnimap_configs", version_base="1.3"):
-        cfg = compose(config_name="config", overrides=["gaussians=none", "experiment=clean_masks", "fusion.instance_skip=1",
-                                                       "eval.enabled=false", "mapping.progress_bar=false"])
-    GlobalHydra.instance().clear()
-    out = tmp_path_factory.mktemp("room") / "map"
-    MappingPipeline(cfg, registry).run(out)
-    return out
-
-
-@pytest.fixture(scope="module")
-def room_truth():
-    from omnimap_plugins.datasets.synthetic import SyntheticConfig, SyntheticSource
-
-    return SyntheticSource(SyntheticConfig()).ground_truth()
-
-
+# --- the synthetic room (fixtures room_map, room_truth: conftest.py) --------------------------
 def seen_extent(truth, instance: int) -> tuple[np.ndarray, np.ndarray]:
     """Axis-aligned extents (horizontal sides sorted, larger first; then the height) and centre of
     the GT surface points of ``instance`` that an input camera saw (the room's objects are
@@ -135,7 +96,7 @@ def matched_objects(room_map, truth) -> list[tuple[MapObject, int, int]]:
     return matches
 
 
-def test_measure_finds_the_room_and_its_objects_sizes(room_map, room_truth, omnimap):
+def test_measure_finds_the_room_and_its_objects_sizes(room_map, room_truth, omnimap_command):
     """Bug caught: the gravity axis or the floor taken wrongly from the cameras, object sizes from
     the voxel lattice or from another object's points, box sides swapped, the measurement of
     another instance than the text names. Against the GT surface the cameras saw, on the TSDF
@@ -143,7 +104,7 @@ def test_measure_finds_the_room_and_its_objects_sizes(room_map, room_truth, omni
     several sides) to 5 cm per side (the issue's bound on the noisy room; its 3 cm on the clean
     room is not met: RESULTS.md "Applications: measure") and its box centre to 4 cm horizontally
     (half of one side's 5 cm, plus half a voxel for the other side's TSDF surface)."""
-    code, out, err = omnimap("measure", f"map={room_map}", "object=table")
+    code, out, err = omnimap_command("measure", f"map={room_map}", "object=table")
     assert code == 0, err
     result = json.loads(out)
     assert result["map_frame"]["up"] == pytest.approx([0, 0, 1], abs=1e-6)
@@ -169,11 +130,11 @@ def test_measure_finds_the_room_and_its_objects_sizes(room_map, room_truth, omni
     assert checked == 7  # two tables, three chairs, two boxes
 
 
-def test_distances_between_objects_match_the_ground_truth(room_map, room_truth, omnimap):
+def test_distances_between_objects_match_the_ground_truth(room_map, room_truth, omnimap_command):
     """Bug caught: distances between the wrong objects, or the surface distance measured between
     voxel centres or centroids. The two boxes' GT surface distance is known in closed form from
     the room's layout; the centroids are compared with the GT seen points' centroids."""
-    code, out, err = omnimap("measure", f"map={room_map}", "from=table", "to=chair")
+    code, out, err = omnimap_command("measure", f"map={room_map}", "from=table", "to=chair")
     assert code == 0, err
     result = json.loads(out)
     assert set(result) >= {"from", "to", "centroid_distance_m", "surface_distance_m", "closest_points", "map_frame"}
@@ -186,11 +147,11 @@ def test_distances_between_objects_match_the_ground_truth(room_map, room_truth, 
     assert result["surface_distance_m"] == pytest.approx(gt_gap, abs=0.05)
 
 
-def test_measure_errors(room_map, tmp_path, omnimap):
+def test_measure_errors(room_map, tmp_path, omnimap_command):
     """Bug caught: a query nothing matches answered with the nearest object anyway, a map without
     instances or cameras failing with a traceback."""
     def fails(*args: str) -> str:
-        code, _, err = omnimap("measure", *args)
+        code, _, err = omnimap_command("measure", *args)
         assert code == 1, err
         return err
 
@@ -206,6 +167,6 @@ def test_measure_errors(room_map, tmp_path, omnimap):
     for name in ("instances.npz", "codebook.npz", "config.yaml", "mesh.ply", "run.json"):
         (without_cameras / name).write_bytes((Path(room_map) / name).read_bytes())
     assert "cameras.json is missing: give the gravity axis" in fails(f"map={without_cameras}", "object=table")
-    code, out, err = omnimap("measure", f"map={without_cameras}", "object=table", "up=[0,0,1]")
+    code, out, err = omnimap_command("measure", f"map={without_cameras}", "object=table", "up=[0,0,1]")
     assert code == 0, err
     assert json.loads(out)["map_frame"]["up"] == [0.0, 0.0, 1.0]
