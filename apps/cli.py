@@ -19,6 +19,12 @@ Commands:
     grasp     a parallel-gripper grasp of an object, and where to put it down (map frame, metres):
                 omnimap grasp map=DIR object="box" [place_on="table"] [approach=top|side] [max_width=0.08]
                     -> JSON: grasp.{position, approach, closing_axis, width_m}, place.{position, surface_normal}
+    navmap    an occupancy grid for ROS map_server / Nav2 (obstacles between the floor and robot_height):
+                omnimap navmap map=DIR out=DIR [resolution=0.05] [robot_height=1.0] [robot_radius=0.2]
+                    [floor_clearance=0.05] [up=[0,0,1]]  -> OUT/map.pgm, map.yaml, navmap.json
+    navigate  a collision-free path to an object on that grid:
+                omnimap navigate map=DIR start=[x,y] goal="table" out=DIR [the navmap options]
+                    -> OUT/path.json, path.png (+ the navmap files)
     render    render a saved Gaussian map from poses (ScanNet pose/ dir, NICE-SLAM traj.txt or TUM file):
                 omnimap render map=DIR poses=P out=OUT [depth=true] [normal=true] [instance=true]
                     [video=true] [fps=10] [width=W height=H] [fx= fy= cx= cy=] [rasterizer=auto]
@@ -276,6 +282,31 @@ def grasp_command(args: list[str]) -> int:
     return 0
 
 
+def navigation_command(command: str, args: list[str]) -> int:
+    from .navigation import NavOptions, navigate, navmap
+
+    options = parse_options(command, args, literal=("map", "out", "goal"))
+    grid_keys = {"resolution", "robot_height", "robot_radius", "floor_clearance"}
+    known = {"map", "out", "up", *grid_keys} | ({"start", "goal"} if command == "navigate" else set())
+    if set(options) - known:
+        raise ConfigError(f"{command}: unknown option(s) {sorted(set(options) - known)}; options: {', '.join(sorted(known))}")
+    required = ["map", "out"] + (["start", "goal"] if command == "navigate" else [])
+    missing = [key for key in required if options.get(key) in (None, "")]
+    if missing:
+        raise ConfigError(f"{command}: missing {', '.join(k + '=' for k in missing)}")
+    grid = NavOptions(**{key: options[key] for key in grid_keys if key in options})
+    out = Path(options["out"])
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise ConfigError(f"{command}: out={out} exists and is not an empty directory (its files would mix with the new ones)")
+    warn_if_unfinished(options["map"], command)
+    if command == "navmap":
+        result = navmap(options["map"], out, grid, up=options.get("up"))
+    else:
+        result = navigate(options["map"], options["start"], options["goal"], out, grid, up=options.get("up"))
+    print(json.dumps(result, indent=2))
+    return 0
+
+
 def parse_options(command: str, args: list[str], literal: tuple[str, ...]) -> dict:
     """``key=value`` arguments: values of ``literal`` keys exactly as typed (text is never YAML:
     ``text=on`` searches for "on", not True); the others typed as YAML scalars."""
@@ -362,6 +393,8 @@ def main(argv: list[str] | None = None) -> int:
             return measure_command(rest)
         if command == "grasp":
             return grasp_command(rest)
+        if command in ("navmap", "navigate"):
+            return navigation_command(command, rest)
         if command == "render":
             return render_command(rest)
         if command == "bench":
@@ -386,7 +419,7 @@ def main(argv: list[str] | None = None) -> int:
     except OmniMapError as exc:
         print(f"omnimap {command}: {exc}", file=sys.stderr)
         return 1
-    print(f"omnimap: unknown command '{command}'. Commands: run, plugins, eval, query, measure, grasp, render, bench, report", file=sys.stderr)
+    print(f"omnimap: unknown command '{command}'. Commands: run, plugins, eval, query, measure, grasp, navmap, navigate, render, bench, report", file=sys.stderr)
     return 2
 
 
