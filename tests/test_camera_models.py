@@ -285,3 +285,20 @@ def test_a_model_without_gains_or_frames_leaves_the_field_alone():
     assert BlurExposureCamera(BlurExposureCameraConfig()).normalise_exposure() == 1.0
     assert AffineExposureCamera(AffineExposureCameraConfig()).normalise_exposure() == 1.0
     assert IdentityCamera(IdentityCameraConfig()).normalise_exposure() == 1.0
+
+
+def test_more_motion_samples_model_a_uniform_blur_along_the_shift():
+    """Bug caught: the copies shifted by the wrong fractions of the motion (all by the whole shift,
+    or from 0 instead of 1/(N-1)), or ω_trans applied per copy instead of spread over them."""
+    image = texture(24, 32)
+    camera = BlurExposureCamera(BlurExposureCameraConfig(motion_samples=5))
+    weights, shift = camera.param_groups(0)[0]["params"][0], camera.param_groups(0)[1]["params"][0]
+    with torch.no_grad():
+        weights.copy_(torch.tensor([0.2, 0.8]))
+        shift.copy_(torch.tensor([4.0 / 16, -2.0 / 12]))  # (4, -2) px at 32 x 24
+    from omnimap_plugins.cameras.blur_exposure import translate_image
+
+    expected = 0.2 * image + 0.8 * sum(translate_image(image, torch.tensor([4.0, -2.0]) * k / 4) for k in (1, 2, 3, 4)) / 4
+    torch.testing.assert_close(camera.apply(image, 0), expected, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="motion_samples: must be an integer >= 2"):
+        BlurExposureCamera(BlurExposureCameraConfig(motion_samples=1))

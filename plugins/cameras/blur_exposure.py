@@ -40,6 +40,11 @@ class BlurExposureCameraConfig:
     #: Adam learning rate of x_trans and y_trans, in half-image units (official OmniMap
     #: implementation, where the shift is an ``F.affine_grid`` translation)
     lr_shift: float = 1e-3
+    #: samples of the exposure's motion: 2 is the paper's model (the raw render and one copy
+    #: shifted by the whole motion); N > 2 spreads ω_trans over N - 1 copies shifted by
+    #: 1/(N-1), 2/(N-1), ..., 1 of the motion, the discretised integral of the paper's Eq. (blur)
+    #: that a uniform motion blur is
+    motion_samples: int = 2
 
 
 def translate_image(image: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
@@ -71,6 +76,8 @@ class BlurExposureCamera(CameraModel):
     """
 
     def __init__(self, config: BlurExposureCameraConfig):
+        if isinstance(config.motion_samples, bool) or not isinstance(config.motion_samples, int) or config.motion_samples < 2:
+            raise ValueError(f"camera.motion_samples: must be an integer >= 2, got {config.motion_samples!r}")
         self.config = config
         #: frame index -> (weights [ω_raw, ω_trans], shift [x_trans, y_trans]), leaf tensors
         self._frames: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
@@ -91,7 +98,10 @@ class BlurExposureCamera(CameraModel):
         self._image_sizes[int(frame_index)] = (width, height)
         weights = weights.to(image)
         shift_px = shift.to(image) * torch.tensor([width / 2.0, height / 2.0], dtype=image.dtype, device=image.device)
-        return weights[1] * translate_image(image, shift_px) + weights[0] * image
+        copies = self.config.motion_samples - 1
+        moved = translate_image(image, shift_px) if copies == 1 else \
+            torch.stack([translate_image(image, shift_px * (k / copies)) for k in range(1, copies + 1)]).mean(dim=0)
+        return weights[1] * moved + weights[0] * image
 
     def param_groups(self, frame_index: int) -> list[dict]:
         weights, shift = self._parameters(frame_index)
