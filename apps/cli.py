@@ -25,6 +25,9 @@ Commands:
     navigate  a collision-free path to an object on that grid:
                 omnimap navigate map=DIR start=[x,y] goal="table" out=DIR [the navmap options]
                     -> OUT/path.json, path.png (+ the navmap files)
+    edit      change one object of a Gaussian map, into a new map directory:
+                omnimap edit map=DIR object="chair" op=recolor|remove|duplicate|move [color=[r,g,b]]
+                    [offset=[x,y,z]] [yaw_deg=0] [distance=VOXEL] out=NEWDIR  -> NEWDIR (+ edit.json)
     render    render a saved Gaussian map from poses (ScanNet pose/ dir, NICE-SLAM traj.txt or TUM file):
                 omnimap render map=DIR poses=P out=OUT [depth=true] [normal=true] [instance=true]
                     [video=true] [fps=10] [width=W height=H] [fx= fy= cx= cy=] [rasterizer=auto]
@@ -42,6 +45,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import sys
 from pathlib import Path
@@ -307,6 +311,29 @@ def navigation_command(command: str, args: list[str]) -> int:
     return 0
 
 
+def edit_command(args: list[str]) -> int:
+    from .edit import edit
+
+    options = parse_options("edit", args, literal=("map", "object", "op", "out"))
+    known = {"map", "object", "op", "out", "color", "offset", "yaw_deg", "distance", "up"}
+    if set(options) - known:
+        raise ConfigError(f"edit: unknown option(s) {sorted(set(options) - known)}; options: {', '.join(sorted(known))}")
+    missing = [key for key in ("map", "object", "op", "out") if not str(options.get(key) or "").strip()]
+    if missing:
+        raise ConfigError(f"edit: missing {', '.join(k + '=' for k in missing)}")
+    for key in ("yaw_deg", "distance"):
+        value = options.get(key)
+        if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value)
+                                  or (key == "distance" and value < 0)):
+            raise ConfigError(f"edit: {key} must be a {'number >= 0' if key == 'distance' else 'finite number'}, got {value!r}")
+    warn_if_unfinished(options["map"], "edit")
+    result = edit(options["map"], options["object"], options["op"], options["out"], color=options.get("color"),
+                  offset=options.get("offset"), yaw_deg=float(options.get("yaw_deg") or 0.0), distance=options.get("distance"),
+                  up=options.get("up"))
+    print(json.dumps(result, indent=2))
+    return 0
+
+
 def parse_options(command: str, args: list[str], literal: tuple[str, ...]) -> dict:
     """``key=value`` arguments: values of ``literal`` keys exactly as typed (text is never YAML:
     ``text=on`` searches for "on", not True); the others typed as YAML scalars."""
@@ -393,6 +420,8 @@ def main(argv: list[str] | None = None) -> int:
             return measure_command(rest)
         if command == "grasp":
             return grasp_command(rest)
+        if command == "edit":
+            return edit_command(rest)
         if command in ("navmap", "navigate"):
             return navigation_command(command, rest)
         if command == "render":
@@ -419,7 +448,7 @@ def main(argv: list[str] | None = None) -> int:
     except OmniMapError as exc:
         print(f"omnimap {command}: {exc}", file=sys.stderr)
         return 1
-    print(f"omnimap: unknown command '{command}'. Commands: run, plugins, eval, query, measure, grasp, navmap, navigate, render, bench, report", file=sys.stderr)
+    print(f"omnimap: unknown command '{command}'. Commands: run, plugins, eval, query, measure, grasp, navmap, navigate, edit, render, bench, report", file=sys.stderr)
     return 2
 
 

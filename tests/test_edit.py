@@ -1,0 +1,152 @@
+"""``omnimap edit``: recolour, remove, duplicate and move an object of a Gaussian map."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from omnimap_apps.edit import quaternion_of, yaw_rotation
+from omnimap_core.gaussians.ply import read_gaussians_ply
+from omnimap_core.interfaces import RenderCamera
+
+
+@pytest.fixture(scope="module")
+def gaussian_map(registry, tmp_path_factory):
+    """The 30-frame 160x120 room with the oracle masks and a short Gaussian schedule."""
+    from hydra import compose, initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+
+    from omnimap_apps.run import MappingPipeline
+
+    GlobalHydra.instance().clear()
+    with initialize_config_module(config_module="omnimap_configs", version_base="1.3"):
+        cfg = compose(config_name="config", overrides=[
+            "experiment=tiny", "segmenter=dataset_masks", "encoder=sbert", "segmenter.miss_prob=0", "segmenter.split_prob=0",
+            "segmenter.merge_prob=0", "segmenter.boundary_jitter_px=0", "segmenter.wrong_caption_prob=0",
+            "fusion.instance_skip=1", "gaussians=incremental",
+            "gaussians.rasterizer=cpu_kernel", "gaussians.warmup_iters=100", "gaussians.window_size=4", "gaussians.post_iters=200",
+            "eval.enabled=false", "mapping.render_mesh_voxel_size=0.03"])
+    GlobalHydra.instance().clear()
+    out = tmp_path_factory.mktemp("gaussian_room") / "map"
+    MappingPipeline(cfg, registry).run(out)
+    return out
+
+
+def render(registry, map_dir, index: int):
+    """The map's field rendered at mapped frame ``index`` (rgb [H, W, 3], and each pixel's instance)."""
+    cameras = json.loads((map_dir / "cameras.json").read_text())
+    camera = RenderCamera.from_numpy(np.array(cameras["K"]), np.array(cameras["frames"][str(index)]), cameras["width"], cameras["height"])
+    _, rasterizer = registry.build_default("rasterizer", "cpu_kernel")
+    with torch.no_grad():
+        out = rasterizer.render(read_gaussians_ply(map_dir / "gaussians.ply"), camera, torch.zeros(3))
+    return out.rgb.numpy(), out.instance.numpy()
+
+
+def best_view(registry, map_dir, instance: int) -> int:
+    """The mapped frame in which the instance covers the most pixels."""
+    frames = json.loads((map_dir / "cameras.json").read_text())["frames"]
+    return max((int(i) for i in frames), key=lambda i: int((render(registry, map_dir, i)[1] == instance).sum()))
+
+
+def run_edit(omnimap_command, *args):
+    code, out, err = omnimap_command("edit", *args)
+    assert code == 0, err
+    return json.loads(out)
+
+
+def test_recolor_paints_the_object_and_nothing_else(gaussian_map, registry, tmp_path, omnimap_command):
+    """Bug caught: the colour written into the SH coefficients without the 0.5 offset or the C0
+    factor (the rendered object then has another colour), view-dependent terms left, other
+    objects' Gaussians recoloured."""
+    result = run_edit(omnimap_command, f"map={gaussian_map}", "object=cabinet", "op=recolor", "color=[0.9,0.1,0.2]", f"out={tmp_path / 'red'}")
+    view = best_view(registry, gaussian_map, result["instance"])
+    before, ids = render(registry, gaussian_map, view)
+    after, _ = render(registry, tmp_path / "red", view)
+    mine = ids == result["instance"]
+    assert mine.sum() > 100
+    opaque = mine & (before.sum(axis=2) > 0.05)
+    assert np.abs(after[opaque] - [0.9, 0.1, 0.2]).mean() < 0.05
+    others = (ids != result["instance"]) & (ids > 0)
+    assert np.abs(after[others] - before[others]).max(axis=1).mean() < 0.01
+
+
+def test_remove_changes_the_renders_only_where_the_object_was(gaussian_map, registry, tmp_path, omnimap_command):
+    """Bug caught: Gaussians of other objects removed (renders change away from the object), the
+    object's own left (its instance still rendered), its codebook entry kept (a query finds it)."""
+    result = run_edit(omnimap_command, f"map={gaussian_map}", "object=box", "op=remove", f"out={tmp_path / 'gone'}")
+    for index in (best_view(registry, gaussian_map, result["instance"]), 5, 15, 25):
+        before, ids = render(registry, gaussian_map, index)
+        after, after_ids = render(registry, tmp_path / "gone", index)
+        assert not (after_ids == result["instance"]).any()
+        changed = np.abs(after - before).max(axis=2) > 1e-4
+        if not (ids == result["instance"]).any():
+            assert not changed.any()
+            continue
+        region = torch.nn.functional.max_pool2d(torch.from_numpy((ids == result["instance"]).astype(np.float32))[None, None],
+                                                9, stride=1, padding=4)[0, 0].numpy() > 0  # the object's pixels and their splats' reach
+        assert changed[~region].sum() <= 0.001 * changed.size, index
+    from omnimap_apps.query import load_instance_map
+
+    assert result["instance"] not in load_instance_map(tmp_path / "gone").instance_ids.tolist()
+
+
+def test_duplicate_and_move_transform_the_gaussians_exactly_and_compose(gaussian_map, tmp_path, omnimap_command):
+    """Bug caught: the copy's centres turned about the origin instead of the object's centre, its
+    orientations not turned with it, the copy not registered as an instance (the query then
+    finds one box), an edit of an edited map losing the first edit."""
+    original = read_gaussians_ply(gaussian_map / "gaussians.ply")
+    first = run_edit(omnimap_command, f"map={gaussian_map}", "object=ball", "op=duplicate", "offset=[0.5,-0.3,0.0]", "yaw_deg=30",
+                     f"out={tmp_path / 'two'}")
+    copy = read_gaussians_ply(tmp_path / "two" / "gaussians.ply")
+    new = copy.instance_ids == first["new_instance"]
+    source = original.instance_ids == first["instance"]
+    assert int(new.sum()) >= int(source.sum()) > 0 and len(copy) == len(original) + int(new.sum())
+    rotation, centre = np.array(first["rotation"]), np.array(first["centre"])
+    chosen = selected(gaussian_map, original, first)
+    assert int(new.sum()) == int(chosen.sum())
+    chosen_means = original.means[chosen].double().numpy()
+    expected = (chosen_means - centre) @ rotation.T + centre + [0.5, -0.3, 0.0]
+    np.testing.assert_allclose(copy.means[new].double().numpy(), expected, atol=1e-5)
+    angle = np.arccos(np.clip(rotation[0, 0], -1, 1))
+    assert np.degrees(angle) == pytest.approx(30.0, abs=1e-6)
+    q = torch.from_numpy(quaternion_of(rotation))
+    from omnimap_apps.edit import quaternion_multiply
+
+    turned = quaternion_multiply(q[None].double(), original.quats[chosen].double())
+    np.testing.assert_allclose(copy.quats[new].double().numpy(), turned.numpy(), atol=1e-6)
+    from omnimap_apps.objects import SavedMap
+
+    saved = SavedMap(tmp_path / "two")
+    balls = [i for i, caps in zip(saved.instances.instance_ids.tolist(), saved.instances.captions) if "ball" in caps]
+    assert first["new_instance"] in balls and first["instance"] in balls
+    second = run_edit(omnimap_command, f"map={tmp_path / 'two'}", "object=box", "op=move", "offset=[0,0.4,0]", f"out={tmp_path / 'three'}")
+    log = json.loads((tmp_path / "three" / "edit.json").read_text())
+    assert [e["op"] for e in log["edits"]] == ["duplicate", "move"]
+    moved = read_gaussians_ply(tmp_path / "three" / "gaussians.ply")
+    assert len(moved) == len(copy) and second["gaussians"] > 0
+
+
+def selected(map_dir, splats, result) -> torch.Tensor:
+    """The Gaussians of ``splats`` the edit ``result`` took, recomputed from the source map."""
+    from omnimap_apps.edit import select_gaussians
+    from omnimap_apps.objects import SavedMap
+
+    voxels = SavedMap(map_dir).by_instance(result["instance"]).voxels
+    return select_gaussians(splats, result["instance"], voxels, result["distance_m"])
+
+
+def test_yaw_rotation_is_a_rotation_about_up():
+    up = np.array([0.0, 0.0, 1.0])
+    r = yaw_rotation(up, 90.0)
+    np.testing.assert_allclose(r @ [1, 0, 0], [0, 1, 0], atol=1e-12)
+    np.testing.assert_allclose(r @ up, up, atol=1e-12)
+    for angle in (0.0, 45.0, 179.0, 180.0, -120.0):
+        r = yaw_rotation(up, angle)
+        w, x, y, z = quaternion_of(r)
+        rebuilt = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+        np.testing.assert_allclose(rebuilt, r, atol=1e-12)
