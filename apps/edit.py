@@ -30,6 +30,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from omnimap_core.gaussians.ply import read_gaussians_ply, write_gaussians_ply
+from omnimap_core.gaussians.projection import SH_C0
 from omnimap_core.interfaces import Gaussians
 from omnimap_core.interfaces.errors import OmniMapError
 from omnimap_core.io import read_json, write_json, write_npz
@@ -38,7 +39,6 @@ from .objects import SavedMap
 from .rundir import publish, staging_dir
 
 OPERATIONS = ("recolor", "remove", "duplicate", "move")
-SH_C0 = 0.28209479177387814  # rgb = 0.5 + C0 * f_dc
 #: what the edit replaces or leaves out of the source directory
 REPLACED = ("gaussians.ply", "instances.npz", "codebook.npz", "instances.ply", "edit.json", "state", ".omnimap.lock")
 

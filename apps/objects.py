@@ -28,7 +28,7 @@ from scipy.spatial import cKDTree
 from omnimap_core.interfaces.errors import OmniMapError
 from omnimap_core.registry import PluginRegistry
 
-from .query import InstanceMap, build_encoder, load_instance_map
+from .query import InstanceMap, build_encoder, cosine_similarity, load_instance_map
 
 #: the lowest text-to-instance cosine similarity that counts as a match: above what unrelated
 #: words reach against the synthetic room's class names with all-MiniLM-L6-v2, below what
@@ -127,7 +127,7 @@ class SavedMap:
         """The exported instance whose embedding is nearest ``text``; an error below ``min_similarity``."""
         instances = self.instances
         embedding = build_encoder(instances, self.registry).encode([text])[0]
-        similarity = _cosine(instances.embeddings, embedding)
+        similarity = cosine_similarity(instances.embeddings, embedding[None])[:, 0]
         best = int(np.argmax(similarity))
         if similarity[best] < min_similarity:
             closest = max(instances.captions[best], key=instances.captions[best].get, default="?")
@@ -181,11 +181,6 @@ class SavedMap:
         floor_bin = values[np.flatnonzero(counts >= FLOOR_BIN_SHARE * counts.max())[0]]
         in_bin = heights[bins == floor_bin]
         return float(np.median(in_bin))
-
-
-def _cosine(embeddings: np.ndarray, query: np.ndarray) -> np.ndarray:
-    a = embeddings / np.linalg.norm(embeddings, axis=1, keepdims=True).clip(min=1e-12)
-    return a @ (query / max(np.linalg.norm(query), 1e-12))
 
 
 def horizontal_basis(up: np.ndarray) -> np.ndarray:

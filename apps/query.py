@@ -98,7 +98,8 @@ def load_instance_map(directory: str | Path) -> InstanceMap:
     )
 
 
-def _cosine(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def cosine_similarity(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """[A, B] cosine similarities of the rows of ``a`` [A, D] and ``b`` [B, D]."""
     a = a / np.linalg.norm(a, axis=-1, keepdims=True).clip(min=1e-12)
     b = b / np.linalg.norm(b, axis=-1, keepdims=True).clip(min=1e-12)
     return a @ b.T
@@ -121,7 +122,7 @@ def instance_geometry(points: np.ndarray) -> dict:
 
 
 def rank_by_text(instances: InstanceMap, text_embedding: np.ndarray, top_k: int | None = None) -> list[dict]:
-    similarity = _cosine(instances.embeddings, text_embedding[None])[:, 0]
+    similarity = cosine_similarity(instances.embeddings, text_embedding[None])[:, 0]
     order = np.argsort(-similarity, kind="stable")[:top_k]
     ranked = []
     for i in order:
@@ -133,7 +134,7 @@ def rank_by_text(instances: InstanceMap, text_embedding: np.ndarray, top_k: int 
 
 def label_points(instances: InstanceMap, label_embeddings: np.ndarray) -> np.ndarray:
     """Index of the best label per map voxel (via its instance's embedding); -1 without instance."""
-    best = np.argmax(_cosine(instances.embeddings, label_embeddings), axis=1)
+    best = np.argmax(cosine_similarity(instances.embeddings, label_embeddings), axis=1)
     lookup = dict(zip(instances.instance_ids.tolist(), best.tolist()))
     return np.array([lookup.get(int(i), -1) for i in instances.voxel_ids], np.int32)
 
