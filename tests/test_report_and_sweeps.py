@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import shutil
 import subprocess
@@ -117,7 +118,9 @@ def test_ablation_presets_change_one_component_of_the_full_model(compose_config)
         ablated = _flat(compose_config([f"experiment=ablation/{name}"]))
         differing = {k for k in full.keys() | ablated.keys() if full.get(k) != ablated.get(k)}
         if name == "no_camera_model":  # the blur / exposure model's own parameters go with it
-            differing -= {"camera.lr_weights", "camera.lr_shift"}
+            from omnimap_plugins.cameras.blur_exposure import BlurExposureCameraConfig
+
+            differing -= {f"camera.{field.name}" for field in dataclasses.fields(BlurExposureCameraConfig)}
         assert differing == set(changes), name
         assert {key: ablated[key] for key in changes} == changes
     assert _flat(compose_config(["experiment=ablation/no_camera_model", "dataset.max_frames=4"]))["dataset.max_frames"] == 4
