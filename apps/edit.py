@@ -109,9 +109,14 @@ def _concat(a: Gaussians, b: Gaussians) -> Gaussians:
                      instance_ids=torch.cat([a.instance_ids, b.instance_ids]))
 
 
-def _load_npz(path: Path) -> dict[str, np.ndarray]:
+def _load_npz(path: Path, required: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """Every array of ``path`` (already read once by load_instance_map, so readable), checked for ``required``."""
     with np.load(path, allow_pickle=False) as data:
-        return {k: data[k] for k in data.files}
+        arrays = {k: data[k] for k in data.files}
+    missing = [k for k in required if k not in arrays]
+    if missing:
+        raise OmniMapError(f"{path}: missing arrays {missing}")
+    return arrays
 
 
 def edit(directory, object_text: str, op: str, out, color=None, offset=None, yaw_deg: float = 0.0,
@@ -119,18 +124,23 @@ def edit(directory, object_text: str, op: str, out, color=None, offset=None, yaw
     """What ``omnimap edit`` does and prints."""
     if op not in OPERATIONS:
         raise OmniMapError(f"edit: op must be one of {', '.join(OPERATIONS)}, got {op!r}")
-    source = Path(directory)
+    source, out = Path(directory), Path(out)
+    if out.resolve() == source.resolve() or out.resolve().is_relative_to(source.resolve()):
+        raise OmniMapError(f"edit: out={out} must be a new directory outside the map being edited ({source})")
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise OmniMapError(f"edit: out={out} exists and is not an empty directory")
     saved = SavedMap(source, registry)
     if not (source / "gaussians.ply").is_file():
         raise OmniMapError(f"{source / 'gaussians.ply'} is missing: editing needs a Gaussian map (run with gaussians=incremental)")
-    obj = saved.find(object_text)
+    obj = saved.find(object_text, surface=False)
     splats = read_gaussians_ply(source / "gaussians.ply")
     distance = saved.voxel_size if distance is None else float(distance)
     chosen = select_gaussians(splats, obj.instance, obj.voxels, distance)
     if not bool(chosen.any()):
         raise OmniMapError(f"instance {obj.instance} ({object_text!r}) has no Gaussians within {distance} m of its voxels")
-    voxels = _load_npz(source / "instances.npz")
-    book = _load_npz(source / "codebook.npz")
+    voxels = _load_npz(source / "instances.npz", ("voxel_keys", "voxel_centers", "slot_ids", "slot_counts", "overflow_counts",
+                                                   "voxel_size", "exported_instance_ids"))
+    book = _load_npz(source / "codebook.npz", ("instance_ids", "embeddings", "captions"))
     best = np.argmax(voxels["slot_counts"], axis=1)
     rows = np.take_along_axis(voxels["slot_ids"], best[:, None], axis=1)[:, 0] == obj.instance
     record = {"op": op, "object": object_text, "instance": obj.instance, "gaussians": int(chosen.sum()), "distance_m": distance}
@@ -180,11 +190,6 @@ def edit(directory, object_text: str, op: str, out, color=None, offset=None, yaw
             book["instance_ids"][-1] = new_id
             record["new_instance"] = new_id
 
-    out = Path(out)
-    if out.resolve() == source.resolve():
-        raise OmniMapError("edit: out= must be a new directory, not the map being edited")
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise OmniMapError(f"edit: out={out} exists and is not an empty directory")
     staging = staging_dir(out)
     staging.mkdir(parents=True)
     for item in source.iterdir():
@@ -194,7 +199,9 @@ def edit(directory, object_text: str, op: str, out, color=None, offset=None, yaw
     write_gaussians_ply(staging / "gaussians.ply", splats)
     write_npz(staging / "instances.npz", voxels)
     write_npz(staging / "codebook.npz", book)
-    earlier = read_json(source / "edit.json")["edits"] if (source / "edit.json").is_file() else []
+    earlier = read_json(source / "edit.json").get("edits") if (source / "edit.json").is_file() else []
+    if not isinstance(earlier, list):
+        raise OmniMapError(f"{source / 'edit.json'}: not an omnimap edit log (no list of 'edits')")
     write_json(staging / "edit.json", {"source": str(source.resolve()), "edits": [*earlier, record],
                                         "note": "meshes and metrics are the unedited map's"})
     publish(staging, out)

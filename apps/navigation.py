@@ -165,7 +165,10 @@ def navigate(directory, start, goal_text: str, out, options: NavOptions | None =
     saved = SavedMap(directory, registry)
     target = saved.find(goal_text)
     grid = build_grid(saved, options, up)
-    start = np.asarray(start, float).reshape(-1)
+    try:
+        start = np.asarray(start, float).reshape(-1)
+    except (TypeError, ValueError):
+        raise OmniMapError(f"navigate: start must be [x, y], got {start!r}") from None
     if start.shape != (2,) or not np.isfinite(start).all():
         raise OmniMapError(f"navigate: start must be [x, y] on the grid's plane (e1, e2), got {start.tolist()}")
     ok = traversable(grid, options.robot_radius)
@@ -178,6 +181,8 @@ def navigate(directory, start, goal_text: str, out, options: NavOptions | None =
     target_cells = grid.to_cell(grid.plane_coordinates(target.surface))
     inside = (target_cells[:, 0] >= 0) & (target_cells[:, 0] < rows) & (target_cells[:, 1] >= 0) & (target_cells[:, 1] < cols)
     footprint[target_cells[inside, 0], target_cells[inside, 1]] = True
+    if not footprint.any():
+        raise OmniMapError(f"navigate: instance {target.instance} ({goal_text!r}) has no surface on the grid")
     to_target = ndimage.distance_transform_edt(~footprint) * grid.resolution
     candidates = ok & (to_target <= options.robot_radius + 2 * grid.resolution)
     costs = np.where(ok, 1.0, np.inf)

@@ -88,6 +88,9 @@ class SavedMap:
     @cached_property
     def mesh(self) -> trimesh.Trimesh:
         path = self.directory / "mesh.ply"
+        if (self.directory / "edit.json").is_file():
+            raise OmniMapError(f"{self.directory} is an edited map (edit.json): its mesh.ply is the unedited map's, so its "
+                               "geometry does not show the edits; measure, grasp and plan on the map it was edited from")
         if not path.is_file():
             raise OmniMapError(f"{path} is missing: the map has no surface to measure")
         try:
@@ -123,8 +126,9 @@ class SavedMap:
         return poses
 
     # --- objects --------------------------------------------------------------------------
-    def find(self, text: str, min_similarity: float = MIN_SIMILARITY) -> MapObject:
-        """The exported instance whose embedding is nearest ``text``; an error below ``min_similarity``."""
+    def find(self, text: str, min_similarity: float = MIN_SIMILARITY, surface: bool = True) -> MapObject:
+        """The exported instance whose embedding is nearest ``text``; an error below ``min_similarity``.
+        ``surface=False``: its voxels only (no mesh read; ``surface`` and ``normals`` left empty)."""
         instances = self.instances
         embedding = build_encoder(instances, self.registry).encode([text])[0]
         similarity = cosine_similarity(instances.embeddings, embedding[None])[:, 0]
@@ -133,17 +137,19 @@ class SavedMap:
             closest = max(instances.captions[best], key=instances.captions[best].get, default="?")
             raise OmniMapError(f"no object matches {text!r}: the closest, instance {int(instances.instance_ids[best])} "
                                f"({closest!r}), has similarity {similarity[best]:.2f} < {min_similarity}")
-        return self._object(best, float(similarity[best]))
+        return self._object(best, float(similarity[best]), surface)
 
-    def by_instance(self, instance: int) -> MapObject:
+    def by_instance(self, instance: int, surface: bool = True) -> MapObject:
         rows = np.flatnonzero(self.instances.instance_ids == instance)
         if len(rows) == 0:
             raise OmniMapError(f"the map has no exported instance {instance} (instances: {self.instances.instance_ids.tolist()})")
-        return self._object(int(rows[0]), None)
+        return self._object(int(rows[0]), None, surface)
 
-    def _object(self, row: int, similarity: float | None) -> MapObject:
+    def _object(self, row: int, similarity: float | None, surface: bool) -> MapObject:
         instance = int(self.instances.instance_ids[row])
         voxels = self.instances.centers[self.instances.voxel_ids == instance]
+        if not surface:
+            return MapObject(instance, similarity, self.instances.captions[row], voxels, np.zeros((0, 3)), np.zeros((0, 3)))
         mine = self.vertex_instances == instance
         surface = self.mesh.vertices[mine]
         if len(surface) < 4:
@@ -156,7 +162,10 @@ class SavedMap:
     def up_axis(self, given=None) -> np.ndarray:
         """Unit gravity axis ("up") of the map frame: ``given`` (3 numbers), else from the cameras."""
         if given is not None:
-            up = np.asarray(given, np.float64).reshape(-1)
+            try:
+                up = np.asarray(given, np.float64).reshape(-1)
+            except (TypeError, ValueError):
+                raise OmniMapError(f"up: need three numbers, got {given!r}") from None
             if up.shape != (3,) or not np.isfinite(up).all() or np.linalg.norm(up) == 0:
                 raise OmniMapError(f"up: need three numbers, not all zero, got {given!r}")
             return up / np.linalg.norm(up)

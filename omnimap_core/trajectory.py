@@ -29,8 +29,11 @@ class CameraTrack(Mapping):
         self._increasing = True  # the indices were added in increasing order: lookups bisect
 
     def add(self, index: int, K, T_world_cam, width: int, height: int) -> None:
-        if index in self:
-            raise ValueError(f"frame {index} already has a camera")
+        """Record frame ``index``'s camera (a frame index seen before: its camera is replaced)."""
+        existing = self._row(int(index))
+        if existing is not None:
+            self._K[existing], self._T[existing], self._sizes[existing] = K, T_world_cam, (width, height)
+            return
         if self._count == len(self._indices):
             grow = lambda a: np.concatenate([a, np.zeros_like(a)])
             self._indices, self._K, self._T, self._sizes = map(grow, (self._indices, self._K, self._T, self._sizes))

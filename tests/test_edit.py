@@ -105,6 +105,7 @@ def test_duplicate_and_move_transform_the_gaussians_exactly_and_compose(gaussian
     source = original.instance_ids == first["instance"]
     assert int(new.sum()) >= int(source.sum()) > 0 and len(copy) == len(original) + int(new.sum())
     rotation, centre = np.array(first["rotation"]), np.array(first["centre"])
+    np.testing.assert_allclose(centre, original.means[selected(gaussian_map, original, first)].double().mean(dim=0).numpy(), atol=1e-6)
     chosen = selected(gaussian_map, original, first)
     assert int(new.sum()) == int(chosen.sum())
     chosen_means = original.means[chosen].double().numpy()
@@ -134,7 +135,7 @@ def selected(map_dir, splats, result) -> torch.Tensor:
     from omnimap_apps.edit import select_gaussians
     from omnimap_apps.objects import SavedMap
 
-    voxels = SavedMap(map_dir).by_instance(result["instance"]).voxels
+    voxels = SavedMap(map_dir).by_instance(result["instance"], surface=False).voxels
     return select_gaussians(splats, result["instance"], voxels, result["distance_m"])
 
 
@@ -150,3 +151,19 @@ def test_yaw_rotation_is_a_rotation_about_up():
                             [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
                             [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
         np.testing.assert_allclose(rebuilt, r, atol=1e-12)
+
+
+def test_edit_never_touches_its_source_and_edited_maps_are_not_measured(gaussian_map, tmp_path, omnimap_command):
+    """Bug caught: an output inside the source map (the source then holds a copy of itself), the
+    source's files rewritten, geometry commands reading an edited map's stale mesh."""
+    import hashlib
+
+    digest = lambda: {p.relative_to(gaussian_map): hashlib.sha256(p.read_bytes()).hexdigest()
+                      for p in sorted(gaussian_map.rglob("*")) if p.is_file()}
+    before = digest()
+    code, _, err = omnimap_command("edit", f"map={gaussian_map}", "object=box", "op=remove", f"out={gaussian_map / 'inside'}")
+    assert code == 1 and "outside the map being edited" in err
+    run_edit(omnimap_command, f"map={gaussian_map}", "object=box", "op=move", "offset=[0.1,0,0]", f"out={tmp_path / 'moved'}")
+    assert digest() == before
+    code, _, err = omnimap_command("measure", f"map={tmp_path / 'moved'}", "object=box")
+    assert code == 1 and "is an edited map" in err

@@ -66,7 +66,9 @@ def test_a_failed_write_keeps_the_view_and_names_the_fix(tmp_path):
     loses a keyframe the map then cannot save."""
     store = KeyframeStore(memory_budget_mb=1e-9, device=torch.device("cpu"), spill_dir=str(tmp_path / "missing"))
     store.add(view(0))
-    with pytest.raises(OSError, match="keyframe_spill_dir"):
+    from omnimap_core.interfaces.errors import OmniMapError
+
+    with pytest.raises(OmniMapError, match="keyframe_spill_dir"):
         store.add(view(1))
     assert list(store) == [0, 1] and store.spilled == 0
     assert torch.equal(store[0].rgb, view(0).rgb)

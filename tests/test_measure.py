@@ -125,15 +125,15 @@ def test_measure_finds_the_room_and_its_objects_sizes(room_map, room_truth, omni
         sides, centre = seen_extent(room_truth, gt_instance)
         np.testing.assert_allclose(measured["dimensions_m"], sides, atol=0.05, err_msg=f"instance {obj.instance}")
         np.testing.assert_allclose(measured["obb"]["center"][:2], centre[:2], atol=0.04, err_msg=f"instance {obj.instance}")
-        assert measured["height_above_floor_m"] < 0.05  # they stand on the floor
+        assert abs(measured["height_above_floor_m"]) < 0.05  # they stand on the floor
         checked += 1
     assert checked == 7  # two tables, three chairs, two boxes
 
 
 def test_distances_between_objects_match_the_ground_truth(room_map, room_truth, omnimap_command):
-    """Bug caught: distances between the wrong objects, or the surface distance measured between
-    voxel centres or centroids. The two boxes' GT surface distance is known in closed form from
-    the room's layout; the centroids are compared with the GT seen points' centroids."""
+    """Bug caught: distances between the wrong objects, the surface distance of the centroids or
+    the largest instead of the smallest gap. A table and a chair against the GT: centroids of the
+    seen GT points, and the smallest distance between their seen GT surfaces, each to 5 cm."""
     code, out, err = omnimap_command("measure", f"map={room_map}", "from=table", "to=chair")
     assert code == 0, err
     result = json.loads(out)

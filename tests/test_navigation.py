@@ -41,9 +41,10 @@ def test_the_navmap_matches_the_rooms_floor_plan(room_map, dense_truth, tmp_path
     """Bug caught: the floor or the gravity axis wrong, the ceiling or the floor counted as
     obstacles, objects left out of the occupied cells, the image written upside down or with
     the wrong origin. Against the GT floor plan at 5 cm (floor cells minus the cells of GT surface
-    between floor_clearance and robot_height): every wall and object cell occupied, and the free
-    cells' IoU with the GT free floor the cameras saw >= 0.85 (the issue asks 0.9 against the
-    whole floor plan: measured 0.87 on the seen floor and 0.76 on all of it, RESULTS.md
+    between floor_clearance and robot_height): at least 90 % of the cells of GT obstacle surface a
+    camera saw occupied (measured 95 %), no free cell inside a GT obstacle, and the free cells' IoU
+    with the GT free floor the cameras saw >= 0.85 (a regression bound: the issue asks 0.9 against
+    the whole floor plan; measured 0.87 on the seen floor and 0.76 on all of it, RESULTS.md
     "Applications: navigation")."""
     out = tmp_path / "nav"
     code, stdout, err = omnimap_command("navmap", f"map={room_map}", f"out={out}")
@@ -57,6 +58,9 @@ def test_the_navmap_matches_the_rooms_floor_plan(room_map, dense_truth, tmp_path
     floor = truth.point_class_ids == 2
     blocked = gt_cells(truth, meta, cells.shape, ~floor & (height > options.floor_clearance) & (height <= options.robot_height))
     seen_free = gt_cells(truth, meta, cells.shape, floor & truth.visible) & ~blocked
+    seen_blocked = gt_cells(truth, meta, cells.shape, ~floor & (height > options.floor_clearance)
+                            & (height <= options.robot_height) & truth.visible)
+    assert (cells[seen_blocked] == OCCUPIED).mean() >= 0.9
     free = cells == FREE
     iou = (free & seen_free).sum() / (free | seen_free).sum()
     assert iou >= 0.85, iou
@@ -84,6 +88,10 @@ def test_a_planned_path_keeps_the_robot_radius_from_every_obstacle(room_map, tmp
     assert np.abs(np.diff(ij, axis=0)).max() <= 1  # 8-connected, no jumps through walls
     assert np.linalg.norm(path[0] - [0.9, -0.6]) <= r
     assert result["goal_distance_to_object_m"] <= 0.2 + 2 * r
+    from omnimap_apps.objects import SavedMap
+
+    cabinet = SavedMap(room_map).by_instance(result["goal_object"]["instance"]).surface[:, :2]
+    assert np.linalg.norm(cabinet - path[-1], axis=1).min() <= 0.2 + 2 * r + r * np.sqrt(2)  # beside it, to a cell
     assert (out / "path.png").is_file()
 
 

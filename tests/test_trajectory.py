@@ -26,8 +26,10 @@ def test_cameras_come_back_as_added_past_the_arrays_growth_and_out_of_order():
         assert (camera.width, camera.height) == (160 + i, 120)
     with pytest.raises(KeyError):
         track[5]
-    with pytest.raises(ValueError, match="already has a camera"):
-        track.add(4, Ks[4], poses[4], 1, 1)
+    track.add(4, Ks[4], poses[0], 1, 1)  # the same frame again: replaced
+    assert len(track) == 7 and (track[4].width, track[4].height) == (1, 1)
+    np.testing.assert_array_equal(track[4].T_world_cam.numpy(), poses[0])
+    track.add(4, Ks[4], poses[4], 164, 120)
     arrays = track.arrays()
     assert arrays["indices"].tolist() == indices and arrays["T_world_cam"].shape == (7, 4, 4)
     arrays["T_world_cam"][0] = 0  # a copy: the track keeps its own

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from ..interfaces import RenderCamera
+from ..interfaces.errors import OmniMapError
 
 #: the per-pixel images of a view, spilled as one ``.npy`` file each
 IMAGES = ("rgb", "depth", "normals")
@@ -123,7 +124,7 @@ class KeyframeStore:
             for name in IMAGES:
                 np.save(self._path(index, name), getattr(view, name).cpu().numpy(), allow_pickle=False)
         except OSError as exc:
-            raise OSError(f"keyframe buffer: cannot write keyframe {index} to disk in "
+            raise OmniMapError(f"keyframe buffer: cannot write keyframe {index} to disk in "
                           f"{self._directory.name if self._directory else self.spill_dir or tempfile.gettempdir()} ({exc}); "
                           "give gaussians.keyframe_spill_dir a directory with space, or raise gaussians.keyframe_memory_mb") from exc
         del self._in_memory[index]

@@ -188,6 +188,9 @@ class IncrementalGaussians(GaussianOptimizer):
         """Show the field at the median trained frame's exposure (CameraModel.normalise_exposure):
         the colours are multiplied by the factor the camera model took out of its gains,
         rgb = 0.5 + C0·dc + Σ rest terms becoming m·rgb, exactly."""
+        if bool(self.background.any()):
+            log.info("exposure: gauge left as trained (a non-black background is not scaled with the colours)")
+            return
         factor = self.camera.normalise_exposure()
         if factor == 1.0:
             return
