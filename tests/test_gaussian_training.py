@@ -46,9 +46,11 @@ def rendering(runs, name, split):
 
 @pytest.mark.slow
 def test_the_per_frame_schedule_improves_on_the_initialisation(runs):
-    """Held-out frames (never trained on) and training views gain >= 1 dB over the
-    initialisation. The bugs it catches: no optimiser step; no iterations run."""
-    for split in ("heldout", "train"):
+    """Held-out frames (never trained on) and training views (through the fitted camera model:
+    the raw render shows the median frame's exposure, so its PSNR against four exposure-varying
+    views depends on which four are scored) gain >= 1 dB over the initialisation. The bugs it
+    catches: no optimiser step; no iterations run."""
+    for split in ("heldout", "train_camera_model"):
         gain = rendering(runs, "mapped", split)["psnr"] - rendering(runs, "initialisation", split)["psnr"]
         assert gain >= 1.0, (split, gain)
 
