@@ -76,3 +76,18 @@ def test_grasp_errors(room_map, omnimap_command):
     assert code == 1 and "approach must be one of top, side" in err
     code, _, err = omnimap_command("grasp", f"map={room_map}")
     assert code == 1 and 'give map=DIR object="..."' in err
+
+
+def test_a_top_down_grasp_closes_across_the_shorter_side():
+    """Bug caught: the gripper closing across the longer side (a 40 x 12 cm box grasped 40 cm wide)."""
+    from omnimap_apps.grasp import top_down_grasp
+    from omnimap_apps.objects import MapObject
+
+    from .test_measure import box_surface
+
+    points = box_surface([0.4, 0.12, 0.2], 35.0, [0.5, 0.2, 0.1], 20000, np.random.default_rng(4))
+    grasp = top_down_grasp(MapObject(1, None, {}, np.zeros((0, 3)), points), np.array([0.0, 0.0, 1.0]))
+    assert grasp["width_m"] == pytest.approx(0.12, abs=2e-3)
+    short_side = [-np.sin(np.deg2rad(35.0)), np.cos(np.deg2rad(35.0)), 0.0]
+    assert abs(np.dot(grasp["closing_axis"], short_side)) > 0.9999
+    np.testing.assert_allclose(grasp["position"], [0.5, 0.2, 0.2], atol=2e-3)
