@@ -3,6 +3,7 @@ disk, every view read back bit-identical."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -72,3 +73,18 @@ def test_a_failed_write_keeps_the_view_and_names_the_fix(tmp_path):
         store.add(view(1))
     assert list(store) == [0, 1] and store.spilled == 0
     assert torch.equal(store[0].rgb, view(0).rgb)
+
+
+def test_a_state_save_maps_the_views_on_disk_instead_of_loading_them(tmp_path):
+    """Bug caught: a checkpoint that reads every on-disk keyframe back into memory, so the save's
+    peak memory is the whole buffer whatever the bound."""
+    store = KeyframeStore(memory_budget_mb=1e-9, device=torch.device("cpu"), spill_dir=str(tmp_path))
+    views = [view(i) for i in range(3)]
+    for v in views:
+        store.add(v)
+    for v in views:
+        camera, images = store.saved_arrays(v.frame_index)
+        assert camera is v.camera
+        assert isinstance(images["rgb"], np.memmap) == (v.frame_index != 2)  # the newest stays in memory
+        for name in ("rgb", "depth", "normals"):
+            np.testing.assert_array_equal(images[name], getattr(v, name).numpy())

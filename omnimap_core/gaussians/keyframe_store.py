@@ -78,9 +78,13 @@ class KeyframeStore:
         images = {name: torch.from_numpy(np.load(self._path(index, name), allow_pickle=False)).to(self.device) for name in IMAGES}
         return TrainingView(index, camera, **images)
 
-    def items(self) -> Iterator[tuple[int, TrainingView]]:
-        for index in list(self._order):
-            yield index, self[index]
+    def saved_arrays(self, index: int) -> tuple[RenderCamera, dict[str, np.ndarray]]:
+        """The view's camera and images as numpy arrays for a state save: read-only memory maps of
+        the files for a view on disk, so that saving the buffer does not load it back whole."""
+        if index in self._in_memory:
+            view = self._in_memory[index]
+            return view.camera, {name: getattr(view, name).cpu().numpy() for name in IMAGES}
+        return self._on_disk[index], {name: np.load(self._path(index, name), mmap_mode="r", allow_pickle=False) for name in IMAGES}
 
     @property
     def spilled(self) -> int:

@@ -220,11 +220,12 @@ class IncrementalGaussians(GaussianOptimizer):
         state.update(source_keys=self.source_keys, seeded_keys=self.seeded.keys.numpy(), generator=generator_array(self.generator),
                      registered_keys=self.keyframer.registered.keys.numpy(), keyframer_keyframes=np.array(self.keyframer.keyframes, np.int64),
                      keyframer_frames_since=np.array(self.keyframer.frames_since_keyframe), keyframes=np.array(list(self.views), np.int64))
-        for index, view in self.views.items():
+        for index in self.views:
+            camera, images = self.views.saved_arrays(index)
             prefix = f"keyframe.{index}"
-            state.update({f"{prefix}.K": view.camera.K.cpu().numpy(), f"{prefix}.T_world_cam": view.camera.T_world_cam.cpu().numpy(),
-                          f"{prefix}.size": np.array([view.camera.width, view.camera.height]),
-                          f"{prefix}.rgb": view.rgb.cpu().numpy(), f"{prefix}.depth": view.depth.cpu().numpy()})
+            state.update({f"{prefix}.K": camera.K.cpu().numpy(), f"{prefix}.T_world_cam": camera.T_world_cam.cpu().numpy(),
+                          f"{prefix}.size": np.array([camera.width, camera.height]),
+                          f"{prefix}.rgb": images["rgb"], f"{prefix}.depth": images["depth"]})
         return state
 
     def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
