@@ -210,10 +210,7 @@ def eval_command(args: list[str]) -> int:
 def query_command(args: list[str]) -> int:
     from .query import build_encoder, label_points, load_instance_map, rank_by_text, write_labelled_points
 
-    options = parse_options("query", args, literal=("text", "labels", "map", "out"))
-    unknown = set(options) - {"map", "text", "top_k", "labels", "out"}
-    if unknown:
-        raise ConfigError(f"query: unknown option(s) {sorted(unknown)}; options: map, text, top_k, labels, out")
+    options = parse_options("query", args, literal=("text", "labels", "map", "out"), known={"map", "text", "top_k", "labels", "out"})
     if "map" not in options or ("text" in options) == ("labels" in options):
         raise ConfigError("query: give map=DIR and either text=\"...\" or labels=[a,b,...] out=FILE.ply")
     top_k = options.get("top_k")
@@ -245,10 +242,8 @@ def query_command(args: list[str]) -> int:
 def measure_command(args: list[str]) -> int:
     from .measure import measure
 
-    options = parse_options("measure", args, literal=("map", "object", "from", "to"))
-    known = {"map", "object", "from", "to", "up", "min_similarity"}
-    if set(options) - known:
-        raise ConfigError(f"measure: unknown option(s) {sorted(set(options) - known)}; options: {', '.join(sorted(known))}")
+    options = parse_options("measure", args, literal=("map", "object", "from", "to"),
+                            known={"map", "object", "from", "to", "up", "min_similarity"})
     one, two = "object" in options, ("from" in options, "to" in options)
     if "map" not in options or one == any(two) or (any(two) and not all(two)):
         raise ConfigError('measure: give map=DIR and either object="..." or from="..." to="..."')
@@ -268,10 +263,8 @@ def measure_command(args: list[str]) -> int:
 def grasp_command(args: list[str]) -> int:
     from .grasp import grasp
 
-    options = parse_options("grasp", args, literal=("map", "object", "place_on", "approach"))
-    known = {"map", "object", "place_on", "approach", "max_width", "up"}
-    if set(options) - known:
-        raise ConfigError(f"grasp: unknown option(s) {sorted(set(options) - known)}; options: {', '.join(sorted(known))}")
+    options = parse_options("grasp", args, literal=("map", "object", "place_on", "approach"),
+                            known={"map", "object", "place_on", "approach", "max_width", "up"})
     if "map" not in options or "object" not in options:
         raise ConfigError('grasp: give map=DIR object="..." [place_on="..."]')
     for key in ("object", "place_on"):
@@ -289,19 +282,15 @@ def grasp_command(args: list[str]) -> int:
 def navigation_command(command: str, args: list[str]) -> int:
     from .navigation import NavOptions, navigate, navmap
 
-    options = parse_options(command, args, literal=("map", "out", "goal"))
     grid_keys = {"resolution", "robot_height", "robot_radius", "floor_clearance"}
-    known = {"map", "out", "up", *grid_keys} | ({"start", "goal"} if command == "navigate" else set())
-    if set(options) - known:
-        raise ConfigError(f"{command}: unknown option(s) {sorted(set(options) - known)}; options: {', '.join(sorted(known))}")
+    options = parse_options(command, args, literal=("map", "out", "goal"),
+                            known={"map", "out", "up", *grid_keys} | ({"start", "goal"} if command == "navigate" else set()))
     required = ["map", "out"] + (["start", "goal"] if command == "navigate" else [])
     missing = [key for key in required if options.get(key) in (None, "")]
     if missing:
         raise ConfigError(f"{command}: missing {', '.join(k + '=' for k in missing)}")
     grid = NavOptions(**{key: options[key] for key in grid_keys if key in options})
-    out = Path(options["out"])
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise ConfigError(f"{command}: out={out} exists and is not an empty directory (its files would mix with the new ones)")
+    out = options["out"]
     warn_if_unfinished(options["map"], command)
     if command == "navmap":
         result = navmap(options["map"], out, grid, up=options.get("up"))
@@ -314,10 +303,8 @@ def navigation_command(command: str, args: list[str]) -> int:
 def edit_command(args: list[str]) -> int:
     from .edit import edit
 
-    options = parse_options("edit", args, literal=("map", "object", "op", "out"))
-    known = {"map", "object", "op", "out", "color", "offset", "yaw_deg", "distance", "up"}
-    if set(options) - known:
-        raise ConfigError(f"edit: unknown option(s) {sorted(set(options) - known)}; options: {', '.join(sorted(known))}")
+    options = parse_options("edit", args, literal=("map", "object", "op", "out"),
+                            known={"map", "object", "op", "out", "color", "offset", "yaw_deg", "distance", "up"})
     missing = [key for key in ("map", "object", "op", "out") if not str(options.get(key) or "").strip()]
     if missing:
         raise ConfigError(f"edit: missing {', '.join(k + '=' for k in missing)}")
@@ -334,9 +321,10 @@ def edit_command(args: list[str]) -> int:
     return 0
 
 
-def parse_options(command: str, args: list[str], literal: tuple[str, ...]) -> dict:
+def parse_options(command: str, args: list[str], literal: tuple[str, ...], known: set[str] | None = None) -> dict:
     """``key=value`` arguments: values of ``literal`` keys exactly as typed (text is never YAML:
-    ``text=on`` searches for "on", not True); the others typed as YAML scalars."""
+    ``text=on`` searches for "on", not True); the others typed as YAML scalars. With ``known``,
+    any other key is an error listing the options."""
     options = {}
     for arg in args:
         key, equals, value = arg.partition("=")
@@ -349,6 +337,8 @@ def parse_options(command: str, args: list[str], literal: tuple[str, ...]) -> di
             options[key] = yaml.safe_load(value) if value else None
         except yaml.YAMLError as exc:
             raise ConfigError(f"{command}: cannot read {arg!r} ({exc})") from None
+    if known is not None and set(options) - known:
+        raise ConfigError(f"{command}: unknown option(s) {sorted(set(options) - known)}; options: {', '.join(sorted(known))}")
     return options
 
 

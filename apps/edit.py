@@ -36,7 +36,7 @@ from omnimap_core.interfaces.errors import OmniMapError
 from omnimap_core.io import read_json, write_json, write_npz
 
 from .objects import SavedMap
-from .rundir import publish, staging_dir
+from .rundir import publish, require_empty_output, staging_dir
 
 OPERATIONS = ("recolor", "remove", "duplicate", "move")
 #: what the edit replaces or leaves out of the source directory
@@ -127,8 +127,7 @@ def edit(directory, object_text: str, op: str, out, color=None, offset=None, yaw
     source, out = Path(directory), Path(out)
     if out.resolve() == source.resolve() or out.resolve().is_relative_to(source.resolve()):
         raise OmniMapError(f"edit: out={out} must be a new directory outside the map being edited ({source})")
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise OmniMapError(f"edit: out={out} exists and is not an empty directory")
+    require_empty_output(out, "edit")
     saved = SavedMap(source, registry)
     if not (source / "gaussians.ply").is_file():
         raise OmniMapError(f"{source / 'gaussians.ply'} is missing: editing needs a Gaussian map (run with gaussians=incremental)")

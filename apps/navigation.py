@@ -40,6 +40,7 @@ from omnimap_core.interfaces.errors import OmniMapError
 from omnimap_core.io import atomic_write, write_json
 
 from .objects import UP_FACING_COS, SavedMap
+from .rundir import require_empty_output
 
 #: ROS map_server's trinary PGM values and its default thresholds
 OCCUPIED, FREE, UNKNOWN = 0, 254, 205
@@ -149,6 +150,7 @@ def _write_pgm(path, image: np.ndarray) -> None:
 
 
 def navmap(directory, out, options: NavOptions | None = None, up=None, registry=None) -> dict:
+    require_empty_output(out, "navmap")
     options = options or NavOptions()
     grid = build_grid(SavedMap(directory, registry), options, up)
     return write_grid(grid, Path(out), options)
@@ -161,6 +163,7 @@ def traversable(grid: NavGrid, robot_radius: float) -> np.ndarray:
 
 
 def navigate(directory, start, goal_text: str, out, options: NavOptions | None = None, up=None, registry=None) -> dict:
+    require_empty_output(out, "navigate")
     options = options or NavOptions()
     saved = SavedMap(directory, registry)
     target = saved.find(goal_text)

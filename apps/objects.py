@@ -192,6 +192,20 @@ class SavedMap:
         return float(np.median(in_bin))
 
 
+def match_ground_truth(saved: SavedMap, truth) -> list[tuple[MapObject, int, int]]:
+    """(object, GT instance, GT class) for every exported instance of ``saved``: the GT instance
+    most of the object's surface points lie nearest (``truth``: a dataset's SceneGroundTruth),
+    for scoring the applications against a scene's ground truth."""
+    tree = cKDTree(truth.surface_points)
+    matches = []
+    for instance in saved.instances.instance_ids.tolist():
+        obj = saved.by_instance(instance)
+        _, nearest = tree.query(obj.surface)
+        gt_instance = int(np.bincount(truth.point_instance_ids[nearest]).argmax())
+        matches.append((obj, gt_instance, int(truth.point_class_ids[truth.point_instance_ids == gt_instance][0])))
+    return matches
+
+
 def horizontal_basis(up: np.ndarray) -> np.ndarray:
     """[2, 3]: two unit vectors spanning the plane perpendicular to ``up``."""
     helper = np.eye(3)[int(np.argmin(np.abs(up)))]

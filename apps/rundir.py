@@ -121,6 +121,13 @@ def check_output_dir(directory: Path, overwrite: bool) -> bool:
     return True
 
 
+def require_empty_output(out: Path, command: str) -> None:
+    """A command's ``out=`` must be new or an empty directory, so its files never mix with others."""
+    out = Path(out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise OmniMapError(f"{command}: out={out} exists and is not an empty directory (its files would mix with the new ones)")
+
+
 def describe(directory: Path) -> str:
     """One line on the map in ``directory``: its status and when it ended."""
     try:

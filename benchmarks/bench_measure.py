@@ -29,21 +29,15 @@ WORDS = {"paraphrases": ["the red chair", "a wooden table", "orange ball", "smal
 
 
 def object_rows(directory, truth) -> list[dict]:
-    from scipy.spatial import cKDTree
-
     from omnimap_apps.measure import measure_object
-    from omnimap_apps.objects import SavedMap
+    from omnimap_apps.objects import SavedMap, match_ground_truth
 
     saved = SavedMap(directory)
     up = saved.up_axis()
     floor = saved.floor_height(up)
-    tree = cKDTree(truth.surface_points)
     rows = []
-    for instance in saved.instances.instance_ids.tolist():
-        obj = saved.by_instance(instance)
-        _, nearest = tree.query(obj.surface)
-        gt = int(np.bincount(truth.point_instance_ids[nearest]).argmax())
-        gt_class = truth.class_names[int(truth.point_class_ids[truth.point_instance_ids == gt][0])]
+    for obj, gt, gt_class_id in match_ground_truth(saved, truth):
+        gt_class = truth.class_names[gt_class_id]
         if gt_class in ("wall", "floor", "ceiling"):
             continue
         seen = truth.surface_points[(truth.point_instance_ids == gt) & truth.visible]

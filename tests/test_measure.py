@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from omnimap_apps.objects import MapObject, SavedMap, surface_distance, upright_box
+from omnimap_apps.objects import MapObject, SavedMap, match_ground_truth, surface_distance, upright_box
 
 #: the synthetic room's classes that stand free in it (walls, floor and ceiling are not objects)
 FOREGROUND_CLASSES = {4: "table", 5: "chair", 6: "cabinet", 7: "ball", 8: "lamp", 9: "box"}
@@ -81,19 +81,8 @@ def seen_extent(truth, instance: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def matched_objects(room_map, truth) -> list[tuple[MapObject, int, int]]:
-    """(map object, GT instance, GT class) for every exported foreground instance: the GT instance
-    that most of the object's surface points lie on."""
-    saved = SavedMap(room_map)
-    tree = cKDTree(truth.surface_points)
-    matches = []
-    for instance in saved.instances.instance_ids.tolist():
-        obj = saved.by_instance(instance)
-        _, nearest = tree.query(obj.surface)
-        gt_instance = int(np.bincount(truth.point_instance_ids[nearest]).argmax())
-        gt_class = int(truth.point_class_ids[truth.point_instance_ids == gt_instance][0])
-        if gt_class in FOREGROUND_CLASSES:
-            matches.append((obj, gt_instance, gt_class))
-    return matches
+    """(map object, GT instance, GT class) for every exported foreground instance."""
+    return [match for match in match_ground_truth(SavedMap(room_map), truth) if match[2] in FOREGROUND_CLASSES]
 
 
 def test_measure_finds_the_room_and_its_objects_sizes(room_map, room_truth, omnimap_command):

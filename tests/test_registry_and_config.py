@@ -290,6 +290,7 @@ def test_pipeline_refuses_stage_combinations_it_cannot_wire(compose_config, over
     (["volumetric.depth_max=nan"], "volumetric.depth_max: must be a number > 0, got nan"),
     (["mapping.num_threads=0"], "mapping.num_threads: must be >= 1, got 0"),
     (["mapping.checkpoint_every=-1"], "mapping.checkpoint_every: must be >= 0"),
+    (["gaussians=incremental", "gaussians.keyframe_memory_mb=-1"], "gaussians 'incremental': keyframe_memory_mb: the keyframe buffer's memory budget must be >= 0 MB"),
 ])
 def test_out_of_range_numbers_fail_naming_the_key(compose_config, registry, overrides, message):
     """Bug caught: voxel_size=-0.03 mapping into an empty mesh with exit code 0, voxel_size=0 a ZeroDivisionError."""

@@ -51,7 +51,8 @@ class KeyframeStore:
 
     def __init__(self, memory_budget_mb: float, device: torch.device, spill_dir: str | None = None):
         if memory_budget_mb < 0:
-            raise ValueError(f"keyframe memory budget must be >= 0 MB (0 = unbounded), got {memory_budget_mb}")
+            raise ValueError(f"keyframe_memory_mb: the keyframe buffer's memory budget must be >= 0 MB (0 = unbounded), "
+                             f"got {memory_budget_mb}")
         self.budget_bytes = float(memory_budget_mb) * 2**20
         self.device = device
         self.spill_dir = spill_dir

@@ -143,8 +143,6 @@ class IncrementalGaussians(GaussianOptimizer):
         self.source_keys = np.zeros((0, 3), dtype=np.int64)
         #: voxels that received a Gaussian (kept when it is pruned: a voxel is seeded once)
         self.seeded = KeyTable()
-        if config.keyframe_memory_mb < 0:
-            raise ValueError(f"gaussians.keyframe_memory_mb: must be >= 0 (0 = unbounded), got {config.keyframe_memory_mb}")
         self.views = KeyframeStore(config.keyframe_memory_mb, self.device, config.keyframe_spill_dir)
 
     # --- GaussianOptimizer ----------------------------------------------------------------
