@@ -16,6 +16,11 @@ Commands:
                 omnimap measure map=DIR from="ball" to="lamp"
                     -> JSON: dimensions_m, obb, centroid, height_above_floor_m, footprint_m2
                        (+ centroid_distance_m, surface_distance_m)
+    ask       a question about an object, answered from the view that shows it best:
+                omnimap ask map=DIR question="what colour is the chair" out=DIR [object="chair"]
+                    [vqa=map_facts|none|<plugin> vqa.<param>=...] [min_confidence=0.5] [max_views=3]
+                    -> OUT/view.png, view_depth.png (mm), answer.json {question, object, viewpoint,
+                       visible_fraction, answer, evidence}
     grasp     a parallel-gripper grasp of an object, and where to put it down (map frame, metres):
                 omnimap grasp map=DIR object="box" [place_on="table"] [approach=top|side] [max_width=0.08]
                     -> JSON: grasp.{position, approach, closing_axis, width_m}, place.{position, surface_normal}
@@ -300,6 +305,37 @@ def navigation_command(command: str, args: list[str]) -> int:
     return 0
 
 
+def ask_command(args: list[str]) -> int:
+    from .ask import MAX_VIEWS, MIN_CONFIDENCE, ask
+    from .objects import MIN_SIMILARITY
+
+    plugin_args = [arg for arg in args if arg.startswith("vqa.")]
+    options = parse_options("ask", [arg for arg in args if not arg.startswith("vqa.")],
+                            literal=("map", "question", "object", "out", "vqa", "rasterizer"),
+                            known={"map", "question", "object", "out", "vqa", "rasterizer", "min_confidence", "max_views",
+                                   "min_similarity", "up"})
+    vqa_options = parse_options("ask", [arg.removeprefix("vqa.") for arg in plugin_args], literal=())
+    missing = [key for key in ("map", "question", "out") if not str(options.get(key) or "").strip()]
+    if missing:
+        raise ConfigError(f'ask: missing {", ".join(k + "=" for k in missing)} (e.g. question="what colour is the chair")')
+    if "object" in options and not options["object"].strip():
+        raise ConfigError('ask: object= is empty; give the words to search for, e.g. object="chair"')
+    for key, low, high in (("min_confidence", 0, 1), ("min_similarity", -1, 1)):
+        value = options.get(key)
+        if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float)) or not low <= value <= high):
+            raise ConfigError(f"ask: {key} must be a number in [{low}, {high}], got {value!r}")
+    views = options.get("max_views", MAX_VIEWS)
+    if isinstance(views, bool) or not isinstance(views, int) or views < 1:
+        raise ConfigError(f"ask: max_views must be a positive integer, got {views!r}")
+    warn_if_unfinished(options["map"], "ask")
+    result = ask(options["map"], options["question"], options["out"], object_text=options.get("object"),
+                 vqa=options.get("vqa", "map_facts"), vqa_options=vqa_options,
+                 min_confidence=options.get("min_confidence", MIN_CONFIDENCE), max_views=views, up=options.get("up"),
+                 min_similarity=options.get("min_similarity", MIN_SIMILARITY), rasterizer=options.get("rasterizer", "auto"))
+    print(json.dumps(result, indent=2))
+    return 0
+
+
 def edit_command(args: list[str]) -> int:
     from .edit import edit
 
@@ -412,6 +448,8 @@ def main(argv: list[str] | None = None) -> int:
             return grasp_command(rest)
         if command == "edit":
             return edit_command(rest)
+        if command == "ask":
+            return ask_command(rest)
         if command in ("navmap", "navigate"):
             return navigation_command(command, rest)
         if command == "render":
@@ -438,7 +476,7 @@ def main(argv: list[str] | None = None) -> int:
     except OmniMapError as exc:
         print(f"omnimap {command}: {exc}", file=sys.stderr)
         return 1
-    print(f"omnimap: unknown command '{command}'. Commands: run, plugins, eval, query, measure, grasp, navmap, navigate, edit, render, bench, report", file=sys.stderr)
+    print(f"omnimap: unknown command '{command}'. Commands: run, plugins, eval, query, measure, ask, grasp, navmap, navigate, edit, render, bench, report", file=sys.stderr)
     return 2
 
 

@@ -66,6 +66,7 @@ class SavedMap:
         if not self.directory.is_dir():
             raise OmniMapError(f"map: {self.directory} is not a directory")
         self.registry = registry
+        self._encoder = None
 
     @cached_property
     def instances(self) -> InstanceMap:
@@ -112,32 +113,45 @@ class SavedMap:
         return np.where(found, ids[np.minimum(nearest, len(ids) - 1)], -1)
 
     @cached_property
-    def camera_poses(self) -> np.ndarray | None:
-        """float64 [N, 4, 4] camera-to-world poses of the mapped frames (``cameras.json``), or None."""
+    def camera_frames(self) -> dict[str, np.ndarray] | None:
+        """Frame index (as written) -> float64 [4, 4] camera-to-world pose of every mapped frame
+        (``cameras.json``), or None without that file."""
         path = self.directory / "cameras.json"
         if not path.is_file():
             return None
         try:
-            poses = np.array(list(json.loads(path.read_text())["frames"].values()), np.float64)
-        except (ValueError, KeyError, TypeError) as exc:
+            frames = json.loads(path.read_text())["frames"]
+            poses = np.array(list(frames.values()), np.float64)
+        except (ValueError, KeyError, TypeError, AttributeError) as exc:
             raise OmniMapError(f"{path}: not an `omnimap run` cameras.json ({type(exc).__name__}: {exc})") from None
         if poses.ndim != 3 or poses.shape[1:] != (4, 4) or not np.isfinite(poses).all():
             raise OmniMapError(f"{path}: frames must be finite 4x4 poses, got shape {poses.shape}")
-        return poses
+        return dict(zip(frames, poses))
+
+    @cached_property
+    def camera_poses(self) -> np.ndarray | None:
+        """float64 [N, 4, 4] camera-to-world poses of the mapped frames, or None."""
+        frames = self.camera_frames
+        return None if frames is None else np.stack(list(frames.values()))
 
     # --- objects --------------------------------------------------------------------------
     def find(self, text: str, min_similarity: float = MIN_SIMILARITY, surface: bool = True) -> MapObject:
         """The exported instance whose embedding is nearest ``text``; an error below ``min_similarity``.
         ``surface=False``: its voxels only (no mesh read; ``surface`` and ``normals`` left empty)."""
         instances = self.instances
-        embedding = build_encoder(instances, self.registry).encode([text])[0]
-        similarity = cosine_similarity(instances.embeddings, embedding[None])[:, 0]
+        similarity = self.similarities(text)
         best = int(np.argmax(similarity))
         if similarity[best] < min_similarity:
             closest = max(instances.captions[best], key=instances.captions[best].get, default="?")
             raise OmniMapError(f"no object matches {text!r}: the closest, instance {int(instances.instance_ids[best])} "
                                f"({closest!r}), has similarity {similarity[best]:.2f} < {min_similarity}")
         return self._object(best, float(similarity[best]), surface)
+
+    def similarities(self, text: str) -> np.ndarray:
+        """float64 [K]: cosine similarity of ``text`` to each exported instance's embedding."""
+        if self._encoder is None:
+            self._encoder = build_encoder(self.instances, self.registry)
+        return cosine_similarity(self.instances.embeddings, self._encoder.encode([text]))[:, 0]
 
     def by_instance(self, instance: int, surface: bool = True) -> MapObject:
         rows = np.flatnonzero(self.instances.instance_ids == instance)

@@ -215,7 +215,7 @@ def _render_frames(renderer, gaussians: Gaussians, poses, K: np.ndarray, width: 
             view = renderer.render(gaussians, camera, background)
         images = _encode(view, modalities)
         for modality, image in images.items():
-            _write_png(out_dir / modality / f"{name}.png", image)
+            write_png(out_dir / modality / f"{name}.png", image)
         yield images["rgb"]
 
 
@@ -236,7 +236,7 @@ def _encode(view: RenderOutput, modalities: list[str]) -> dict[str, np.ndarray]:
     return images
 
 
-def _write_png(path: Path, image: np.ndarray) -> None:
+def write_png(path: Path, image: np.ndarray) -> None:
     def write(tmp: Path) -> None:
         if not cv2.imwrite(str(tmp), image):
             raise OmniMapError(f"render: OpenCV could not write {path}")

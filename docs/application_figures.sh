@@ -2,7 +2,7 @@
 # Regenerates the pictures of docs/applications.md with the omnimap commands themselves:
 #   bash docs/application_figures.sh [WORK_DIR]
 # Maps the synthetic room (320x240, 60 frames, oracle masks, a short Gaussian schedule; ~3 min
-# on 2 cores), then edits, renders and plans on it. Needs the README's set-up (.venv).
+# on 2 cores), then edits, renders, plans and asks on it. Needs the README's set-up (.venv).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 work="${1:-$(mktemp -d)}"
@@ -39,7 +39,10 @@ PY
 "$omnimap" render map="$work/edited2" poses="$work/view.txt" out="$work/after"
 "$omnimap" navigate map="$work/map" start=[0.9,-0.6] goal=cabinet out="$work/nav"
 "$omnimap" measure map="$work/map" object=table > "$work/measure.json"
+"$omnimap" ask map="$work/map" question="what colour is the lamp?" out="$work/ask" > "$work/ask.json"
 cp "$work/before/rgb/000000.png" docs/img/edit_before.png
 cp "$work/after/rgb/000000.png" docs/img/edit_after.png
 cp "$work/nav/path.png" docs/img/navigate_path.png
+cp "$work/ask/view.png" docs/img/ask_view.png
+.venv/bin/python -c "import json, sys; a = json.load(open(sys.argv[1])); print(a['answer'], a['evidence']['viewpoint_source'], round(a['visible_fraction'], 2))" "$work/ask.json"
 echo "figures from $work"

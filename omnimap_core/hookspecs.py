@@ -58,3 +58,10 @@ def omnimap_rasterizers() -> list:
 @hookspec
 def omnimap_camera_models() -> list:
     """Image-formation models (:class:`~omnimap_core.interfaces.CameraModel`)."""
+
+
+# --- using the map ------------------------------------------------------------------------
+@hookspec
+def omnimap_vqa_models() -> list:
+    """Question answerers for ``omnimap ask`` (:class:`~omnimap_core.interfaces.VisualQuestionAnswerer`),
+    selected by the command's ``vqa=`` option rather than by the mapping config."""

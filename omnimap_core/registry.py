@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import pluggy
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from . import hookspecs
@@ -31,6 +31,7 @@ from .interfaces import (
     Rasterizer,
     SegmenterCaptioner,
     TextEncoder,
+    VisualQuestionAnswerer,
     VolumetricBackend,
 )
 
@@ -69,6 +70,7 @@ STAGES: dict[str, Stage] = {
         Stage("gaussians", "omnimap_gaussian_optimizers", GaussianOptimizer, optional=True),
         Stage("camera", "omnimap_camera_models", CameraModel, optional=True),
         Stage("rasterizer", "omnimap_rasterizers", Rasterizer, optional=True, selected_by="gaussians.rasterizer"),
+        Stage("vqa", "omnimap_vqa_models", VisualQuestionAnswerer, optional=True, selected_by="ask.vqa"),
     )
 }
 
@@ -176,11 +178,12 @@ class PluginRegistry:
                 raise ConfigError(f"{stage}: this stage is required and cannot be '{DISABLED}'")
             return DISABLED, None
         plugin = self.get(stage, str(name))
-        missing = sorted(OmegaConf.missing_keys(section))
-        if missing:
-            raise ConfigError(f"{stage}.{missing[0]}: required by {stage} plugin '{name}'; set it, e.g. {stage}.{missing[0]}=...")
         params = {k: v for k, v in OmegaConf.to_container(section, resolve=True).items() if k != "name"}
         schema = OmegaConf.structured(plugin.spec.config)
+        # parameters without a default, absent or left "???" (a section from a dict or from Hydra)
+        missing = sorted(key for key in OmegaConf.missing_keys(schema) if params.get(key, MISSING) == MISSING)
+        if missing:
+            raise ConfigError(f"{stage}.{missing[0]}: required by {stage} plugin '{name}'; set it, e.g. {stage}.{missing[0]}=...")
         fields = [f.name for f in dataclasses.fields(plugin.spec.config)]
         for key in params:
             if key not in fields:

@@ -96,6 +96,28 @@ def room_map(registry, tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def gaussian_map(registry, tmp_path_factory):
+    """The 30-frame 160x120 room (``experiment=tiny``) with the oracle masks and a short Gaussian schedule."""
+    from hydra import compose, initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+
+    from omnimap_apps.run import MappingPipeline
+
+    GlobalHydra.instance().clear()
+    with initialize_config_module(config_module="omnimap_configs", version_base="1.3"):
+        cfg = compose(config_name="config", overrides=[
+            "experiment=tiny", "segmenter=dataset_masks", "encoder=sbert", "segmenter.miss_prob=0", "segmenter.split_prob=0",
+            "segmenter.merge_prob=0", "segmenter.boundary_jitter_px=0", "segmenter.wrong_caption_prob=0",
+            "fusion.instance_skip=1", "gaussians=incremental",
+            "gaussians.rasterizer=cpu_kernel", "gaussians.warmup_iters=100", "gaussians.window_size=4", "gaussians.post_iters=200",
+            "eval.enabled=false", "mapping.render_mesh_voxel_size=0.03"])
+    GlobalHydra.instance().clear()
+    out = tmp_path_factory.mktemp("gaussian_room") / "map"
+    MappingPipeline(cfg, registry).run(out)
+    return out
+
+
+@pytest.fixture(scope="session")
 def room_truth():
     from omnimap_plugins.datasets.synthetic import SyntheticConfig, SyntheticSource
 

@@ -26,13 +26,16 @@ from .types import (
     VoxelValues,
 )
 from .volumetric import VolumetricBackend
+from .vqa import Answer, ObjectView, Question, SceneFacts, VisualQuestionAnswerer
 
 __all__ = [
+    "Answer",
     "ConfigError",
     "DatasetError",
     "OmniMapError",
     "PluginError",
     "PluginSpec",
+    "Question",
     "StageInputError",
     "hookimpl",
     "CameraModel",
@@ -44,12 +47,15 @@ __all__ = [
     "Gaussians",
     "InstanceMask",
     "NovelView",
+    "ObjectView",
     "Rasterizer",
     "RenderCamera",
     "RenderOutput",
+    "SceneFacts",
     "SceneGroundTruth",
     "SegmenterCaptioner",
     "TextEncoder",
+    "VisualQuestionAnswerer",
     "VolumetricBackend",
     "VoxelUpdate",
     "VoxelValues",

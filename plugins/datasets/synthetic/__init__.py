@@ -21,7 +21,7 @@ from omnimap_core.geometry import look_at
 from omnimap_core.interfaces import DatasetSource, Frame, NovelView, PluginSpec, SceneGroundTruth, hookimpl
 
 from .._sequence import SequenceOptions, apply_resize_and_trunc, select_frames
-from .scene import CLASS_NAMES, SceneRenderer, build_room
+from .scene import CLASS_NAMES, SceneRenderer, build_room, surface_color
 
 
 @dataclass
@@ -143,6 +143,43 @@ class SyntheticSource(DatasetSource):
             surface_faces=faces,
             novel_views=novel,
         )
+
+    # --- ground truth for scoring what the map says about one object -------------------------
+    def seen_surface(self, instance_id: int, density: float = 10000.0) -> tuple[np.ndarray, np.ndarray]:
+        """(points, normals) [P, 3]: area-uniform samples (``density`` per m², seed 0) of the GT
+        instance's surface that a delivered frame saw (facing it, unoccluded)."""
+        points, normals, ids = self.renderer.sample_surface(density, seed=0)
+        points, normals = points[ids == instance_id], normals[ids == instance_id]
+        seen = np.zeros(len(points), bool)
+        for frame_id in self.frame_ids:
+            T = self.pose(frame_id)
+            seen |= self._visible_from(points, normals, T, self._frame_depth(T))
+        return points[seen], normals[seen]
+
+    def mean_surface_colour(self, instance_id: int) -> np.ndarray:
+        """float64 [3]: the mean GT colour (exposure 1) over the instance's seen surface."""
+        obj = next(o for o in self.renderer.objects if o.instance_id == instance_id)
+        points, normals = self.seen_surface(instance_id, density=2000.0)
+        return surface_color(obj, points, normals).mean(axis=0)
+
+    def unoccluded(self, points: np.ndarray, T_world_cam: np.ndarray, tolerance: float, instance_id: int | None = None) -> np.ndarray:
+        """bool [P]: ``points`` inside the view of ``T_world_cam`` (nearest pixel) no more than
+        ``tolerance`` behind the GT surface there; with ``instance_id``, also those whose pixel shows
+        that instance (hidden only by the object itself: not occluded by anything else)."""
+        c = self.config
+        view = self.renderer.render(self.K, T_world_cam, c.width, c.height)
+        cam = (points - T_world_cam[:3, 3]) @ T_world_cam[:3, :3]
+        z = cam[:, 2]
+        safe_z = np.where(z > 1e-6, z, 1.0)
+        u = np.rint(self.K[0, 0] * cam[:, 0] / safe_z + self.K[0, 2]).astype(np.int64)
+        v = np.rint(self.K[1, 1] * cam[:, 1] / safe_z + self.K[1, 2]).astype(np.int64)
+        inside = (z > 1e-6) & (u >= 0) & (u < c.width) & (v >= 0) & (v < c.height)
+        result = np.zeros(len(points), bool)
+        u, v = u[inside], v[inside]
+        result[inside] = z[inside] <= view["depth"][v, u] + tolerance
+        if instance_id is not None:
+            result[inside] |= view["instance"][v, u] == instance_id
+        return result
 
     def _frame_depth(self, T_world_cam: np.ndarray) -> np.ndarray:
         c = self.config

@@ -1,0 +1,1 @@
+"""Question answerers for ``omnimap ask`` (the VisualQuestionAnswerer stage)."""
