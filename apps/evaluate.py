@@ -92,7 +92,8 @@ def evaluate_map(directory: str | Path, overrides: list[str] = (), registry: Plu
             instances = load_instance_map(directory)
             metrics["semantics"] = semantic_metrics(
                 instances.centers, instances.voxel_ids, instances.instance_ids, instances.embeddings, gt,
-                build_encoder(instances, registry).encode, list(cfg.eval.semantic_exclude), cfg.eval.label_transfer_k)
+                build_encoder(instances, registry).encode, list(cfg.eval.semantic_exclude), cfg.eval.label_transfer_k,
+                instances.credibility)
             log_semantics(metrics["semantics"])
     splats = None
     if (directory / "gaussians.ply").is_file():
@@ -252,6 +253,11 @@ def log_semantics(result: dict | None) -> None:
     if result is not None:
         log.info("semantics (%s): mIoU %.1f %%, fIoU %.1f %%, mAcc %.1f %%, fAcc %.1f %%", ", ".join(result["evaluated_classes"]),
                  100 * result["mIoU"], 100 * result["fIoU"], 100 * result["mAcc"], 100 * result["fAcc"])
+        instances = result.get("instances")
+        if instances:
+            log.info("instances: AP@25 %.1f %%, AP@50 %.1f %%; of %d GT instances %d merged, %d split, %d unmatched at IoU 0.25",
+                     100 * instances["AP25"], 100 * instances["AP50"], instances["gt_instances"], instances["merged_gt_instances"],
+                     instances["split_gt_instances"], len(instances["unmatched_gt_at_25"]))
 
 
 def _paths(value) -> list[str]:
@@ -309,7 +315,12 @@ def format_table(metrics: dict) -> str:
         notes.append(f"mesh: {metrics['mesh_reason']}")
     semantics = metrics.get("semantics")
     if semantics:
-        blocks.append([(name, _fmt(semantics[name], ".1f", 100)) for name in ("mIoU", "fIoU", "mAcc", "fAcc")])
+        rows = [(name, _fmt(semantics[name], ".1f", 100)) for name in ("mIoU", "fIoU", "mAcc", "fAcc")]
+        instances = semantics.get("instances")
+        if instances:
+            rows += [(f"instance {name} (%)", _fmt(instances[name], ".1f", 100)) for name in ("AP25", "AP50")]
+            rows += [("GT instances merged / split", f"{instances['merged_gt_instances']} / {instances['split_gt_instances']}")]
+        blocks.append(rows)
     rendering = metrics.get("rendering") or {}
     for split in ("train", "novel"):
         quality = rendering.get(split)

@@ -28,9 +28,13 @@ class InstanceMap:
     embeddings: np.ndarray  # float32 [G, D], row i = instance_ids[i]
     captions: list[dict[str, int]]  # per exported instance
     encoder_config: dict
+    #: float64 [G] the codebook weight of each exported instance: 1 + the sum of its observations'
+    #: credibility A·R (Eq. credibility); None for a codebook written without it
+    credibility: np.ndarray | None = None
 
 
-def _load_npz(path: Path, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
+def _load_npz(path: Path, keys: tuple[str, ...], optional: tuple[str, ...] = ()) -> dict[str, np.ndarray]:
+    """The arrays ``keys`` of ``path`` (an error naming the missing ones), and those of ``optional`` it has."""
     if not path.is_file():
         raise OmniMapError(f"{path} is missing: was the map built with a semantic front end (segmenter != none)?")
     try:
@@ -38,7 +42,7 @@ def _load_npz(path: Path, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
             missing = [k for k in keys if k not in data]
             if missing:
                 raise OmniMapError(f"{path}: missing arrays {missing}")
-            return {k: data[k] for k in keys}
+            return {k: data[k] for k in (*keys, *optional) if k in data}
     except OmniMapError:
         raise
     except Exception as exc:  # zipfile, zlib and numpy's format parser each raise their own types
@@ -56,7 +60,7 @@ def load_instance_map(directory: str | Path) -> InstanceMap:
         raise OmniMapError(f"map: {directory} is not a directory")
     voxels_path, book_path = directory / "instances.npz", directory / "codebook.npz"
     voxels = _load_npz(voxels_path, ("voxel_centers", "slot_ids", "slot_counts", "exported_instance_ids"))
-    book = _load_npz(book_path, ("instance_ids", "embeddings", "captions"))
+    book = _load_npz(book_path, ("instance_ids", "embeddings", "captions"), optional=("weights",))
     centers, slot_ids, slot_counts, exported = (voxels[k] for k in ("voxel_centers", "slot_ids", "slot_counts", "exported_instance_ids"))
     _check(centers.ndim == 2 and centers.shape[1] == 3 and centers.dtype.kind == "f" and np.isfinite(centers).all(),
            voxels_path, f"voxel_centers must be finite float [M, 3], got {centers.dtype} {centers.shape}")
@@ -68,6 +72,9 @@ def load_instance_map(directory: str | Path) -> InstanceMap:
     _check(ids.ndim == 1 and ids.dtype.kind in "iu" and embeddings.ndim == 2 and len(embeddings) == len(ids) == len(captions)
            and embeddings.dtype.kind == "f" and captions.dtype.kind == "U", book_path,
            f"need instance_ids [G], embeddings float [G, D], captions str [G]; got {ids.shape}, {embeddings.shape}, {captions.shape}")
+    if "weights" in book:
+        _check(book["weights"].shape == ids.shape and book["weights"].dtype.kind == "f" and np.isfinite(book["weights"]).all(),
+               book_path, f"weights must be finite float [G={len(ids)}], got {book['weights'].dtype} {book['weights'].shape}")
     row = {int(i): r for r, i in enumerate(ids)}
     unknown = [int(i) for i in exported if int(i) not in row]
     _check(not unknown, voxels_path, f"exported instances {unknown[:5]} are not in {book_path.name}")
@@ -95,6 +102,7 @@ def load_instance_map(directory: str | Path) -> InstanceMap:
         embeddings=embeddings[rows],
         captions=caption_counts,
         encoder_config=encoder_config,
+        credibility=book["weights"][rows].astype(np.float64) if "weights" in book else None,
     )
 
 

@@ -1,5 +1,5 @@
 """The evaluation metrics against hand-computed values: PSNR, SSIM / depth L1 rules, mesh F-score,
-the segmentation table and LPIPS (from a tiny weights file the test writes)."""
+the segmentation table, the instance APs and LPIPS (from a tiny weights file the test writes)."""
 
 from __future__ import annotations
 
@@ -15,7 +15,8 @@ from omnimap_core.gaussians.evaluation import ReferenceView, psnr, render_qualit
 from omnimap_core.gaussians.lpips import AlexLPIPS
 from omnimap_core.interfaces import Rasterizer, RenderOutput
 from omnimap_core.metrics import distances_to_points, mesh_metrics
-from omnimap_core.semantics.evaluation import confusion_matrix, segmentation_metrics
+from omnimap_core.semantics.evaluation import (average_precision, confusion_matrix, instance_metrics, segmentation_metrics,
+                                               semantic_metrics)
 
 
 # --- rendering -------------------------------------------------------------------------------
@@ -179,6 +180,87 @@ def test_classes_absent_from_the_gt_are_not_averaged():
 def test_confusion_matrix_counts_and_ignores_missing_predictions():
     matrix = confusion_matrix(np.array([0, 0, 1, 2, 2]), np.array([0, 1, 1, -1, 2]), 3)
     assert matrix.tolist() == [[1, 1, 0], [0, 1, 0], [0, 0, 1]]
+
+
+# --- instance level ----------------------------------------------------------------------------
+def test_average_precision_of_known_rankings():
+    """Hits T, F, T against 3 GT: precision 1, 1/2, 2/3 at recall 1/3, 1/3, 2/3; the envelope makes
+    the second 2/3, so AP = 1/3 * 1 + 1/3 * 2/3 = 5/9."""
+    assert average_precision(np.array([True, False, True]), 3) == pytest.approx(5 / 9)
+    assert average_precision(np.array([True, True]), 2) == pytest.approx(1.0)
+    assert average_precision(np.array([False, True]), 1) == pytest.approx(0.5)
+    assert average_precision(np.array([], bool), 2) == 0.0
+
+
+CHAIR, TABLE, WALL = 5, 4, 1
+NAMES = {CHAIR: "chair", TABLE: "table", WALL: "wall"}
+
+
+def scene_points():
+    """GT: chair 1 (12 points), chair 2 (8), chair 3 (10), table 4 (10), wall 5 (20, not evaluated).
+    Predictions: 10 = chairs 1 + 2 (merged), 11 = chair 3, 12 / 13 = 6 / 4 of the table's points
+    (split), the wall's points unlabelled."""
+    gt = np.repeat([1, 2, 3, 4, 5], [12, 8, 10, 10, 20])
+    predicted = np.repeat([10, 10, 11, 12, 13, -1], [12, 8, 10, 6, 4, 20])
+    return predicted, gt, {1: CHAIR, 2: CHAIR, 3: CHAIR, 4: TABLE, 5: WALL}
+
+
+def test_instance_metrics_of_a_hand_built_scene():
+    """Chairs: 10 matches chair 1 (IoU 12/20 = 0.6), 11 chair 3 (IoU 1); chair 2 is missed: AP 2/3 at
+    both thresholds. Table: 12 matches (IoU 0.6), 13 (IoU 0.4) is a false positive ranked after it:
+    AP 1. Bug caught: merges rewarded (a merged prediction matched to both chairs), the class of a
+    prediction ignored, a GT instance matched twice, the wall's points counted as a GT instance."""
+    predicted, gt, classes = scene_points()
+    result = instance_metrics(predicted, gt, classes, {10: CHAIR, 11: CHAIR, 12: TABLE, 13: TABLE},
+                              {10: 0.9, 11: 0.5, 12: 0.8, 13: 0.7}, [CHAIR, TABLE], NAMES)
+    assert result["per_class_AP50"] == pytest.approx({"chair": 2 / 3, "table": 1.0})
+    assert result["per_class_AP25"] == pytest.approx({"chair": 2 / 3, "table": 1.0})
+    assert result["AP50"] == pytest.approx((2 / 3 + 1.0) / 2)
+    assert result["gt_instances"] == 4 and result["predicted_instances"] == 4
+    assert result["merged_gt_instances"] == 2 and result["merging_predictions"] == 1
+    assert result["split_gt_instances"] == 1
+    assert result["unmatched_gt_at_25"] == []  # chair 2 overlaps prediction 10 at IoU 8/20 = 0.4
+
+
+def test_instance_ap_ranks_predictions_by_confidence_and_class():
+    """The table's false positive ranked first halves its AP (precision 0 then 1/2: AP 1/2), the hit
+    ranked first gives AP 1; a prediction classified as a table over a chair matches no chair. Bug
+    caught (checked): confidences ignored (predictions in id order), matching across classes."""
+    predicted, gt, classes = scene_points()
+    result = instance_metrics(predicted, gt, classes, {10: CHAIR, 11: TABLE, 12: TABLE, 13: TABLE},
+                              {10: 0.9, 11: 0.5, 12: 0.8, 13: 0.95}, [CHAIR, TABLE], NAMES)
+    assert result["per_class_AP50"]["table"] == pytest.approx(0.5)  # 13 (miss), 12 (hit), 11 (miss, a chair)
+    assert result["per_class_AP50"]["chair"] == pytest.approx(1 / 3)
+    hit_first = instance_metrics(predicted, gt, classes, {10: CHAIR, 11: TABLE, 12: TABLE, 13: TABLE},
+                                 {10: 0.9, 11: 0.5, 12: 0.95, 13: 0.8}, [CHAIR, TABLE], NAMES)
+    assert hit_first["per_class_AP50"]["table"] == pytest.approx(1.0)  # 12 (hit), then the misses
+
+
+def test_semantic_metrics_scores_instances_on_the_gt_points():
+    """Through ``semantic_metrics`` on a scene of GT points: a map that holds each GT instance scores
+    AP 1; the same map with chairs 1 and 2 fused into one instance (it matches chair 1 at IoU
+    12/20, chair 2 is missed) scores chair AP 2/3 and two merged GT instances, while the
+    class-level mIoU stays 1. Bug caught: the instance score computed from class labels, GT points
+    given the class instead of the instance of their nearest map point."""
+    from omnimap_core.interfaces import SceneGroundTruth
+
+    _, gt_ids, classes = scene_points()
+    rng = np.random.default_rng(0)
+    points = rng.uniform(0, 1, (len(gt_ids), 3)) + gt_ids[:, None] * 10.0  # instances far apart
+    truth = SceneGroundTruth(surface_points=points, visible=np.ones(len(points), bool),
+                             point_class_ids=np.array([classes[g] for g in gt_ids], np.int32),
+                             point_instance_ids=gt_ids.astype(np.int32), class_names=NAMES)
+    names = list(NAMES.values())
+    encode = lambda texts: np.eye(len(names))[[names.index(t) for t in texts]]
+    embeddings = encode(["chair", "chair", "chair", "table", "wall"])
+    exact = semantic_metrics(points, gt_ids, np.arange(1, 6), embeddings, truth, encode, exclude=["wall"])
+    assert exact["mIoU"] == pytest.approx(1.0) and exact["instances"]["AP50"] == pytest.approx(1.0)
+    fused = np.where(gt_ids == 2, 1, gt_ids)
+    merged = semantic_metrics(points, fused, np.array([1, 3, 4, 5]), embeddings[[0, 2, 3, 4]], truth, encode, exclude=["wall"],
+                              credibility=np.array([2.0, 1.0, 1.0, 1.0]))
+    assert merged["mIoU"] == pytest.approx(1.0)
+    assert merged["instances"]["per_class_AP50"]["chair"] == pytest.approx(2 / 3)
+    assert merged["instances"]["merged_gt_instances"] == 2
 
 
 # --- LPIPS -----------------------------------------------------------------------------------

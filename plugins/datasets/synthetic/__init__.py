@@ -71,6 +71,7 @@ class SyntheticSource(DatasetSource):
         )
         rng = np.random.default_rng(config.seed + 1)
         self.gains = np.exp(rng.normal(0.0, config.exposure_log_std, size=config.num_frames))
+        self._scoring_cache: dict = {}
 
     # --- trajectory -----------------------------------------------------------------------
     def pose(self, s: float, height_offset: float = 0.0, pitch: float = 0.45) -> np.ndarray:
@@ -121,7 +122,7 @@ class SyntheticSource(DatasetSource):
         points, normals, instance_ids = self.renderer.sample_surface(c.gt_point_density, seed=c.seed)
         class_of_instance = {o.instance_id: o.class_id for o in self.renderer.objects}
         class_ids = np.array([class_of_instance[i] for i in instance_ids], np.int32)
-        frame_depths = [(self.pose(frame_id), self._frame_depth(self.pose(frame_id))) for frame_id in self.frame_ids]
+        frame_depths = self._delivered_depths()
         visible = np.zeros(len(points), bool)
         for T_frame, depth in frame_depths:
             visible |= self._visible_from(points, normals, T_frame, depth)
@@ -148,13 +149,21 @@ class SyntheticSource(DatasetSource):
     def seen_surface(self, instance_id: int, density: float = 10000.0) -> tuple[np.ndarray, np.ndarray]:
         """(points, normals) [P, 3]: area-uniform samples (``density`` per m², seed 0) of the GT
         instance's surface that a delivered frame saw (facing it, unoccluded)."""
-        points, normals, ids = self.renderer.sample_surface(density, seed=0)
+        cache = self._scoring_cache  # these helpers are called per object: sample and render once
+        if density not in cache:
+            cache[density] = self.renderer.sample_surface(density, seed=0)
+        if "depths" not in cache:
+            cache["depths"] = self._delivered_depths()
+        points, normals, ids = cache[density]
         points, normals = points[ids == instance_id], normals[ids == instance_id]
         seen = np.zeros(len(points), bool)
-        for frame_id in self.frame_ids:
-            T = self.pose(frame_id)
-            seen |= self._visible_from(points, normals, T, self._frame_depth(T))
+        for T, depth in cache["depths"]:
+            seen |= self._visible_from(points, normals, T, depth)
         return points[seen], normals[seen]
+
+    def _delivered_depths(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(pose, GT depth) of every delivered frame."""
+        return [(self.pose(frame_id), self._frame_depth(self.pose(frame_id))) for frame_id in self.frame_ids]
 
     def mean_surface_colour(self, instance_id: int) -> np.ndarray:
         """float64 [3]: the mean GT colour (exposure 1) over the instance's seen surface."""
