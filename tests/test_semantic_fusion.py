@@ -301,3 +301,79 @@ def test_bad_fusion_settings_name_their_key():
         InstanceFusion(FusionConfig(strategy="vote"), embedding_dim=3)
     with pytest.raises(ConfigError, match="fusion.slots: must be >= 1"):
         InstanceFusion(FusionConfig(slots=0), embedding_dim=3)
+
+
+# --- the wiring between the equations: each case decided by one term -------------------------
+def columns(first: int, last: int) -> np.ndarray:
+    """A mask of the plane frame's pixel columns first..last-1 (60 x 80 pixels, ~1 voxel each)."""
+    mask = np.zeros((60, 80), bool)
+    mask[:, first:last] = True
+    return mask
+
+
+def fused_plane(registry, config: FusionConfig, masks):
+    """The plane frame, its volume, and a fusion that has integrated ``masks`` once."""
+    volume = registry.build("volumetric", {"name": "open3d_tsdf"})
+    frame = plane_frame()
+    volume.integrate(frame)
+    fusion = InstanceFusion(config, embedding_dim=3)
+    first = fusion.integrate(frame, masks, volume)
+    return frame, volume, fusion, first
+
+
+def test_geometry_outweighs_a_contradicting_caption(registry):
+    """A mask over instance 1's voxels whose caption embedding is instance 2's: A(1) = 0.8 * 1 +
+    0.2 * 0 = 0.8 against A(2) = 0.2, so it joins instance 1. Bug caught (checked): w_geo and w_emb
+    swapped in the association score (it then joins instance 2)."""
+    a, b = unit([1, 0, 0]), unit([0, 1, 0])
+    frame, volume, fusion, _ = fused_plane(registry, FusionConfig(), [InstanceMask(columns(0, 40), "a", embedding=a),
+                                                                     InstanceMask(columns(40, 80), "b", embedding=b)])
+    second = fusion.integrate(frame, [InstanceMask(columns(0, 40), "b", embedding=b)], volume)
+    assert second[0].instance_id == 1 and second[0].score == pytest.approx(0.8)
+
+
+def test_a_score_exactly_at_the_threshold_starts_a_new_instance(registry):
+    """The paper associates only above ξ (A > ξ). With ξ set to exactly the score a half-overlapping
+    mask reaches, it starts a new instance; with ξ one float below, it joins. Bug caught (checked):
+    ``>=`` against ξ."""
+    a = unit([1, 0, 0])
+    overlap = InstanceMask(columns(20, 60), "a", embedding=unit([1, 1, 0]))
+    frame, volume, probe, _ = fused_plane(registry, FusionConfig(threshold=0.0), [InstanceMask(columns(0, 40), "a", embedding=a)])
+    score = probe.integrate(frame, [overlap], volume)[0].score
+    assert 0.3 < score < 0.7  # S_geo ~ 0.5, S_emb = cos 45°
+    for threshold, joins in ((score, False), (float(np.nextafter(score, -np.inf)), True)):
+        frame, volume, fusion, _ = fused_plane(registry, FusionConfig(threshold=threshold), [InstanceMask(columns(0, 40), "a", embedding=a)])
+        result = fusion.integrate(frame, [overlap], volume)[0]
+        assert result.score == score or result.is_new
+        assert (result.instance_id == 1) == joins and result.is_new != joins
+
+
+def test_an_instance_not_in_view_is_not_joined_by_its_caption_alone(registry):
+    """With the embedding weight high enough to pass ξ alone (w_emb = 0.5 > ξ = 0.4), a mask whose
+    voxels hold no instance yet (S_geo = 0 for all) and whose caption is instance 1's still starts a
+    new instance: the map has not seen instance 1 there. Bug caught (checked): the "seen" check
+    (S_geo > 0) removed, which merges it into instance 1 on the caption."""
+    a = unit([1, 0, 0])
+    frame, volume, fusion, _ = fused_plane(registry, FusionConfig(w_geo=0.5, w_emb=0.5),
+                                           [InstanceMask(columns(0, 40), "a", embedding=a)])
+    elsewhere = fusion.integrate(frame, [InstanceMask(columns(50, 80), "a", embedding=a)], volume)
+    assert elsewhere[0].is_new and elsewhere[0].instance_id == 2
+
+
+def test_a_partial_view_updates_the_codebook_by_its_visibility(registry):
+    """A mask seeing half of instance 1's voxels (R = |V_m| / |V_1| ~ 0.5), with score A = 1:
+    credibility w = A R, so the codebook weight becomes 1 + R and the embedding the w-weighted mean
+    of the old and the new one. R from the two masks' voxel counts. Bugs caught (checked):
+    credibility without R (weight 2), the arguments of visibility_ratio swapped (R clipped to 1:
+    weight 2)."""
+    a, b = unit([1, 0, 0]), unit([0, 1, 0])
+    frame, volume, fusion, first = fused_plane(registry, FusionConfig(), [InstanceMask(columns(0, 40), "a", embedding=a)])
+    half = fusion.integrate(frame, [InstanceMask(columns(0, 20), "a", embedding=a)], volume)[0]
+    assert half.instance_id == 1 and half.score == pytest.approx(1.0)
+    ratio = half.region_voxels / first[0].region_voxels
+    assert 0.4 < ratio < 0.6
+    assert fusion.codebook.weights[0] == pytest.approx(1.0 + ratio)
+    turned = fusion.integrate(frame, [InstanceMask(columns(0, 40), "a", embedding=b)], volume)[0]
+    w = turned.score * min(turned.region_voxels / first[0].region_voxels, 1.0)  # instance 1 still holds its 40 columns
+    expected = ((1.0 + ratio) * a + w * b) / (1.0 + ratio + w)
+    np.testing.assert_allclose(fusion.codebook.embeddings[0].numpy(), expected, atol=1e-6)
