@@ -139,7 +139,7 @@ def edit(directory, object_text: str, op: str, out, color=None, offset=None, yaw
         raise OmniMapError(f"instance {obj.instance} ({object_text!r}) has no Gaussians within {distance} m of its voxels")
     voxels = _load_npz(source / "instances.npz", ("voxel_keys", "voxel_centers", "slot_ids", "slot_counts", "overflow_counts",
                                                    "voxel_size", "exported_instance_ids"))
-    book = _load_npz(source / "codebook.npz", ("instance_ids", "embeddings", "captions"), optional=("weights", "observations"))
+    book = _load_npz(source / "codebook.npz", ("instance_ids", "embeddings", "captions"))
     best = np.argmax(voxels["slot_counts"], axis=1)
     rows = np.take_along_axis(voxels["slot_ids"], best[:, None], axis=1)[:, 0] == obj.instance
     record = {"op": op, "object": object_text, "instance": obj.instance, "gaussians": int(chosen.sum()), "distance_m": distance}

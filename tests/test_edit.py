@@ -71,6 +71,37 @@ def test_remove_changes_the_renders_only_where_the_object_was(gaussian_map, regi
     assert result["instance"] not in load_instance_map(tmp_path / "gone").instance_ids.tolist()
 
 
+def test_remove_shows_what_was_behind_the_object(gaussian_map, registry, tmp_path, omnimap_command):
+    """Where the removed ball hid surface that other frames saw, the edited map renders that surface:
+    at the mapped frame that sees the ball best, the GT scene without the ball gives what is behind;
+    its pixels some frame saw are covered (alpha >= 0.5 on >= 95 %; measured 100 %) and match it
+    (mean abs error < 0.12; measured 0.06, against 0.03 elsewhere in the view). Bug caught (checked):
+    the object hidden by painting its Gaussians black instead of deleting them (a black hole where
+    it stood). Not caught: other objects' Gaussians within ``distance`` taken with it (what they
+    cover near the ball, no frame saw)."""
+    from omnimap_apps.objects import SavedMap, match_ground_truth
+    from omnimap_plugins.datasets.synthetic import SyntheticConfig, SyntheticSource
+    from omnimap_plugins.datasets.synthetic.scene import SceneRenderer
+
+    result = run_edit(omnimap_command, f"map={gaussian_map}", "object=ball", "op=remove", "distance=0.3", f"out={tmp_path / 'gone'}")
+    source = SyntheticSource(SyntheticConfig(width=160, height=120, focal=130.0, num_frames=30, novel_views=2))
+    gt = {obj.instance: g for obj, g, _ in match_ground_truth(SavedMap(gaussian_map), source.ground_truth())}[result["instance"]]
+    frames = json.loads((gaussian_map / "cameras.json").read_text())["frames"]
+    index = max(frames, key=lambda i: int((source.renderer.render(source.K, np.array(frames[i]), 160, 120)["instance"] == gt).sum()))
+    T = np.array(frames[index])
+    hidden = source.renderer.render(source.K, T, 160, 120)["instance"] == gt
+    behind = SceneRenderer([o for o in source.renderer.objects if o.instance_id != gt]).render(source.K, T, 160, 120)
+    seen_behind = hidden & source._observed_pixels(behind["depth"], T, source._delivered_depths())
+    assert seen_behind.sum() > 100
+    cameras = json.loads((gaussian_map / "cameras.json").read_text())
+    _, rasterizer = registry.build_default("rasterizer", "cpu_kernel")
+    with torch.no_grad():
+        after = rasterizer.render(read_gaussians_ply(tmp_path / "gone" / "gaussians.ply"),
+                                  RenderCamera.from_numpy(np.array(cameras["K"]), T, 160, 120), torch.zeros(3))
+    assert (after.alpha.numpy()[seen_behind] >= 0.5).mean() >= 0.95
+    assert np.abs(after.rgb.numpy()[seen_behind] - behind["rgb"][seen_behind]).mean() < 0.12
+
+
 def test_duplicate_and_move_transform_the_gaussians_exactly_and_compose(gaussian_map, tmp_path, omnimap_command):
     """Bug caught: the copy's centres turned about the origin instead of the object's centre, its
     orientations not turned with it, the copy not registered as an instance (the query then
