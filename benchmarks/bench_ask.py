@@ -35,7 +35,7 @@ def score(directory, work, source, registry) -> dict:
     from omnimap_apps.objects import SavedMap, match_ground_truth
     from omnimap_apps.render import load_camera
     from omnimap_apps.viewpoints import rank_viewpoints
-    from omnimap_plugins.vqa.map_facts import colour_distances, colour_name
+    from omnimap_core.colours import colour_distances, colour_name
 
     truth = source.ground_truth()
     saved = SavedMap(directory, registry)

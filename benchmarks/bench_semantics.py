@@ -2,9 +2,10 @@
 
     .venv/bin/python benchmarks/bench_semantics.py [--seeds 0 1 ... 9] [--write]
 
-The default scene (100 frames, 320x240, 3 cm voxels) with the dataset-mask front end (oracle
-captions: the GT class names), clean (one run: it has no noise to seed) and with the default
-noise for each front-end noise seed, fused with the paper's probabilistic model and with the IoU
+The default scene (100 frames, 320x240, 3 cm voxels) with the dataset-mask front end: clean
+masks with the GT class names as captions (the oracle; one run: it has no noise to seed), and the
+default failure model with its realistic captions (``segmenter.captions=realistic``) for each
+front-end noise seed, fused with the paper's probabilistic model and with the IoU
 baseline. Reports foreground mIoU and instance AP@25 / AP@50 (docs/EVALUATION.md) with the mean
 over seeds and its 95 % bootstrap interval (10,000 resamples of the seeds), the paired difference
 probabilistic - IoU with its interval, merged / split GT instances, and the time per semantic
@@ -43,6 +44,7 @@ def interval(samples, rng) -> tuple[float, float, float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=list(range(10)))
+    parser.add_argument("--extra", nargs="*", default=[], metavar="KEY=VALUE", help="overrides added to every run")
     parser.add_argument("--write", action="store_true")
     args = parser.parse_args()
     registry = PluginRegistry()
@@ -52,7 +54,8 @@ def main() -> None:
     for front_end in ("clean_masks", "semantic"):
         for strategy in ("probabilistic", "iou"):
             for seed in args.seeds[:1] if front_end == "clean_masks" else args.seeds:
-                result = run_pipeline(registry, [f"experiment={front_end}", f"fusion={strategy}", f"segmenter.seed={seed}", "gaussians=none"])
+                result = run_pipeline(registry, [f"experiment={front_end}", f"fusion={strategy}", f"segmenter.seed={seed}", "gaussians=none",
+                                                *args.extra])
                 rows.setdefault((front_end, strategy), []).append(values(result.metrics["semantics"]))
                 if seed in args.seeds[:3]:
                     t = result.timings["per_frame"]
@@ -64,7 +67,7 @@ def main() -> None:
         for label, extra in (("probabilistic, masks split in two", []),
                              ("probabilistic, masks split in two, numpy loops (fusion.compiled=false)", ["fusion.compiled=false"])):
             result = run_pipeline(registry, ["experiment=clean_masks", "segmenter.split_prob=1.0", f"segmenter.seed={seed}",
-                                             "eval.enabled=false", "gaussians=none", *extra])
+                                             "eval.enabled=false", "gaussians=none", *extra, *args.extra])
             t = result.timings["per_frame"]
             sample = {k: statistics.mean(t[k]["per_frame_s"]) for k in ("volumetric", "segmenter", "encoder", "fusion")}
             sample["masks"] = result.timings["semantic_frames"]["masks_mean"]
@@ -92,9 +95,10 @@ def main() -> None:
     for strategy, samples in cost.items():
         m = {k: 1e3 * statistics.mean(s[k] for s in samples) for k in samples[0]}
         lines.append(f"| {strategy} | {m['masks'] / 1e3:.1f} | {m['volumetric']:.1f} | {m['segmenter']:.1f} | {m['encoder']:.1f} | {m['fusion']:.1f} |")
-    section = "\n".join([f"Machine: {machine()}. Commit: {commit()}. Front-end noise seeds: {args.seeds}; oracle captions "
-                         "(the dataset-mask front end's captions are the GT class names); foreground classes table, chair, cabinet, "
-                         "ball, lamp, box.", "", *lines])
+    section = "\n".join([f"Machine: {machine()}. Commit: {commit()}. Overrides: {' '.join(args.extra) or 'none'}. "
+                         f"Front-end noise seeds: {args.seeds}. Captions: clean masks, the GT class names (oracle); default noise, "
+                         "the dataset-mask front end's realistic caption model unless the overrides say otherwise. Foreground "
+                         "classes table, chair, cabinet, ball, lamp, box.", "", *lines])
     print(section)
     if args.write:
         write_section("bench_semantics", "Zero-shot segmentation, instance AP and fusion cost", section)

@@ -8,7 +8,7 @@ cd "$(dirname "$0")/.."
 work="${1:-$(mktemp -d)}"
 omnimap=".venv/bin/omnimap"
 "$omnimap" run experiment=tiny segmenter=dataset_masks encoder=sbert segmenter.miss_prob=0 segmenter.split_prob=0 \
-  segmenter.merge_prob=0 segmenter.boundary_jitter_px=0 segmenter.wrong_caption_prob=0 fusion.instance_skip=1 \
+  segmenter.merge_prob=0 segmenter.boundary_jitter_px=0 segmenter.wrong_caption_prob=0 segmenter.captions=class_names fusion.instance_skip=1 \
   gaussians=incremental gaussians.warmup_iters=300 gaussians.post_iters=1000 dataset.width=320 dataset.height=240 \
   dataset.focal=260 dataset.num_frames=60 eval.enabled=false output_dir="$work/map"
 "$omnimap" edit map="$work/map" object=box op=duplicate offset=[-0.5,0.1,0] yaw_deg=30 out="$work/edited"
@@ -39,7 +39,7 @@ PY
 "$omnimap" render map="$work/edited2" poses="$work/view.txt" out="$work/after"
 "$omnimap" navigate map="$work/map" start=[0.9,-0.6] goal=cabinet out="$work/nav"
 "$omnimap" measure map="$work/map" object=table > "$work/measure.json"
-"$omnimap" ask map="$work/map" question="what colour is the lamp?" out="$work/ask" > "$work/ask.json"
+"$omnimap" ask map="$work/map" question="what colour is the chair?" out="$work/ask" > "$work/ask.json"
 cp "$work/before/rgb/000000.png" docs/img/edit_before.png
 cp "$work/after/rgb/000000.png" docs/img/edit_after.png
 cp "$work/nav/path.png" docs/img/navigate_path.png

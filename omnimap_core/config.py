@@ -68,9 +68,11 @@ class FusionSettings(FusionConfig):
     min_observations: int = 3
     #: ... and at least this many voxels (official 15)
     min_voxels: int = 15
-    #: edge erosion of masks (official: 5x5 kernel) and the smallest mask kept, pixels
-    mask_erosion_px: int = 5
-    min_mask_area: int = 100
+    #: edge erosion of masks, as a radius in units of the image width, and the smallest mask kept,
+    #: as a share of the image area: the official 5x5 kernel (radius 2 px) and 100 px at Replica's
+    #: 1200x680, so that one config holds at any resolution (semantics/masks.py: mask_filter_pixels)
+    mask_erosion_radius: float = 2 / 1200
+    min_mask_area: float = 100 / (1200 * 680)
 
 
 @dataclass

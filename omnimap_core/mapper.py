@@ -46,7 +46,7 @@ from .registry import AUTO, STAGES, PluginRegistry
 from .runtime import release_freed_memory, retain_freed_memory
 from .semantics.export import exported_instances, write_instance_map
 from .semantics.fusion import InstanceFusion
-from .semantics.masks import postprocess_masks
+from .semantics.masks import mask_filter_pixels, postprocess_masks
 from .state import StateError, find_state, from_json_array, json_array, read_component, read_state_meta, write_state
 from .timing import StageTimer
 from .trajectory import CameraTrack
@@ -190,6 +190,7 @@ class Mapper:
                 raise ConfigError(f"detector: segmenter '{cfg.segmenter.name}' is prompted by boxes; choose a detector")
             if cfg.fusion.instance_skip < 1:
                 raise ConfigError(f"fusion.instance_skip: must be >= 1, got {cfg.fusion.instance_skip}")
+            mask_filter_pixels(cfg.fusion.mask_erosion_radius, cfg.fusion.min_mask_area, 1, 1)  # their range, before any frame
             self.segmenter.bind_dataset(self.class_names)
             self.fusion = InstanceFusion(cfg.fusion, self.encoder.dim)
         elif self.detector is not None:
@@ -283,7 +284,8 @@ class Mapper:
         with timer.frame("segmenter"):
             detections = [d.validate(f"detector:{self.plugins['detector'][0]}") for d in self.detector.detect(frame)] if self.detector else []
             masks = [m.validate(stage, frame.height, frame.width) for m in self.segmenter.segment(frame, detections)]
-            masks = postprocess_masks(masks, self.cfg.fusion.mask_erosion_px, self.cfg.fusion.min_mask_area)
+            filters = mask_filter_pixels(self.cfg.fusion.mask_erosion_radius, self.cfg.fusion.min_mask_area, frame.width, frame.height)
+            masks = postprocess_masks(masks, *filters)
         with timer.frame("encoder"):
             embeddings = self.encoder.encode([m.caption for m in masks])
             for mask, embedding in zip(masks, embeddings):

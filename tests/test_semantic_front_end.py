@@ -7,8 +7,9 @@ import pytest
 
 from omnimap_core.interfaces.errors import PluginError, StageInputError
 from omnimap_core.interfaces import InstanceMask
-from omnimap_core.semantics.masks import postprocess_masks
-from omnimap_plugins.segmenters.dataset_masks import DatasetMasks, DatasetMasksConfig, color_word
+from omnimap_core.semantics.masks import mask_filter_pixels, postprocess_masks
+from omnimap_core.colours import colour_name
+from omnimap_plugins.segmenters.dataset_masks import DatasetMasks, DatasetMasksConfig
 
 
 def segmenter(source, **noise):
@@ -68,11 +69,50 @@ def test_dataset_masks_need_gt_masks(tiny_frames):
         segmenter(source).segment(bare, [])
 
 
-def test_colour_words():
-    assert color_word(np.array([[0.9, 0.1, 0.1]])) == "red"
-    assert color_word(np.array([[0.1, 0.2, 0.9]])) == "blue"
-    assert color_word(np.array([[0.5, 0.5, 0.5]])) == "gray"
-    assert color_word(np.array([[0.05, 0.05, 0.05]])) == "black"
+def test_colour_words_name_the_masks_mean_colour(tiny_frames):
+    """Bug caught: the colour of the whole frame, or of the unsplit mask, named."""
+    source, frames = tiny_frames
+    masks = segmenter(source, captions="realistic", paraphrase_prob=0.0, colour_word_prob=1.0, material_word_prob=0.0,
+                      generic_caption_prob=0.0, split_prob=1.0)
+    for frame in frames[:3]:
+        for mask in masks.segment(frame, []):
+            article, colour, noun = mask.caption.split(" ", 2)
+            assert colour == colour_name(frame.rgb[mask.mask].mean(axis=0)) and article == ("an" if colour[0] in "aeiou" else "a")
+
+
+def test_realistic_captions_follow_their_rates(tiny_frames):
+    """Over ~1,000 captions of eight frames (twelve seeds), each kind of caption comes at its rate
+    within 4 binomial standard deviations: generic ones at g, paraphrases at (1 - g) p, colour words at
+    (1 - g) c; every paraphrase is one of its class's. Bug caught: a rate ignored or applied to the
+    wrong kind, paraphrases of another class."""
+    from omnimap_plugins.segmenters.dataset_masks import GENERIC_CAPTIONS, MATERIALS, PARAPHRASES
+
+    source, frames = tiny_frames
+    rates = {"paraphrase_prob": 0.5, "colour_word_prob": 0.3, "material_word_prob": 0.1, "generic_caption_prob": 0.05}
+    objects = {o.instance_id: source.class_names[o.class_id] for o in source.renderer.objects}
+    counts, total = {"generic": 0, "paraphrase": 0, "colour": 0}, 0
+    colours = {colour_name(np.array([r, g, b])) for r in (0, .5, 1) for g in (0, .5, 1) for b in (0, .5, 1)} | {"brown", "pink", "orange", "purple"}
+    for seed in range(12):
+        model = segmenter(source, captions="realistic", seed=seed, **rates)
+        for frame in frames:
+            for mask in model.segment(frame, []):
+                total += 1
+                name = objects[int(np.bincount(frame.gt_instance_mask[mask.mask]).argmax())]
+                if mask.caption in GENERIC_CAPTIONS:
+                    counts["generic"] += 1
+                    continue
+                words = mask.caption.split(" ")[1:]  # after the article: [colour] [material] noun
+                counts["colour"] += words[0] in colours
+                words = words[int(words[0] in colours):]
+                # "wooden table" reads as a material and the name, or as a paraphrase: either may be meant
+                readings = {" ".join(words)} | ({" ".join(words[1:])} if words[0] in MATERIALS and len(words) > 1 else set())
+                assert readings & {name, *PARAPHRASES[name]}, mask.caption
+                counts["paraphrase"] += name not in readings
+    g = rates["generic_caption_prob"]
+    for kind, p in (("generic", g), ("paraphrase", (1 - g) * rates["paraphrase_prob"]), ("colour", (1 - g) * rates["colour_word_prob"])):
+        assert abs(counts[kind] / total - p) <= 4 * np.sqrt(p * (1 - p) / total), (kind, counts[kind], total)
+    oracle = segmenter(source, seed=3, **rates)  # captions=class_names: the rates do nothing
+    assert all(mask.caption in objects.values() for frame in frames for mask in oracle.segment(frame, []))
 
 
 def test_postprocessing_small_masks_first_erosion_and_min_area():
@@ -90,6 +130,20 @@ def test_postprocessing_small_masks_first_erosion_and_min_area():
     assert cup.sum() == 8 * 8  # 10x10 eroded by a 3x3 kernel
     assert not table[10:20, 10:20].any()  # the smaller mask keeps its pixels
     assert table[6:34, 6:9].all() and not table[5].any()  # the big one is eroded at its edge
+
+
+def test_mask_filters_are_the_official_ones_at_replicas_size_and_scale_with_the_image():
+    """Bug caught: the erosion radius scaled by the image area, or the area by the width (both
+    give 5 px / 100 px at 1200x680 only by luck of the defaults: checked at three sizes)."""
+    from omnimap_core.config import FusionSettings
+    from omnimap_core.interfaces.errors import ConfigError
+
+    defaults = FusionSettings()
+    sizes = {size: mask_filter_pixels(defaults.mask_erosion_radius, defaults.min_mask_area, *size)
+             for size in ((1200, 680), (640, 480), (320, 240), (160, 120))}
+    assert sizes == {(1200, 680): (5, 100), (640, 480): (3, 38), (320, 240): (3, 9), (160, 120): (1, 2)}
+    with pytest.raises(ConfigError, match="fusion.mask_erosion_radius / fusion.min_mask_area: must be >= 0"):
+        mask_filter_pixels(-0.01, 0.0, 320, 240)
 
 
 @pytest.fixture(scope="module")

@@ -1,5 +1,6 @@
 # @package _global_
-# Semantic mapping with noise-free GT masks: omnimap run experiment=clean_masks
+# Semantic mapping with noise-free GT masks and the class names as captions (the oracle):
+# omnimap run experiment=clean_masks
 defaults:
   - override /segmenter: dataset_masks
   - override /encoder: sbert
@@ -10,3 +11,4 @@ segmenter:
   merge_prob: 0.0
   boundary_jitter_px: 0
   wrong_caption_prob: 0.0
+  captions: class_names

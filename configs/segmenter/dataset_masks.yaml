@@ -1,6 +1,6 @@
-# GT instance masks without their ids + class-name captions (plugins/segmenters/dataset_masks.py),
+# GT instance masks without their ids + realistic captions (plugins/segmenters/dataset_masks.py),
 # with a moderate front-end failure model (project choice, not from the paper; the plugin's own
-# defaults are perfect masks, as experiment=clean_masks selects).
+# defaults are perfect masks and class-name captions, as experiment=clean_masks selects).
 defaults:
   - /plugin_defaults/segmenter@_here_: dataset_masks
   - _self_
@@ -11,3 +11,4 @@ split_prob: 0.1           # over-segmentation: cut in two
 merge_prob: 0.1           # under-segmentation: merged with a neighbour
 boundary_jitter_px: 2     # boundary moves by up to 2 px
 wrong_caption_prob: 0.1   # caption names another class
+captions: realistic       # paraphrases, colour / material words, generic captions at the plugin's rates

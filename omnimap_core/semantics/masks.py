@@ -1,8 +1,10 @@
 """Mask post-processing of the 2-D front end (paper, "Open-set Instance Detection and Segmentation").
 
 Overlaps are resolved with smaller masks taking priority over larger ones (a cup on a table keeps
-its pixels), edges are eroded (the official implementation uses a 5x5 kernel) so that mixed
-boundary pixels do not reach the map, and masks left with fewer than ``min_area`` pixels are dropped.
+its pixels), edges are eroded (the official implementation uses a 5x5 kernel at Replica's
+1200x680) so that mixed boundary pixels do not reach the map, and masks left with fewer than
+``min_area`` pixels are dropped. The config gives both relative to the image
+(:func:`mask_filter_pixels`): 5 px and 100 px erase whole objects at 160x120.
 """
 
 from __future__ import annotations
@@ -11,6 +13,17 @@ import cv2
 import numpy as np
 
 from ..interfaces import InstanceMask
+from ..interfaces.errors import ConfigError
+
+
+def mask_filter_pixels(erosion_radius: float, min_area: float, width: int, height: int) -> tuple[int, int]:
+    """(erosion kernel side, smallest mask area) in pixels of a ``width`` x ``height`` image, from
+    ``fusion.mask_erosion_radius`` (in image widths) and ``fusion.min_mask_area`` (in image areas):
+    side 2 round(radius * width) + 1 (1 = no erosion), area round(min_area * width * height)."""
+    if not erosion_radius >= 0 or not min_area >= 0:
+        raise ConfigError(f"fusion.mask_erosion_radius / fusion.min_mask_area: must be >= 0 (fractions of the image), "
+                          f"got {erosion_radius}, {min_area}")
+    return 2 * round(erosion_radius * width) + 1, round(min_area * width * height)
 
 
 def postprocess_masks(masks: list[InstanceMask], erosion_px: int = 5, min_area: int = 100) -> list[InstanceMask]:

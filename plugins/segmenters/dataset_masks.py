@@ -1,9 +1,15 @@
 """``dataset_masks``: GT instance masks as a stand-in front end, with a seeded failure model.
 
-The masks' ids are dropped (the map must associate instances across frames itself); captions
-come from the GT class names, optionally with a colour word from the mask's mean colour ("a red
-chair"). The noise model reproduces the front-end failures OmniMap is designed to survive, each
-drawn independently per mask and frame from ``seed``:
+The masks' ids are dropped (the map must associate instances across frames itself). Captions
+are the GT class names (``captions=class_names``, the plugin's default: an oracle, so that
+zero-shot segmentation then measures only the geometric fusion) or come from a seeded caption
+model (``captions=realistic``, the default failure model's): per mask and frame, a paraphrase
+of the class (``PARAPHRASES``: "office chair", "a seat") with ``paraphrase_prob``, the basic
+colour term of the mask's pixels with ``colour_word_prob``, a material word with
+``material_word_prob``, or a caption naming no class ("object") with ``generic_caption_prob``.
+The rates are this project's assumptions, not measured on a captioner. The noise model
+reproduces the front-end failures OmniMap is designed to survive, each drawn independently per
+mask and frame from ``seed``:
 
 * ``miss_prob``: the mask is not detected;
 * ``split_prob``: over-segmentation, the mask is cut in two across its principal axis;
@@ -14,25 +20,53 @@ drawn independently per mask and frame from ``seed``:
 
 from __future__ import annotations
 
-import colorsys
 from dataclasses import dataclass, field
 from typing import List
 
 import cv2
 import numpy as np
 
+from omnimap_core.colours import colour_name
 from omnimap_core.interfaces.errors import StageInputError
 from omnimap_core.interfaces import Detection, Frame, InstanceMask, PluginSpec, SegmenterCaptioner, hookimpl
 
-#: hue ranges (degrees) of the colour words
-HUES = [(15, "red"), (45, "orange"), (70, "yellow"), (165, "green"), (200, "cyan"), (260, "blue"), (320, "purple"), (345, "pink"), (360, "red")]
+
+#: what captioners call the synthetic room's classes and other common indoor ones besides their
+#: names: paraphrases, near-synonyms and kinds (a project list)
+PARAPHRASES = {
+    "wall": ["painted wall", "wall panel", "partition"],
+    "floor": ["ground", "flooring", "wooden floor", "carpet"],
+    "ceiling": ["ceiling panel", "roof", "overhead ceiling"],
+    "table": ["desk", "dining table", "coffee table", "side table", "wooden table"],
+    "chair": ["office chair", "seat", "dining chair", "armchair", "stool"],
+    "cabinet": ["cupboard", "wardrobe", "dresser", "storage cabinet", "chest of drawers"],
+    "ball": ["sphere", "toy ball", "football", "globe"],
+    "lamp": ["floor lamp", "light", "standing lamp", "lampshade"],
+    "box": ["cardboard box", "crate", "package", "cube"],
+    "sofa": ["couch", "settee", "loveseat"],
+    "bed": ["mattress", "double bed", "bunk"],
+    "door": ["doorway", "wooden door", "entrance"],
+    "window": ["window pane", "glass window", "windowsill"],
+    "shelf": ["bookshelf", "shelving", "rack"],
+    "plant": ["potted plant", "houseplant", "flower pot"],
+}
+#: material words of realistic captions (drawn, not read from the pixels)
+MATERIALS = ("wooden", "metal", "plastic", "fabric", "stone")
+#: captions that name no class
+GENERIC_CAPTIONS = ("object", "thing", "item", "furniture")
+CAPTION_MODELS = ("class_names", "realistic")
 
 
 @dataclass
 class DatasetMasksConfig:
     seed: int = 0
-    #: prefix captions with a colour word computed from the mask's pixels
-    color_words: bool = False
+    #: class_names (the GT class name: an oracle) | realistic (the caption model of the module docstring)
+    captions: str = "class_names"
+    paraphrase_prob: float = 0.5
+    #: the basic colour term of the mask's mean colour (omnimap_core.colours)
+    colour_word_prob: float = 0.3
+    material_word_prob: float = 0.1
+    generic_caption_prob: float = 0.05
     #: GT classes that produce no mask
     exclude_classes: List[str] = field(default_factory=lambda: ["unlabeled"])
     miss_prob: float = 0.0
@@ -42,26 +76,17 @@ class DatasetMasksConfig:
     wrong_caption_prob: float = 0.0
 
 
-def color_word(rgb: np.ndarray) -> str:
-    """A colour name for float [N, 3] pixels in [0, 1] (their mean, in HSV)."""
-    r, g, b = np.clip(rgb.mean(axis=0), 0, 1)
-    h, s, v = colorsys.rgb_to_hsv(r, g, b)
-    if v < 0.2:
-        return "black"
-    if s < 0.2:
-        return "white" if v > 0.75 else "gray"
-    degrees = h * 360
-    return next(name for limit, name in HUES if degrees <= limit)
-
-
 class DatasetMasks(SegmenterCaptioner):
     needs_detections = False
 
     def __init__(self, config: DatasetMasksConfig):
-        for name in ("miss_prob", "split_prob", "merge_prob", "wrong_caption_prob"):
+        for name in ("miss_prob", "split_prob", "merge_prob", "wrong_caption_prob", "paraphrase_prob", "colour_word_prob",
+                     "material_word_prob", "generic_caption_prob"):
             p = getattr(config, name)
             if not 0.0 <= p <= 1.0:
                 raise StageInputError("segmenter:dataset_masks", name, f"must lie in [0, 1], got {p}")
+        if config.captions not in CAPTION_MODELS:
+            raise StageInputError("segmenter:dataset_masks", "captions", f"must be one of {', '.join(CAPTION_MODELS)}, got {config.captions!r}")
         self.config = config
         self.class_names: dict[int, str] = {}
 
@@ -97,9 +122,22 @@ class DatasetMasks(SegmenterCaptioner):
             pieces = self._split(mask) if rng.random() < c.split_prob else [mask]
             for piece in pieces:
                 if piece.any():
-                    caption = f"a {color_word(frame.rgb[piece])} {class_name}" if c.color_words else str(class_name)
-                    out.append(InstanceMask(piece, caption))
+                    out.append(InstanceMask(piece, self._caption(str(class_name), frame.rgb[piece], rng)))
         return out
+
+    def _caption(self, class_name: str, pixels: np.ndarray, rng: np.random.Generator) -> str:
+        """The caption of a mask of ``class_name`` whose pixels' colours are ``pixels`` [N, 3]."""
+        c = self.config
+        if c.captions == "class_names":
+            return class_name
+        if rng.random() < c.generic_caption_prob:
+            return str(rng.choice(GENERIC_CAPTIONS))
+        noun = str(rng.choice(PARAPHRASES[class_name])) if class_name in PARAPHRASES and rng.random() < c.paraphrase_prob else class_name
+        words = [colour_name(pixels.mean(axis=0))] if rng.random() < c.colour_word_prob else []
+        if rng.random() < c.material_word_prob:
+            words.append(str(rng.choice(MATERIALS)))
+        phrase = " ".join([*words, noun])
+        return f"{'an' if phrase[0] in 'aeiou' else 'a'} {phrase}"
 
     def _merge(self, masks, classes, rng):
         if self.config.merge_prob <= 0 or len(masks) < 2:
