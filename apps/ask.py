@@ -17,6 +17,7 @@ nothing was rendered) and ``out/answer.json``; returns what ``answer.json`` hold
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import cv2
@@ -35,7 +36,7 @@ from .measure import measure_between, measure_object
 from .objects import MIN_SIMILARITY, MapObject, SavedMap, upright_box
 from .render import load_camera, write_png
 from .rundir import require_empty_output
-from .viewpoints import Viewpoint, distinct, orbit_poses, project, rank_viewpoints, visible_voxels, DEPTH_TOLERANCE_VOXELS, MIN_COVERAGE
+from .viewpoints import Viewpoint, orbit_poses, project, rank_viewpoints, visible_voxels, DEPTH_TOLERANCE_VOXELS, MIN_COVERAGE
 
 #: answers below this confidence make ``ask`` try the next-best view
 MIN_CONFIDENCE = 0.5
@@ -51,8 +52,11 @@ SUPPORT_GAP_VOXELS = 3.0
 
 
 def caption(obj: MapObject) -> str:
-    """The object's most frequent caption."""
-    return max(obj.captions, key=obj.captions.get) if obj.captions else f"instance {obj.instance}"
+    """The object's most frequent caption, without a leading article ("a wooden table" -> "wooden table")."""
+    if not obj.captions:
+        return f"instance {obj.instance}"
+    words = max(obj.captions, key=obj.captions.get).split(" ", 1)
+    return words[1] if len(words) == 2 and words[0].lower() in ("a", "an", "the") else " ".join(words)
 
 
 class MapFacts(SceneFacts):
@@ -188,11 +192,17 @@ def object_view(renderer: MapView, voxels: np.ndarray, view: Viewpoint, K: np.nd
 
 
 def candidate_views(saved: SavedMap, obj: MapObject, up: np.ndarray, K: np.ndarray, width: int, height: int) -> list[tuple[str, np.ndarray]]:
-    """The run's cameras and orbit views framing the object's voxels (95 % of them, plus a voxel)."""
+    """The run's cameras and orbit views framing the object's voxels (95 % of them, plus a voxel).
+    Orbit views outside the box of the map's voxels (a voxel inside it) are left out: behind a wall
+    the map never saw from the back, a render would look through holes in it."""
     center = obj.voxels.mean(axis=0)
     radius = float(np.percentile(np.linalg.norm(obj.voxels - center, axis=1), 95)) + saved.voxel_size
+    low = saved.instances.centers.min(axis=0) + saved.voxel_size
+    high = saved.instances.centers.max(axis=0) - saved.voxel_size
+    orbit = [(name, T) for name, T in orbit_poses(center, radius, up, K, width, height)
+             if np.all((T[:3, 3] >= low) & (T[:3, 3] <= high))]
     frames = saved.camera_frames or {}
-    return [(f"frame {name}", T) for name, T in frames.items()] + orbit_poses(center, radius, up, K, width, height)
+    return [(f"frame {name}", T) for name, T in frames.items()] + orbit
 
 
 def ask(directory, question: str, out, object_text: str | None = None, vqa: str = "map_facts", vqa_options: dict | None = None,
@@ -205,6 +215,8 @@ def ask(directory, question: str, out, object_text: str | None = None, vqa: str 
         raise OmniMapError(f"ask: need 0 <= min_confidence <= 1 and max_views >= 1, got {min_confidence}, {max_views}")
     require_empty_output(out, "ask")
     registry = registry or PluginRegistry()
+    if vqa == DISABLED and vqa_options:
+        raise OmniMapError(f"ask: vqa.{sorted(vqa_options)[0]}= is given, but vqa=none has no parameters")
     answerer = None if vqa == DISABLED else registry.build("vqa", {"name": vqa, **(vqa_options or {})})
     saved = SavedMap(directory, registry)
     if object_text is None:
@@ -225,10 +237,8 @@ def ask(directory, question: str, out, object_text: str | None = None, vqa: str 
     for view in ranked:
         if len(attempts) == (max_views if answerer is not None else 1):
             break
-        if not distinct(view, [tried for tried, _, _ in attempts]):
-            continue
         seen = object_view(renderer, obj.voxels, view, K, width, height, saved.voxel_size)
-        reply = None if answerer is None else answerer.answer(Question(question, object_text, seen, facts))
+        reply = None if answerer is None else checked_answer(answerer.answer(Question(question, object_text, seen, facts)), vqa)
         attempts.append((view, seen, reply))
         if reply is None or reply.confidence >= min_confidence:
             break
@@ -247,6 +257,25 @@ def ask(directory, question: str, out, object_text: str | None = None, vqa: str 
     }
     _write(Path(out), seen, result)
     return result
+
+
+def checked_answer(answer, vqa: str) -> Answer:
+    """``answer`` if it is an Answer with text, a confidence in [0, 1] and JSON-serialisable evidence."""
+    where = f"vqa '{vqa}'"
+    if not isinstance(answer, Answer):
+        raise OmniMapError(f"{where}: answer() must return an Answer, got {type(answer).__name__}")
+    if not isinstance(answer.text, str):
+        raise OmniMapError(f"{where}: Answer.text must be a string, got {type(answer.text).__name__}")
+    confidence = answer.confidence
+    if isinstance(confidence, bool) or not isinstance(confidence, (int, float)) or not 0.0 <= confidence <= 1.0:
+        raise OmniMapError(f"{where}: Answer.confidence must be a number in [0, 1], got {confidence!r}")
+    try:
+        json.dumps(answer.evidence, allow_nan=False)
+    except (TypeError, ValueError) as exc:
+        raise OmniMapError(f"{where}: Answer.evidence must be a JSON object of finite values ({exc})") from None
+    if not isinstance(answer.evidence, dict):
+        raise OmniMapError(f"{where}: Answer.evidence must be a dict, got {type(answer.evidence).__name__}")
+    return answer
 
 
 def _write(out: Path, view: ObjectView, result: dict) -> None:

@@ -4,7 +4,7 @@ Candidates are the run's own cameras and orbit views around the object (looking 
 from several heights and directions, far enough to frame it). Each candidate projects the
 object's voxels; those in the image are first counted without rendering, and the best
 ``MAX_RENDERED`` candidates by that count (then by how much of the image the object's box fills:
-nearer views first) are rendered (at ``SCORING_WIDTH``): a voxel is visible
+nearer views first), each distinct from those before it (:func:`distinct`), are rendered (at ``SCORING_WIDTH``): a voxel is visible
 where its projected depth is no farther than the rendered depth plus a tolerance, i.e. where
 nothing else (and no other side of the object) lies in front of it. The views are ranked by
 their visible fraction, views within ``TIE_MARGIN`` of the best by how much of the image the
@@ -34,7 +34,7 @@ ORBIT_AZIMUTHS = 12
 ORBIT_FILL = 0.6
 #: no orbit camera nearer the object's centre than this (metres)
 ORBIT_MIN_DISTANCE = 0.5
-#: candidates rendered for the occlusion test (the rest are ranked by their in-image count only)
+#: candidates rendered for the occlusion test (the others are not considered)
 MAX_RENDERED = 24
 #: image width the candidates are rendered at for the occlusion test
 SCORING_WIDTH = 160
@@ -118,10 +118,15 @@ def rank_viewpoints(voxels: np.ndarray, candidates: list[tuple[str, np.ndarray]]
         T = np.asarray(T, np.float64)
         views.append(Viewpoint(source, T, float(inside.mean()), image_share=image_share(voxels, K, T, width, height)))
     views.sort(key=lambda view: (-view.in_image, -view.image_share))
+    rendered: list[Viewpoint] = []
+    for view in views:  # the best, each distinct from those taken: not 24 consecutive frames of one pass
+        if len(rendered) == MAX_RENDERED or view.in_image == 0:
+            break
+        if distinct(view, rendered):
+            rendered.append(view)
     scale = min(1.0, SCORING_WIDTH / width)
     small_w, small_h = max(1, round(width * scale)), max(1, round(height * scale))
     K_small = resize_intrinsics(K, small_w / width, small_h / height)
-    rendered = [view for view in views[:MAX_RENDERED] if view.in_image > 0]
     for view in rendered:
         depth, coverage = render_depth(K_small, view.T_world_cam, small_w, small_h)
         seen = visible_voxels(voxels, depth, coverage, K_small, view.T_world_cam, DEPTH_TOLERANCE_VOXELS * voxel_size)

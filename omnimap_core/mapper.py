@@ -120,6 +120,11 @@ def _saved_config(state_dir: Path) -> DictConfig:
         raise StateError(f"{state_dir / 'config.yaml'}: not a readable run config ({type(exc).__name__}: {exc})") from None
     if not isinstance(cfg, DictConfig):
         raise StateError(f"{state_dir / 'config.yaml'}: not a run config")
+    if OmegaConf.select(cfg, "fusion.mask_erosion_px") is not None:
+        raise StateError(f"{state_dir / 'config.yaml'}: written by an omnimap that filtered masks in pixels "
+                         "(fusion.mask_erosion_px / min_mask_area); this one filters them relative to the image "
+                         "(fusion.mask_erosion_radius, fusion.min_mask_area): continue the map with the version that wrote it, "
+                         "or map it anew")
     return cfg
 
 

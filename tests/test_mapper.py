@@ -246,6 +246,10 @@ def test_a_state_of_another_version_or_configuration_is_refused(uninterrupted, r
         Mapper.load(copy, registry)
     with pytest.raises(StateError, match="no saved map state"):
         Mapper.load(tmp_path, registry)
+    config = (copy / STATE_DIR / "config.yaml").read_text()  # a state written before the mask filters were relative
+    (copy / STATE_DIR / "config.yaml").write_text(config.replace("mask_erosion_radius:", "mask_erosion_px: 5\n  unused_radius:"))
+    with pytest.raises(StateError, match=r"filtered masks in pixels \(fusion.mask_erosion_px"):
+        Mapper.load(copy, registry)
 
 
 def test_a_saved_config_without_a_parameter_at_its_default_still_matches(uninterrupted, registry, tmp_path):

@@ -133,8 +133,8 @@ def test_postprocessing_small_masks_first_erosion_and_min_area():
 
 
 def test_mask_filters_are_the_official_ones_at_replicas_size_and_scale_with_the_image():
-    """Bug caught: the erosion radius scaled by the image area, or the area by the width (both
-    give 5 px / 100 px at 1200x680 only by luck of the defaults: checked at three sizes)."""
+    """Bug caught: the erosion radius scaled by the image area, or the area by the width (checked at
+    four sizes); Python's round (halves to even: radius 0.5 px would mean no erosion at 300 wide)."""
     from omnimap_core.config import FusionSettings
     from omnimap_core.interfaces.errors import ConfigError
 
@@ -142,6 +142,7 @@ def test_mask_filters_are_the_official_ones_at_replicas_size_and_scale_with_the_
     sizes = {size: mask_filter_pixels(defaults.mask_erosion_radius, defaults.min_mask_area, *size)
              for size in ((1200, 680), (640, 480), (320, 240), (160, 120))}
     assert sizes == {(1200, 680): (5, 100), (640, 480): (3, 38), (320, 240): (3, 9), (160, 120): (1, 2)}
+    assert mask_filter_pixels(defaults.mask_erosion_radius, 0.5 / (300 * 200), 300, 200) == (3, 1)  # halves round up
     with pytest.raises(ConfigError, match="fusion.mask_erosion_radius / fusion.min_mask_area: must be >= 0"):
         mask_filter_pixels(-0.01, 0.0, 320, 240)
 

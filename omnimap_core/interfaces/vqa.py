@@ -38,8 +38,9 @@ class ObjectView:
 
 
 class SceneFacts(ABC):
-    """What the map measures about its objects, asked by text (metres, map frame). Every method
-    raises :class:`~omnimap_core.interfaces.OmniMapError` when no object matches the text."""
+    """What the map measures about its objects, asked by text (metres, map frame). Every method but
+    :meth:`count` raises :class:`~omnimap_core.interfaces.OmniMapError` when no object matches the
+    text (``count`` then returns 0)."""
 
     @abstractmethod
     def count(self, text: str) -> int:

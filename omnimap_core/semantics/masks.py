@@ -9,6 +9,8 @@ its pixels), edges are eroded (the official implementation uses a 5x5 kernel at 
 
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
 
@@ -19,11 +21,12 @@ from ..interfaces.errors import ConfigError
 def mask_filter_pixels(erosion_radius: float, min_area: float, width: int, height: int) -> tuple[int, int]:
     """(erosion kernel side, smallest mask area) in pixels of a ``width`` x ``height`` image, from
     ``fusion.mask_erosion_radius`` (in image widths) and ``fusion.min_mask_area`` (in image areas):
-    side 2 round(radius * width) + 1 (1 = no erosion), area round(min_area * width * height)."""
+    side 2 r + 1 with r = radius * width rounded half up (1 = no erosion), area min_area * width *
+    height rounded half up."""
     if not erosion_radius >= 0 or not min_area >= 0:
         raise ConfigError(f"fusion.mask_erosion_radius / fusion.min_mask_area: must be >= 0 (fractions of the image), "
                           f"got {erosion_radius}, {min_area}")
-    return 2 * round(erosion_radius * width) + 1, round(min_area * width * height)
+    return 2 * math.floor(erosion_radius * width + 0.5) + 1, math.floor(min_area * width * height + 0.5)
 
 
 def postprocess_masks(masks: list[InstanceMask], erosion_px: int = 5, min_area: int = 100) -> list[InstanceMask]:

@@ -99,6 +99,8 @@ class DatasetMasks(SegmenterCaptioner):
                                   "this dataset has no GT instance/class masks; choose another segmenter")
         c = self.config
         rng = np.random.default_rng([c.seed, frame.index])
+        # the captions draw from their own stream, so that a caption model leaves the masks as they were
+        caption_rng = np.random.default_rng([c.seed, frame.index, 1])
         names = [n for n in self.class_names.values() if n not in c.exclude_classes]
         masks, classes = [], []
         for instance_id in np.unique(frame.gt_instance_mask):
@@ -122,7 +124,7 @@ class DatasetMasks(SegmenterCaptioner):
             pieces = self._split(mask) if rng.random() < c.split_prob else [mask]
             for piece in pieces:
                 if piece.any():
-                    out.append(InstanceMask(piece, self._caption(str(class_name), frame.rgb[piece], rng)))
+                    out.append(InstanceMask(piece, self._caption(str(class_name), frame.rgb[piece], caption_rng)))
         return out
 
     def _caption(self, class_name: str, pixels: np.ndarray, rng: np.random.Generator) -> str:
