@@ -33,7 +33,7 @@ from omnimap_core.registry import AUTO, DISABLED, PluginRegistry
 
 from .edit import select_gaussians
 from .measure import measure_between, measure_object
-from .objects import MIN_SIMILARITY, MapObject, SavedMap, upright_box
+from .objects import MIN_SIMILARITY, MapObject, SavedMap, horizontal_basis, upright_box
 from .render import load_camera, write_png
 from .rundir import require_empty_output
 from .viewpoints import Viewpoint, orbit_poses, project, rank_viewpoints, visible_voxels, DEPTH_TOLERANCE_VOXELS, MIN_COVERAGE
@@ -193,14 +193,17 @@ def object_view(renderer: MapView, voxels: np.ndarray, view: Viewpoint, K: np.nd
 
 def candidate_views(saved: SavedMap, obj: MapObject, up: np.ndarray, K: np.ndarray, width: int, height: int) -> list[tuple[str, np.ndarray]]:
     """The run's cameras and orbit views framing the object's voxels (95 % of them, plus a voxel).
-    Orbit views outside the box of the map's voxels (a voxel inside it) are left out: behind a wall
-    the map never saw from the back, a render would look through holes in it."""
+    Orbit views beside the map's voxels (outside their horizontal extent, a voxel in) or below
+    them are left out: behind a wall the map never saw from the back, a render would look through
+    the holes in it. Above is free: cameras look down, and the map often ends below the ceiling."""
     center = obj.voxels.mean(axis=0)
     radius = float(np.percentile(np.linalg.norm(obj.voxels - center, axis=1), 95)) + saved.voxel_size
-    low = saved.instances.centers.min(axis=0) + saved.voxel_size
-    high = saved.instances.centers.max(axis=0) - saved.voxel_size
+    axes = np.vstack([horizontal_basis(up), up])  # rows: two horizontal axes, then up
+    extent = saved.instances.centers @ axes.T
+    low, high = extent.min(axis=0) + saved.voxel_size, extent.max(axis=0) - saved.voxel_size
+    high[2] = np.inf
     orbit = [(name, T) for name, T in orbit_poses(center, radius, up, K, width, height)
-             if np.all((T[:3, 3] >= low) & (T[:3, 3] <= high))]
+             if np.all((axes @ T[:3, 3] >= low) & (axes @ T[:3, 3] <= high))]
     frames = saved.camera_frames or {}
     return [(f"frame {name}", T) for name, T in frames.items()] + orbit
 
