@@ -84,10 +84,11 @@ def test_colour_names():
 def test_the_chosen_view_sees_each_object_unoccluded(foreground, room_source):
     """The view chosen for every foreground object of the room, checked with the GT depth at that
     view: >= 80 % of the object's voxels are in the image with nothing else in front of them (the
-    issue's target; measured 82-100 %, the least a lamp in a corner whose orbit views lie beyond the walls), and it sees (self-occlusion included) within 0.2 of the
-    best rendered candidate by the same GT test (measured: 0.15 at most, a chair, whose thin back
-    and legs the TSDF mesh renders thicker than they are). Bugs caught (checked): occlusion ignored (a cabinet's view
-    from behind the wall: 0 % unoccluded), the depth comparison reversed (0 %)."""
+    issue's target; measured 82-100 %, the least a lamp in a corner whose framing orbit views lie
+    beyond the walls), and it sees (self-occlusion included) within 0.2 of the best rendered
+    candidate by the same GT test (measured: 0.15 at most, a chair, whose thin back and legs the
+    TSDF mesh renders thicker than they are). Bugs caught (checked): occlusion ignored (a cabinet's
+    view from behind the wall: 0 % unoccluded), the depth comparison reversed (0 %)."""
     saved, objects = foreground
     K, width, height = load_camera(saved.directory / "cameras.json")
     view = MapView(saved, PluginRegistry())
