@@ -87,8 +87,8 @@ def test_the_chosen_view_sees_each_object_unoccluded(foreground, room_source):
     issue's target; measured 82-100 %, the least a lamp in a corner whose framing orbit views lie
     beyond the walls), and it sees (self-occlusion included) within 0.2 of the best rendered
     candidate by the same GT test (measured: 0.15 at most, a chair, whose thin back and legs the
-    TSDF mesh renders thicker than they are). Bugs caught (checked): occlusion ignored (a cabinet's
-    view from behind the wall: 0 % unoccluded), the depth comparison reversed (0 %)."""
+    TSDF mesh renders thicker than they are). Bugs caught (checked): occlusion ignored (a chair's
+    view then sees 0.66 where the best sees 0.87), the depth comparison reversed."""
     saved, objects = foreground
     K, width, height = load_camera(saved.directory / "cameras.json")
     view = MapView(saved, PluginRegistry())
