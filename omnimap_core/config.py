@@ -64,6 +64,14 @@ class FusionSettings(FusionConfig):
     #: 20 on Replica's 2000-frame sequences; 5 gives every object of the 100-frame synthetic turn
     #: several looks.
     instance_skip: int = 5
+    #: which frames are semantic (semantics/cadence.py): frames (every instance_skip-th, the
+    #: official cadence) | motion (a frame whose camera moved semantic_translation_m or turned
+    #: semantic_rotation_deg since the last semantic frame)
+    cadence: str = "frames"
+    #: the motion cadence's thresholds: about what instance_skip=5 gives on the synthetic room's
+    #: 100-frame turn (23 cm and 18 degrees per five frames)
+    semantic_translation_m: float = 0.2
+    semantic_rotation_deg: float = 15.0
     #: instances kept at export: at least this many observations (official 3) ...
     min_observations: int = 3
     #: ... and at least this many voxels (official 15)

@@ -46,6 +46,7 @@ from .registry import AUTO, STAGES, PluginRegistry
 from .runtime import release_freed_memory, retain_freed_memory
 from .semantics.export import exported_instances, write_instance_map
 from .semantics.fusion import InstanceFusion
+from .semantics.cadence import SemanticCadence
 from .semantics.masks import mask_filter_pixels, postprocess_masks
 from .state import StateError, find_state, from_json_array, json_array, read_component, read_state_meta, write_state
 from .timing import StageTimer
@@ -193,8 +194,8 @@ class Mapper:
                 raise ConfigError("encoder: the segmenter's captions need a text encoder; set encoder=sbert")
             if self.segmenter.needs_detections and self.detector is None:
                 raise ConfigError(f"detector: segmenter '{cfg.segmenter.name}' is prompted by boxes; choose a detector")
-            if cfg.fusion.instance_skip < 1:
-                raise ConfigError(f"fusion.instance_skip: must be >= 1, got {cfg.fusion.instance_skip}")
+            self.cadence = SemanticCadence(cfg.fusion.cadence, cfg.fusion.instance_skip, cfg.fusion.semantic_translation_m,
+                                           cfg.fusion.semantic_rotation_deg)
             mask_filter_pixels(cfg.fusion.mask_erosion_radius, cfg.fusion.min_mask_area, 1, 1)  # their range, before any frame
             self.segmenter.bind_dataset(self.class_names)
             self.fusion = InstanceFusion(cfg.fusion, self.encoder.dim)
@@ -249,7 +250,7 @@ class Mapper:
         frame.validate(source)
         timer, start = self.timer, time.perf_counter()
         self.consistent = False
-        semantic = self.fusion is not None and frame.index % self.cfg.fusion.instance_skip == 0
+        semantic = self.fusion is not None and self.cadence.due(frame.index, frame.T_world_cam)
         with timer.frame("volumetric"):
             update = self.volume.integrate(frame)
             if semantic or self.gaussians is not None:  # the frame's one back-projection, for the stages that use it
@@ -444,6 +445,8 @@ class Mapper:
             self.cameras = CameraTrack()
             for i, K, T, (w, h) in zip(frames, mapper["camera_K"], mapper["camera_T_world_cam"], mapper["camera_size"]):
                 self.cameras.add(int(i), K, T, int(w), int(h))
+            if self.fusion is not None:  # the motion cadence continues from the last semantic frame saved
+                self.cadence.replay(frames, mapper["camera_T_world_cam"])
             self.new_voxels_per_frame = [int(n) for n in mapper["new_voxels_per_frame"]]
             self.masks_per_semantic_frame = [int(n) for n in mapper["masks_per_semantic_frame"]]
             timer = from_json_array(mapper["timer"])

@@ -377,3 +377,62 @@ def test_a_partial_view_updates_the_codebook_by_its_visibility(registry):
     w = turned.score * min(turned.region_voxels / first[0].region_voxels, 1.0)  # instance 1 still holds its 40 columns
     expected = ((1.0 + ratio) * a + w * b) / (1.0 + ratio + w)
     np.testing.assert_allclose(fusion.codebook.embeddings[0].numpy(), expected, atol=1e-6)
+
+
+# --- which frames are semantic -------------------------------------------------------------------
+def poses_along(steps: int, step_m: float = 0.0, turn_deg: float = 0.0) -> list[np.ndarray]:
+    """Camera-to-world poses moving ``step_m`` along x and turning ``turn_deg`` about z per frame."""
+    poses = []
+    for k in range(steps):
+        a = np.radians(turn_deg * k)
+        T = np.eye(4)
+        T[:3, :3] = [[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]]
+        T[0, 3] = step_m * k
+        poses.append(T)
+    return poses
+
+
+def test_the_motion_cadence_takes_a_frame_per_distance_or_turn_and_replays_its_state():
+    """5 cm steps against a 20 cm threshold: every 4th frame; 6 degree turns against 15: every 3rd
+    (18 degrees); the frame cadence counts indices. After a replay of the first frames, the rest
+    are chosen as without it (a resumed map). Bug caught: the turn taken from the translation, the
+    threshold compared the wrong way, the replay not restoring the last semantic pose."""
+    from omnimap_core.semantics.cadence import SemanticCadence
+
+    walk = SemanticCadence("motion", 5, 0.2, 15.0)
+    assert [k for k, T in enumerate(poses_along(13, step_m=0.05)) if walk.due(k, T)] == [0, 4, 8, 12]
+    turn = SemanticCadence("motion", 5, 0.2, 15.0)
+    assert [k for k, T in enumerate(poses_along(10, turn_deg=6.0)) if turn.due(k, T)] == [0, 3, 6, 9]
+    frames = SemanticCadence("frames", 5, 0.2, 15.0)
+    assert [k for k, T in enumerate(poses_along(11)) if frames.due(k, T)] == [0, 5, 10]
+    poses = poses_along(20, step_m=0.03, turn_deg=2.0)
+    live = SemanticCadence("motion", 5, 0.2, 15.0)
+    chosen = [k for k, T in enumerate(poses) if live.due(k, T)]
+    resumed = SemanticCadence("motion", 5, 0.2, 15.0)
+    resumed.replay(range(9), poses[:9])
+    assert [k for k in range(9, 20) if resumed.due(k, poses[k])] == [k for k in chosen if k >= 9]
+    with pytest.raises(Exception, match="fusion.cadence: must be one of frames, motion"):
+        SemanticCadence("sometimes", 5, 0.2, 15.0)
+
+
+@pytest.mark.parametrize("cadence", ["motion", "frames"])
+def test_the_motion_cadence_fuses_as_many_views_of_a_sparser_sequence(registry, cadence):
+    """The same turn of the room sampled with 30 and 60 frames (12 and 6 degrees a frame): the
+    frame cadence fuses twice as many semantic frames of the denser one (6, 12); the motion cadence
+    one every 15 degrees or more, i.e. every 2nd frame (24 degrees: 15) and every 3rd (18 degrees:
+    20), a ratio the sampling bounds by (15 + 12) / (15 + 6). Bug caught: the motion cadence
+    counting frames, or its state reset every frame (every frame semantic)."""
+    from omnimap_core.mapper import Mapper
+    from omnimap_plugins.datasets.synthetic import SyntheticConfig, SyntheticSource
+
+    counts = []
+    for frames in (30, 60):
+        mapper = Mapper.from_overrides(["experiment=tiny", f"dataset.num_frames={frames}", "segmenter=dataset_masks", "encoder=sbert",
+                                        f"fusion.cadence={cadence}"], registry)
+        for frame in SyntheticSource(SyntheticConfig(width=160, height=120, focal=130.0, num_frames=frames, novel_views=0)):
+            mapper.integrate(frame)
+        counts.append(len(mapper.masks_per_semantic_frame))
+    if cadence == "motion":
+        assert counts == [15, 20], counts
+    else:
+        assert counts == [6, 12], counts
