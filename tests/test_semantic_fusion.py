@@ -436,3 +436,28 @@ def test_the_motion_cadence_fuses_as_many_views_of_a_sparser_sequence(registry, 
         assert counts == [15, 20], counts
     else:
         assert counts == [6, 12], counts
+
+
+def test_a_resumed_map_keeps_the_motion_cadence(registry, tmp_path):
+    """Saved after 7 of 40 frames (9 degrees a frame: every 2nd is semantic), loaded and continued:
+    the same semantic frames as one run.
+    Bug caught (checked): the cadence not rebuilt from the camera track on load (the first frame
+    after loading then counts as semantic)."""
+    from omnimap_core.mapper import Mapper
+    from omnimap_plugins.datasets.synthetic import SyntheticConfig, SyntheticSource
+
+    overrides = ["experiment=tiny", "dataset.num_frames=40", "segmenter=dataset_masks", "encoder=sbert", "fusion.cadence=motion",
+                 "eval.enabled=false"]
+    frames = list(SyntheticSource(SyntheticConfig(width=160, height=120, focal=130.0, num_frames=40, novel_views=0)))
+    whole = Mapper.from_overrides(overrides, registry)
+    for frame in frames:
+        whole.integrate(frame)
+    first = Mapper.from_overrides(overrides, registry)
+    for frame in frames[:7]:
+        first.integrate(frame)
+    first.save(tmp_path / "map")
+    resumed = Mapper.load(tmp_path / "map", registry)
+    for frame in frames[7:]:
+        resumed.integrate(frame)
+    assert resumed.masks_per_semantic_frame == whole.masks_per_semantic_frame
+    assert len(whole.masks_per_semantic_frame) == 20
