@@ -9,7 +9,7 @@ of the object unoccluded (:mod:`omnimap_apps.viewpoints`: the run's cameras and 
 map is rendered there (the Gaussian field, or the mesh's colours for a map without one) and the
 question answerer (the ``vqa`` stage) answers from that view and the map's measurements
 (:class:`MapFacts`). When it answers with a confidence below ``min_confidence``, the next-best
-distinct view is tried, up to ``max_views``; the most confident answer is kept.
+view is tried, up to ``max_views``; the most confident answer is kept.
 
 Writes ``out/view.png`` (the chosen view), ``out/view_depth.png`` (16-bit z-depth in mm, 0 where
 nothing was rendered) and ``out/answer.json``; returns what ``answer.json`` holds.
@@ -18,6 +18,7 @@ nothing was rendered) and ``out/answer.json``; returns what ``answer.json`` hold
 from __future__ import annotations
 
 import json
+from functools import cached_property
 from pathlib import Path
 
 import cv2
@@ -33,7 +34,7 @@ from omnimap_core.registry import AUTO, DISABLED, PluginRegistry
 
 from .edit import select_gaussians
 from .measure import measure_between, measure_object
-from .objects import MIN_SIMILARITY, MapObject, SavedMap, horizontal_basis, upright_box
+from .objects import MIN_SIMILARITY, MapObject, SavedMap, horizontal_basis, surface_distance, upright_box
 from .render import load_camera, write_png
 from .rundir import require_empty_output
 from .viewpoints import Viewpoint, orbit_poses, project, rank_viewpoints, visible_voxels, DEPTH_TOLERANCE_VOXELS, MIN_COVERAGE
@@ -75,11 +76,11 @@ class MapFacts(SceneFacts):
             self._found[text] = self.saved.find(text, self.min_similarity)
         return self._found[text]
 
-    @property
+    @cached_property
     def up(self) -> np.ndarray:
         return self.saved.up_axis(self._up_given)
 
-    @property
+    @cached_property
     def floor(self) -> float:
         return self.saved.floor_height(self.up)
 
@@ -111,14 +112,16 @@ class MapFacts(SceneFacts):
     def location(self, text: str) -> dict:
         obj, up, size = self.find(text), self.up, self.saved.voxel_size
         box = upright_box(obj.surface, up)
-        support, support_top, near, near_distance = None, -np.inf, None, np.inf
+        others = []
         for instance in self.saved.instances.instance_ids.tolist():
             if instance == obj.instance:
                 continue
             try:
-                other = self.saved.by_instance(instance)
+                others.append(self.saved.by_instance(instance))
             except OmniMapError:  # too few surface points to place
                 continue
+        support, support_top = None, -np.inf
+        for other in others:
             other_box = upright_box(other.surface, up)
             local = other_box.rotation[:, :2].T @ (box.center - other_box.center)
             above = np.all(np.abs(local) <= other_box.extents[:2] / 2 + size)
@@ -128,14 +131,11 @@ class MapFacts(SceneFacts):
             support_name = "floor"
         else:
             support_name = None if support is None else caption(support)
-        for instance in self.saved.instances.instance_ids.tolist():
-            if instance == obj.instance or (support is not None and instance == support.instance):
+        near, near_distance = None, np.inf
+        for other in others:
+            if other is support:
                 continue
-            try:
-                other = self.saved.by_instance(instance)
-            except OmniMapError:
-                continue
-            distance = measure_between(obj, other)["surface_distance_m"]
+            distance = surface_distance(obj, other)[0]
             if distance < near_distance:
                 near, near_distance = other, distance
         return {"centroid": obj.surface.mean(axis=0).tolist(), "on": support_name,
@@ -168,9 +168,7 @@ class MapView:
         camera = RenderCamera(torch.as_tensor(K, dtype=torch.float64), torch.as_tensor(T_world_cam, dtype=torch.float64), width, height)
         with torch.no_grad():
             view = self._rasterizer.render(self.splats, camera, torch.zeros(3))
-        alpha = view.alpha.numpy()
-        depth = np.where(alpha >= MIN_COVERAGE, view.depth.numpy() / np.maximum(alpha, 1e-12), 0.0).astype(np.float32)
-        return view.rgb.clamp(0, 1).numpy(), depth, alpha
+        return view.rgb.clamp(0, 1).numpy(), view.opaque_depth(MIN_COVERAGE).numpy(), view.alpha.numpy()
 
     def depth(self, K, T_world_cam, width, height) -> tuple[np.ndarray, np.ndarray]:
         _, depth, coverage = self.render(K, T_world_cam, width, height)

@@ -32,8 +32,6 @@ log = logging.getLogger(__name__)
 
 #: images written besides ``rgb``, each under ``out/<name>/``
 MODALITIES = ("depth", "normal", "instance")
-#: a pixel's depth is written only where at least this much opacity accumulated
-DEPTH_MIN_ALPHA = 0.5
 INTRINSIC_KEYS = ("width", "height", "fx", "fy", "cx", "cy")
 _K_ENTRIES = {"fx": (0, 0), "fy": (1, 1), "cx": (0, 2), "cy": (1, 2)}
 _MISSING_MAP_HINT = "run `omnimap run gaussians=incremental ...` first to write a Gaussian map"
@@ -224,8 +222,7 @@ def _encode(view: RenderOutput, modalities: list[str]) -> dict[str, np.ndarray]:
     rgb = (view.rgb.clamp(0.0, 1.0) * 255.0).round().to(torch.uint8).cpu().numpy()
     images = {"rgb": cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)}
     if "depth" in modalities:
-        alpha = view.alpha.clamp_min(1e-12)
-        mm = torch.where(view.alpha >= DEPTH_MIN_ALPHA, view.depth / alpha * 1000.0, torch.zeros_like(view.depth))
+        mm = view.opaque_depth() * 1000.0  # written only where the render is opaque (OPAQUE_ALPHA)
         images["depth"] = mm.round().clamp(0, 65535).cpu().numpy().astype(np.uint16)
     if "normal" in modalities:
         normals = view.normals

@@ -20,7 +20,7 @@ import itertools
 import time
 
 import numpy as np
-from results import commit, machine, write_section
+from results import commit, machine, run_pipeline, write_section
 from scipy.spatial import cKDTree
 
 from omnimap_core.config import register_configs
@@ -92,7 +92,7 @@ def main() -> None:
              "|---|---|---|---|---|---|---|---|---|"]
     for seed in args.seeds:
         with tempfile.TemporaryDirectory() as out:
-            run_pipeline_into(registry, [*BASE, f"dataset.seed={seed}", *args.extra], Path(out) / "map")
+            run_pipeline(registry, [*BASE, f"dataset.seed={seed}", *args.extra], Path(out) / "map")
             result = score(Path(out) / "map", Path(out), SyntheticSource(SyntheticConfig(seed=seed)), registry)
         rows = result["rows"]
         unoccluded = np.array([r["unoccluded"] for r in rows])
@@ -108,18 +108,6 @@ def main() -> None:
     print(body)
     if args.write:
         write_section("bench_ask", "Applications: ask", body + "\n")
-
-
-def run_pipeline_into(registry, overrides, out) -> None:
-    from hydra import compose, initialize_config_module
-    from hydra.core.global_hydra import GlobalHydra
-
-    from omnimap_apps.run import MappingPipeline
-
-    GlobalHydra.instance().clear()
-    with initialize_config_module(config_module="omnimap_configs", version_base="1.3"):
-        cfg = compose(config_name="config", overrides=[*overrides, "mapping.progress_bar=false"])
-    MappingPipeline(cfg, registry).run(out)
 
 
 if __name__ == "__main__":

@@ -25,8 +25,9 @@ def commit() -> str:
         return "unknown"
 
 
-def run_pipeline(registry, overrides: list[str]):
-    """Compose the real run config with ``overrides`` and map it into a temporary directory."""
+def run_pipeline(registry, overrides: list[str], out=None):
+    """Compose the real run config with ``overrides`` and map it into ``out`` (default: a temporary
+    directory, removed after the run)."""
     import tempfile
 
     from hydra import compose, initialize_config_module
@@ -37,6 +38,8 @@ def run_pipeline(registry, overrides: list[str]):
     GlobalHydra.instance().clear()
     with initialize_config_module(config_module="omnimap_configs", version_base="1.3"):
         cfg = compose(config_name="config", overrides=[*overrides, "mapping.progress_bar=false"])
+    if out is not None:
+        return MappingPipeline(cfg, registry).run(out)
     with tempfile.TemporaryDirectory() as out:
         return MappingPipeline(cfg, registry).run(out)
 

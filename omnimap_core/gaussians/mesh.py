@@ -8,10 +8,6 @@ import trimesh
 
 from ..interfaces import Frame, Gaussians, Rasterizer, RenderCamera, VolumetricBackend
 
-#: rendered pixels need this much accumulated opacity to count as surface
-MIN_ALPHA = 0.5
-
-
 def drop_depth_edges(depth: torch.Tensor, max_jump: float) -> torch.Tensor:
     """Zero the pixels of a depth image [H, W] (0 = none) next to a depth discontinuity: a
     4-neighbour without depth, or one whose depth differs by more than ``max_jump`` x the pixel's
@@ -32,8 +28,7 @@ def rendered_depth_mesh(rasterizer: Rasterizer, gaussians: Gaussians, cameras: l
     TSDF, e.g. at 1 cm) and extract its mesh."""
     for index, camera in enumerate(cameras):
         out = rasterizer.render(gaussians, camera, background)
-        alpha = out.alpha.cpu()
-        depth = torch.where(alpha >= MIN_ALPHA, out.depth.cpu() / alpha.clamp_min(1e-6), torch.zeros_like(alpha))
+        depth = out.opaque_depth().cpu()
         if max_depth_jump is not None:
             depth = drop_depth_edges(depth, max_depth_jump)
         backend.integrate(Frame(

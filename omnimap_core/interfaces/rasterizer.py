@@ -75,6 +75,10 @@ class RenderCamera:
                    int(width), int(height))
 
 
+#: the accumulated opacity from which a pixel's rendered depth counts as a surface
+OPAQUE_ALPHA = 0.5
+
+
 @dataclass
 class RenderOutput:
     """Per-pixel results of one render.
@@ -96,6 +100,10 @@ class RenderOutput:
     normals: torch.Tensor
     instance: torch.Tensor
     radii: torch.Tensor
+
+    def opaque_depth(self, min_alpha: float = OPAQUE_ALPHA) -> torch.Tensor:
+        """float32 [H, W] Σ w z / α, the expected depth of the opaque part, where α >= ``min_alpha``; 0 elsewhere."""
+        return torch.where(self.alpha >= min_alpha, self.depth / self.alpha.clamp_min(1e-6), torch.zeros_like(self.depth))
 
 
 class Rasterizer(ABC):

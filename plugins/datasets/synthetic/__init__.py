@@ -177,12 +177,7 @@ class SyntheticSource(DatasetSource):
         that instance (hidden only by the object itself: not occluded by anything else)."""
         c = self.config
         view = self.renderer.render(self.K, T_world_cam, c.width, c.height)
-        cam = (points - T_world_cam[:3, 3]) @ T_world_cam[:3, :3]
-        z = cam[:, 2]
-        safe_z = np.where(z > 1e-6, z, 1.0)
-        u = np.rint(self.K[0, 0] * cam[:, 0] / safe_z + self.K[0, 2]).astype(np.int64)
-        v = np.rint(self.K[1, 1] * cam[:, 1] / safe_z + self.K[1, 2]).astype(np.int64)
-        inside = (z > 1e-6) & (u >= 0) & (u < c.width) & (v >= 0) & (v < c.height)
+        u, v, z, inside = self._pixels(points, T_world_cam)
         result = np.zeros(len(points), bool)
         u, v = u[inside], v[inside]
         result[inside] = z[inside] <= view["depth"][v, u] + tolerance
@@ -210,17 +205,22 @@ class SyntheticSource(DatasetSource):
         observed[v, u] = seen
         return observed
 
-    def _visible_from(self, points: np.ndarray, normals: np.ndarray, T_world_cam: np.ndarray, depth: np.ndarray) -> np.ndarray:
-        """Points in the view of ``T_world_cam`` (rendered z-depth ``depth``), facing it, and not
-        occluded (within 3 cm of the rendered depth)."""
+    def _pixels(self, points: np.ndarray, T_world_cam: np.ndarray):
+        """(u, v, z, inside): the nearest pixel of each point (integer pixel centres), its depth, and
+        whether it lies in front of the camera and inside the image."""
         c = self.config
         cam = (points - T_world_cam[:3, 3]) @ T_world_cam[:3, :3]
         z = cam[:, 2]
         safe_z = np.where(z > 1e-6, z, 1.0)
         u = np.floor(self.K[0, 0] * cam[:, 0] / safe_z + self.K[0, 2] + 0.5).astype(np.int64)
         v = np.floor(self.K[1, 1] * cam[:, 1] / safe_z + self.K[1, 2] + 0.5).astype(np.int64)
-        facing = np.einsum("ij,ij->i", normals, T_world_cam[:3, 3] - points) > 0  # back faces of thin slabs
-        inside = facing & (z > 1e-6) & (u >= 0) & (u < c.width) & (v >= 0) & (v < c.height)
+        return u, v, z, (z > 1e-6) & (u >= 0) & (u < c.width) & (v >= 0) & (v < c.height)
+
+    def _visible_from(self, points: np.ndarray, normals: np.ndarray, T_world_cam: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        """Points in the view of ``T_world_cam`` (rendered z-depth ``depth``), facing it, and not
+        occluded (within 3 cm of the rendered depth)."""
+        u, v, z, inside = self._pixels(points, T_world_cam)
+        inside &= np.einsum("ij,ij->i", normals, T_world_cam[:3, 3] - points) > 0  # back faces of thin slabs
         seen = np.zeros(len(points), bool)
         d = depth[v[inside], u[inside]]
         seen[inside] = (d > 0) & (np.abs(d - z[inside]) < 0.03)
