@@ -224,7 +224,7 @@ def ask(directory, question: str, out, object_text: str | None = None, vqa: str 
         object_text = answerer.object_of(question) if answerer is not None else None
         if not object_text:
             raise OmniMapError(f"ask: give object=\"...\" (vqa '{vqa}' does not find the object in the question)")
-    K, width, height = load_camera(saved.directory / "cameras.json")
+    K, width, height = load_camera(saved.directory)
     renderer = MapView(saved, registry, rasterizer)
     facts = MapFacts(saved, up, min_similarity, renderer.splats)
     obj = saved.find(object_text, min_similarity, surface=False)

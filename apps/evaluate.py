@@ -9,7 +9,7 @@ metric is recomputed from the map's files (docs/EVALUATION.md gives the protocol
   ``eval.f_score_threshold`` may be a list here, the first threshold giving the main entry and
   all of them ``at_thresholds``;
 * ``semantics`` (the instance map): mIoU, fIoU, mAcc, fAcc over the foreground classes;
-* ``rendering`` (``gaussians.ply`` rendered from the poses in ``cameras.json``): PSNR, SSIM,
+* ``rendering`` (``gaussians.ply`` rendered from the poses in ``trajectory.json``): PSNR, SSIM,
   LPIPS and depth L1 on the training views (every ``TRAIN_VIEW_STRIDE``-th mapped frame), raw and
   through the camera model saved in ``state/camera.npz``, on the dataset's novel views and on
   the frames withheld from mapping (with ``mesh_tsdf.ply`` rendered at their poses as the anchor);
@@ -47,6 +47,7 @@ from omnimap_core.metrics import evaluate_mesh
 from omnimap_core.registry import AUTO, PluginRegistry
 from omnimap_core.semantics.evaluation import semantic_metrics
 from omnimap_core.state import StateError, find_state, read_component
+from omnimap_core.trajectory import TRAJECTORY_FILE, read_trajectory
 
 from .mesh_render import MeshRenderer
 from .query import build_encoder, load_instance_map
@@ -185,10 +186,9 @@ def evaluate_rendering(directory: Path, splats: Gaussians, dataset: DatasetSourc
     """``render_quality`` of the saved field on the training views (raw and through the saved
     camera model), the novel views and the held-out frames (with the TSDF mesh rendered at the
     held-out poses as the anchor), plus LPIPS where given."""
-    cameras_path = directory / "cameras.json"
-    if not cameras_path.is_file():
-        raise OmniMapError(f"eval: {cameras_path} is missing (a Gaussian map needs the poses it was built from)")
-    cameras = read_json(cameras_path)
+    trajectory = read_trajectory(directory)
+    if trajectory is None:
+        raise OmniMapError(f"eval: {directory / TRAJECTORY_FILE} is missing (a Gaussian map needs the poses it was built from)")
     holdout_every = int(OmegaConf.select(cfg, "mapping.holdout_every", default=0) or 0)
     name, rasterizer = registry.build_default("rasterizer", str(cfg.eval.rasterizer))
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")  # as `omnimap render`
@@ -196,7 +196,7 @@ def evaluate_rendering(directory: Path, splats: Gaussians, dataset: DatasetSourc
     background = torch.zeros(3, device=device)  # the mapping renders over black too
     sensor, sensor_reason = saved_camera_model(directory, cfg, registry)
     novel = [novel_reference(f"novel_{i}", v) for i, v in enumerate(gt.novel_views)] if gt else []
-    train, heldout = stream_views(dataset, cameras, holdout_every)
+    train, heldout = stream_views(dataset, trajectory, holdout_every)
     result = {}
     for split, views, through in (("train", train, None), ("train_camera_model", train, sensor),
                                   ("novel", novel, None), ("heldout", heldout, None)):

@@ -21,6 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from omnimap_core.interfaces.errors import OmniMapError
+from omnimap_core.trajectory import TRAJECTORY_FILE
 
 from .objects import UP_FACING_COS, MapObject, SavedMap, horizontal_basis, upright_box
 
@@ -82,7 +83,7 @@ def grasp(directory, object_text: str, place_on: str | None = None, approach: st
     else:
         poses = saved.camera_poses
         if poses is None:
-            raise OmniMapError(f"{saved.directory / 'cameras.json'} is missing: a side grasp comes from a mapped camera's side")
+            raise OmniMapError(f"{saved.directory / TRAJECTORY_FILE} is missing: a side grasp comes from a mapped camera's side")
         result = side_grasp(obj, axis, poses[:, :3, 3])
     if max_width is not None and result["width_m"] > max_width:
         raise OmniMapError(f"grasp: instance {obj.instance} is {result['width_m']:.3f} m across the gripper's closing axis, "

@@ -7,14 +7,13 @@ zero crossing, or the rendered-depth mesh of a Gaussian run) whose nearest label
 its voxels, no farther than ``LABEL_RADIUS_VOXELS``. Surface points are where the sensor saw the object, to
 the mesh's accuracy, not the voxel lattice's: sizes and distances are taken from them.
 
-The gravity axis comes from the map's cameras (``cameras.json``): a camera is rarely rolled, so
+The gravity axis comes from the map's cameras (``trajectory.json``): a camera is rarely rolled, so
 the mean of the cameras' up directions (OpenCV: -y) is close to "up"; the floor is then the lowest
 height at which many upward-facing surface points lie. ``up=`` overrides the detection.
 """
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -27,6 +26,7 @@ from scipy.spatial import cKDTree
 
 from omnimap_core.interfaces.errors import OmniMapError
 from omnimap_core.registry import PluginRegistry
+from omnimap_core.trajectory import TRAJECTORY_FILE, read_trajectory
 
 from .query import InstanceMap, build_encoder, cosine_similarity, load_instance_map
 
@@ -115,18 +115,9 @@ class SavedMap:
     @cached_property
     def camera_frames(self) -> dict[str, np.ndarray] | None:
         """Frame index (as written) -> float64 [4, 4] camera-to-world pose of every mapped frame
-        (``cameras.json``), or None without that file."""
-        path = self.directory / "cameras.json"
-        if not path.is_file():
-            return None
-        try:
-            frames = json.loads(path.read_text())["frames"]
-            poses = np.array(list(frames.values()), np.float64)
-        except (ValueError, KeyError, TypeError, AttributeError) as exc:
-            raise OmniMapError(f"{path}: not an `omnimap run` cameras.json ({type(exc).__name__}: {exc})") from None
-        if poses.ndim != 3 or poses.shape[1:] != (4, 4) or not np.isfinite(poses).all():
-            raise OmniMapError(f"{path}: frames must be finite 4x4 poses, got shape {poses.shape}")
-        return dict(zip(frames, poses))
+        (``trajectory.json``), or None without that file."""
+        trajectory = read_trajectory(self.directory)
+        return None if trajectory is None else trajectory.frames
 
     @cached_property
     def camera_poses(self) -> np.ndarray | None:
@@ -185,7 +176,7 @@ class SavedMap:
             return up / np.linalg.norm(up)
         poses = self.camera_poses
         if poses is None:
-            raise OmniMapError(f"{self.directory / 'cameras.json'} is missing: give the gravity axis, e.g. up=[0,0,1]")
+            raise OmniMapError(f"{self.directory / TRAJECTORY_FILE} is missing: give the gravity axis, e.g. up=[0,0,1]")
         up = -poses[:, :3, 1].mean(axis=0)
         if np.linalg.norm(up) < 0.5:
             raise OmniMapError("the cameras' up directions disagree (rolled or upside-down cameras): give up=[x,y,z]")

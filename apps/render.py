@@ -1,4 +1,4 @@
-"""``omnimap render``: render a saved Gaussian map (``gaussians.ply`` + ``cameras.json``) from poses.
+"""``omnimap render``: render a saved Gaussian map (``gaussians.ply`` + ``trajectory.json``) from poses.
 
 Poses come in the layouts the dataset sources read (:func:`read_poses`); every view is written
 as PNGs under ``out/<modality>/<name>.png`` and, on request, as ``out/video.mp4``.
@@ -21,8 +21,9 @@ from omnimap_core.gaussians.ply import read_gaussians_ply
 from omnimap_core.geometry import resize_intrinsics
 from omnimap_core.interfaces.errors import ConfigError, DatasetError, OmniMapError
 from omnimap_core.interfaces.rasterizer import Gaussians, RenderCamera, RenderOutput
-from omnimap_core.io import atomic_write, read_json
+from omnimap_core.io import atomic_write
 from omnimap_core.registry import AUTO, PluginRegistry
+from omnimap_core.trajectory import TRAJECTORY_FILE, read_trajectory
 
 from omnimap_plugins.datasets.posefiles import check_pose, read_matrix, read_pose_lines, read_text, read_timestamped, tum_pose  # the dataset sources' own parsers
 
@@ -102,23 +103,16 @@ def _read_tum(path: Path, rows: list[tuple[int, list[str]]]) -> list[tuple[str, 
     return poses
 
 
-def load_camera(cameras_path: Path, overrides: dict | None = None) -> tuple[np.ndarray, int, int]:
-    """(K, width, height) from ``cameras.json``, with ``overrides`` (keys of INTRINSIC_KEYS) applied.
+def load_camera(map_dir: Path, overrides: dict | None = None) -> tuple[np.ndarray, int, int]:
+    """(K, width, height) from the map's ``trajectory.json``, with ``overrides`` (keys of INTRINSIC_KEYS) applied.
 
     A new width/height without fx.. scales K to the new size; fx, fy, cx, cy given explicitly
     replace the (scaled) entries.
     """
-    if not cameras_path.is_file():
-        raise DatasetError(f"{cameras_path} is missing ({_MISSING_MAP_HINT})")
-    try:
-        data = read_json(cameras_path)
-        K = np.array(data["K"], dtype=np.float64)
-        width, height = int(data["width"]), int(data["height"])
-    except (ValueError, KeyError, TypeError) as exc:
-        raise DatasetError(f"{cameras_path}: not an `omnimap run` cameras.json (need width, height, K): {exc!r}") from exc
-    if K.shape != (3, 3) or not np.isfinite(K).all() or width < 1 or height < 1:
-        raise DatasetError(f"{cameras_path}: need a finite 3x3 K and a positive width/height, got K {K.tolist()}, "
-                           f"{width}x{height}")
+    trajectory = read_trajectory(map_dir)
+    if trajectory is None:
+        raise DatasetError(f"{Path(map_dir) / TRAJECTORY_FILE} is missing ({_MISSING_MAP_HINT})")
+    K, width, height = trajectory.K.copy(), trajectory.width, trajectory.height
     given = {k: v for k, v in (overrides or {}).items() if v is not None}
     unknown = set(given) - set(INTRINSIC_KEYS)
     if unknown:
@@ -166,7 +160,7 @@ def render_views(map_dir: str | Path, poses: list[tuple[str, np.ndarray]], out_d
     ply_path = map_dir / "gaussians.ply"
     if not ply_path.is_file():
         raise DatasetError(f"{ply_path} is missing ({_MISSING_MAP_HINT})")
-    K, width, height = load_camera(map_dir / "cameras.json", intrinsics)
+    K, width, height = load_camera(map_dir, intrinsics)
     gaussians = read_gaussians_ply(ply_path)
     ids = gaussians.instance_ids
     if "instance" in modalities and len(ids) and (int(ids.min()) < 0 or int(ids.max()) > 65535):

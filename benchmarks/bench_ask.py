@@ -39,7 +39,7 @@ def score(directory, work, source, registry) -> dict:
 
     truth = source.ground_truth()
     saved = SavedMap(directory, registry)
-    K, width, height = load_camera(saved.directory / "cameras.json")
+    K, width, height = load_camera(saved.directory)
     view = MapView(saved, registry)
     facts = MapFacts(saved, splats=view.splats)
     up, tolerance = saved.up_axis(), 2 * saved.voxel_size

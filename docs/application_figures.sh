@@ -22,7 +22,7 @@ from omnimap_core.gaussians.ply import read_gaussians_ply
 from omnimap_core.interfaces import RenderCamera
 from omnimap_core.registry import PluginRegistry
 work = Path(sys.argv[1])
-cams = json.loads((work / "edited2" / "cameras.json").read_text())
+cams = json.loads((work / "edited2" / "trajectory.json").read_text())
 edits = json.loads((work / "edited2" / "edit.json").read_text())["edits"]
 wanted = [e["instance"] for e in edits] + [e["new_instance"] for e in edits if "new_instance" in e]
 splats = read_gaussians_ply(work / "edited2" / "gaussians.ply")

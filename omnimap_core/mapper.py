@@ -7,7 +7,7 @@
         mapper.integrate(frame)
     mapper.finish()                        # the Gaussian field's final refinement
     mapper.save("maps/today")              # the whole state: maps/today/state/
-    mapper.write_products("maps/today")    # mesh.ply, gaussians.ply, instances.*, cameras.json ...
+    mapper.write_products("maps/today")    # mesh.ply, gaussians.ply, instances.*, trajectory.json ...
     later = Mapper.load("maps/today")      # ... and integrate more frames, or render / query
 
 One object owns each piece of state: the volumetric backend (TSDF), the instance fusion (voxel
@@ -50,7 +50,7 @@ from .semantics.cadence import SemanticCadence
 from .semantics.masks import mask_filter_pixels, postprocess_masks
 from .state import StateError, find_state, from_json_array, json_array, read_component, read_state_meta, write_state
 from .timing import StageTimer
-from .trajectory import CameraTrack
+from .trajectory import TRAJECTORY_FILE, CameraTrack, legacy_trajectory_path, write_trajectory
 
 log = logging.getLogger(__name__)
 
@@ -86,17 +86,6 @@ def write_mesh(path: Path, mesh) -> None:
         mesh = trimesh.Trimesh(vertices=np.zeros((0, 3)), faces=np.zeros((0, 3), dtype=np.int64))
     atomic_write(path, lambda tmp: mesh.export(tmp, file_type="ply"))
     log.info("mesh: %d vertices, %d triangles -> %s", len(mesh.vertices), len(mesh.faces), path)
-
-
-def write_cameras(path: Path, cameras: CameraTrack, keyframes: list[int]) -> None:
-    arrays = cameras.arrays()
-    order = np.argsort(arrays["indices"], kind="stable")
-    first = order[0]
-    write_json(path, {
-        "width": int(arrays["size"][first, 0]), "height": int(arrays["size"][first, 1]), "K": arrays["K"][first].tolist(),
-        "frames": {str(arrays["indices"][i]): arrays["T_world_cam"][i].tolist() for i in order},
-        "keyframes": list(keyframes),
-    })
 
 
 def _flat(cfg: DictConfig) -> dict:
@@ -317,7 +306,11 @@ class Mapper:
             write_instance_map(directory, self.fusion, self.volume.voxel_size, keep)
             log.info("instances: %d fused, %d exported", len(self.fusion.codebook), len(keep))
         if self.cameras:
-            write_cameras(directory / "cameras.json", self.cameras, [] if self.gaussians is None else self.gaussians.keyframe_indices())
+            write_trajectory(directory / TRAJECTORY_FILE, self.cameras,
+                             [] if self.gaussians is None else self.gaussians.keyframe_indices())
+            legacy = legacy_trajectory_path(directory)
+            if legacy is not None:  # a map from before the rename, written again: one trajectory, under the new name
+                legacy.unlink()
         if self.gaussians is None:
             return None
         splats = self._labelled_gaussians(keep)

@@ -1,4 +1,5 @@
-"""The cameras of every mapped frame, in a few growing arrays.
+"""The cameras of every mapped frame: in a few growing arrays while mapping, and in the run
+directory's ``trajectory.json``.
 
 A long run maps many thousands of frames. Keeping each frame's camera as its own small objects
 (tensors, a pose array, a dict key) leaves long-lived allocations scattered through memory that
@@ -10,11 +11,16 @@ when one is asked for.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from .interfaces import RenderCamera
+from .interfaces.errors import OmniMapError
+from .io import read_json, write_json
 
 
 class CameraTrack(Mapping):
@@ -72,3 +78,76 @@ class CameraTrack(Mapping):
         n = self._count
         return {"indices": self._indices[:n].copy(), "K": self._K[:n].copy(), "T_world_cam": self._T[:n].copy(),
                 "size": self._sizes[:n].copy()}
+
+
+#: the run directory's record of every mapped frame's camera (part of ``omnimap run``'s output contract)
+TRAJECTORY_FILE = "trajectory.json"
+#: its name in maps written before 2026-12-17: renamed because Inria 3DGS viewers (SuperSplat, the
+#: SIBR viewer) read a ``cameras.json`` of another layout; :func:`read_trajectory` still reads it
+LEGACY_TRAJECTORY_FILE = "cameras.json"
+
+
+@dataclass
+class Trajectory:
+    """What :data:`TRAJECTORY_FILE` holds: the first frame's image size and intrinsics, every
+    mapped frame's camera-to-world pose by frame index (as written, a string) and the keyframes."""
+
+    path: Path
+    width: int
+    height: int
+    K: np.ndarray
+    frames: dict[str, np.ndarray]
+    keyframes: list[int]
+
+
+def write_trajectory(path: Path, cameras: CameraTrack, keyframes: list[int]) -> None:
+    arrays = cameras.arrays()
+    order = np.argsort(arrays["indices"], kind="stable")
+    first = order[0]
+    write_json(path, {
+        "width": int(arrays["size"][first, 0]), "height": int(arrays["size"][first, 1]), "K": arrays["K"][first].tolist(),
+        "frames": {str(arrays["indices"][i]): arrays["T_world_cam"][i].tolist() for i in order},
+        "keyframes": list(keyframes),
+    })
+
+
+def legacy_trajectory_path(directory: Path) -> Path | None:
+    """:data:`LEGACY_TRAJECTORY_FILE` of a map written before the rename, where it is in omnimap's
+    layout (an object; an Inria ``cameras.json`` is a list)."""
+    legacy = Path(directory) / LEGACY_TRAJECTORY_FILE
+    if not legacy.is_file():
+        return None
+    try:
+        is_omnimap_layout = isinstance(json.loads(legacy.read_text()), dict)
+    except (OSError, UnicodeDecodeError, ValueError):
+        is_omnimap_layout = True  # unreadable: read_trajectory names the problem
+    return legacy if is_omnimap_layout else None
+
+
+def trajectory_path(directory: Path) -> Path | None:
+    """The map directory's trajectory file: :data:`TRAJECTORY_FILE`, else the legacy one."""
+    path = Path(directory) / TRAJECTORY_FILE
+    return path if path.is_file() else legacy_trajectory_path(directory)
+
+
+def read_trajectory(directory: Path) -> Trajectory | None:
+    """The map directory's :class:`Trajectory`; None where it has none; OmniMapError naming the
+    file and the field where the file is not one."""
+    path = trajectory_path(directory)
+    if path is None:
+        return None
+    data = read_json(path)
+    try:
+        K = np.array(data["K"], dtype=np.float64)
+        width, height = int(data["width"]), int(data["height"])
+        frames = {str(k): np.array(v, dtype=np.float64) for k, v in data["frames"].items()}
+        keyframes = [int(k) for k in data.get("keyframes", [])]
+    except (ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise OmniMapError(f"{path}: not an omnimap trajectory (need width, height, K, frames): "
+                           f"{type(exc).__name__}: {exc}") from None
+    if K.shape != (3, 3) or not np.isfinite(K).all() or width < 1 or height < 1:
+        raise OmniMapError(f"{path}: need a finite 3x3 K and a positive width/height, got K {K.tolist()}, {width}x{height}")
+    bad = next((k for k, T in frames.items() if T.shape != (4, 4) or not np.isfinite(T).all()), None)
+    if bad is not None:
+        raise OmniMapError(f"{path}: frames[{bad!r}] must be a finite 4x4 pose, got {frames[bad].tolist()}")
+    return Trajectory(path, width, height, K, frames, keyframes)

@@ -90,7 +90,7 @@ def test_the_chosen_view_sees_each_object_unoccluded(foreground, room_source):
     TSDF mesh renders thicker than they are). Bugs caught (checked): occlusion ignored (a chair's
     view then sees 0.66 where the best sees 0.87), the depth comparison reversed."""
     saved, objects = foreground
-    K, width, height = load_camera(saved.directory / "cameras.json")
+    K, width, height = load_camera(saved.directory)
     view = MapView(saved, PluginRegistry())
     tolerance = 2 * saved.voxel_size
     up = saved.up_axis()
@@ -197,7 +197,7 @@ def test_ask_writes_the_rendered_view_and_answer(gaussian_map, registry, tmp_pat
     assert result["object"]["captions"] and "cabinet" in result["object"]["captions"]
     assert result["answer"] == f"The cabinet is {result['evidence']['colour']}."
     assert result["visible_fraction"] >= 0.8
-    K, width, height = load_camera(gaussian_map / "cameras.json")
+    K, width, height = load_camera(gaussian_map)
     _, rasterizer = registry.build_default("rasterizer", "cpu_kernel")
     from omnimap_core.gaussians.ply import read_gaussians_ply
 

@@ -15,7 +15,7 @@ from omnimap_core.interfaces import RenderCamera
 
 def render(registry, map_dir, index: int):
     """The map's field rendered at mapped frame ``index`` (rgb [H, W, 3], and each pixel's instance)."""
-    cameras = json.loads((map_dir / "cameras.json").read_text())
+    cameras = json.loads((map_dir / "trajectory.json").read_text())
     camera = RenderCamera.from_numpy(np.array(cameras["K"]), np.array(cameras["frames"][str(index)]), cameras["width"], cameras["height"])
     _, rasterizer = registry.build_default("rasterizer", "cpu_kernel")
     with torch.no_grad():
@@ -25,7 +25,7 @@ def render(registry, map_dir, index: int):
 
 def best_view(registry, map_dir, instance: int) -> int:
     """The mapped frame in which the instance covers the most pixels."""
-    frames = json.loads((map_dir / "cameras.json").read_text())["frames"]
+    frames = json.loads((map_dir / "trajectory.json").read_text())["frames"]
     return max((int(i) for i in frames), key=lambda i: int((render(registry, map_dir, i)[1] == instance).sum()))
 
 
@@ -86,14 +86,14 @@ def test_remove_shows_what_was_behind_the_object(gaussian_map, registry, tmp_pat
     result = run_edit(omnimap_command, f"map={gaussian_map}", "object=ball", "op=remove", "distance=0.3", f"out={tmp_path / 'gone'}")
     source = SyntheticSource(SyntheticConfig(width=160, height=120, focal=130.0, num_frames=30, novel_views=2))
     gt = {obj.instance: g for obj, g, _ in match_ground_truth(SavedMap(gaussian_map), source.ground_truth())}[result["instance"]]
-    frames = json.loads((gaussian_map / "cameras.json").read_text())["frames"]
+    frames = json.loads((gaussian_map / "trajectory.json").read_text())["frames"]
     index = max(frames, key=lambda i: int((source.renderer.render(source.K, np.array(frames[i]), 160, 120)["instance"] == gt).sum()))
     T = np.array(frames[index])
     hidden = source.renderer.render(source.K, T, 160, 120)["instance"] == gt
     behind = SceneRenderer([o for o in source.renderer.objects if o.instance_id != gt]).render(source.K, T, 160, 120)
     seen_behind = hidden & source._observed_pixels(behind["depth"], T, source._delivered_depths())
     assert seen_behind.sum() > 100
-    cameras = json.loads((gaussian_map / "cameras.json").read_text())
+    cameras = json.loads((gaussian_map / "trajectory.json").read_text())
     _, rasterizer = registry.build_default("rasterizer", "cpu_kernel")
     with torch.no_grad():
         after = rasterizer.render(read_gaussians_ply(tmp_path / "gone" / "gaussians.ply"),

@@ -45,7 +45,7 @@ def test_eval_errors(tmp_path):
 @pytest.mark.slow
 def test_eval_rerenders_a_gaussian_map_as_the_run_evaluated_it(compose_config, registry, tmp_path):
     """Independent code paths: the run scores its in-memory field on the frames as they stream by;
-    eval re-reads gaussians.ply, cameras.json and the dataset, and must agree."""
+    eval re-reads gaussians.ply, trajectory.json and the dataset, and must agree."""
     cfg = compose_config(["experiment=tiny", "gaussians=incremental", "gaussians.rasterizer=torch", "gaussians.warmup_iters=5", "gaussians.post_iters=0",
                           "gaussians.window_size=1", "dataset.max_frames=6", "mapping.render_mesh_voxel_size=0.03"])
     run = MappingPipeline(cfg, registry).run(tmp_path)

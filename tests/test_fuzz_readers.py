@@ -96,11 +96,11 @@ def test_pose_file_reader(tmp_path, layout):
     assert outcomes["ok"] > 0 and outcomes["refused"] > 0
 
 
-def test_cameras_json_reader(tmp_path):
-    path = tmp_path / "cameras.json"
+def test_trajectory_reader(tmp_path):
+    path = tmp_path / "trajectory.json"
     path.write_text(json.dumps({"width": 64, "height": 48, "K": [[50.0, 0, 31.5], [0, 50.0, 23.5], [0, 0, 1]],
                                 "frames": {"0": np.eye(4).tolist()}, "keyframes": [0]}))
-    fuzz(path, lambda: load_camera(path), seed=4)
+    fuzz(path, lambda: load_camera(tmp_path), seed=4)
 
 
 @pytest.fixture

@@ -92,7 +92,7 @@ def test_withheld_frames_are_never_mapped_and_are_scored_against_the_tsdf_colour
     step, no TSDF integration; they are scored with the field and with the TSDF mesh's colours,
     which the field beats. The bug it catches: held-out frames leaking into the map."""
     result, out = runs["mapped"]
-    cameras = json.loads((out / "cameras.json").read_text())
+    cameras = json.loads((out / "trajectory.json").read_text())
     rendering = result.metrics["rendering"]
     assert sorted(rendering["heldout"]["per_view"]) == sorted(f"frame_{i}" for i in (4, 9, 14, 19))
     assert not {"4", "9", "14", "19"} & set(cameras["frames"]) and len(cameras["frames"]) == 16

@@ -63,7 +63,7 @@ def test_a_side_grasp_comes_horizontally_from_a_seen_side(room_map, omnimap_comm
     grasp = json.loads(out)["grasp"]
     approach, position = np.array(grasp["approach"]), np.array(grasp["position"])
     assert abs(approach[2]) < 1e-9 and np.linalg.norm(approach) == pytest.approx(1.0)
-    poses = json.loads((room_map / "cameras.json").read_text())["frames"]
+    poses = json.loads((room_map / "trajectory.json").read_text())["frames"]
     nearest = min((np.array(T)[:3, 3] for T in poses.values()), key=lambda c: np.linalg.norm(c - position))
     assert np.dot(position - nearest, approach) > 0  # from the camera's side towards the object
 

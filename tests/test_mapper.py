@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -24,6 +25,7 @@ from omegaconf import OmegaConf
 from omnimap_core.mapper import Mapper
 from omnimap_apps.run import MappingPipeline
 from omnimap_core.state import PREVIOUS_DIR, STATE_DIR, StateError, find_state
+from omnimap_core.trajectory import LEGACY_TRAJECTORY_FILE, TRAJECTORY_FILE, read_trajectory
 
 from .test_cli import omnimap
 
@@ -51,7 +53,7 @@ def assert_same_map(a, b) -> None:
         assert sorted(arrays_a[component]) == sorted(arrays_b[component]), component
         for name in arrays_a[component]:
             np.testing.assert_array_equal(arrays_a[component][name], arrays_b[component][name], err_msg=f"{component}.{name}")
-    for product in ("gaussians.ply", "instances.npz", "codebook.npz", "cameras.json", "camera_model.json"):
+    for product in ("gaussians.ply", "instances.npz", "codebook.npz", "trajectory.json", "camera_model.json"):
         assert (a / product).read_bytes() == (b / product).read_bytes(), product
     for mesh in ("mesh.ply", "mesh_tsdf.ply"):  # Open3D orders a mesh's vertices by its hashmap's buffers: compare geometry
         assert canonical_mesh(a / mesh) == canonical_mesh(b / mesh), mesh
@@ -329,3 +331,29 @@ def test_a_frame_is_back_projected_once_and_its_keys_reach_the_fusion_and_the_ke
     for frame in frames[:3]:
         mapper.integrate(frame)
     assert len(calls) == 3 and len(mapper.fusion.codebook) > 0 and len(mapper.gaussians.keyframe_indices()) >= 1
+
+
+def test_a_map_written_before_the_trajectory_rename_is_read_and_migrated(uninterrupted, registry, tmp_path):
+    """Bug caught: maps written before ``cameras.json`` became ``trajectory.json`` no longer open
+    (render, measure, eval need their poses); an Inria ``cameras.json`` (a list, as
+    ``omnimap export format=inria`` writes) taken for the map's own; writing an old map's
+    products again leaving two trajectory files that disagree."""
+    _, reference = uninterrupted
+    old = tmp_path / "old"
+    shutil.copytree(reference, old)
+    (old / TRAJECTORY_FILE).rename(old / LEGACY_TRAJECTORY_FILE)
+    expected = read_trajectory(reference)
+    legacy = read_trajectory(old)
+    assert legacy.path.name == LEGACY_TRAJECTORY_FILE and legacy.frames.keys() == expected.frames.keys()
+    for key in expected.frames:
+        np.testing.assert_array_equal(legacy.frames[key], expected.frames[key])
+    Mapper.load(old, registry).write_products(old)
+    assert not (old / LEGACY_TRAJECTORY_FILE).exists()
+    assert (old / TRAJECTORY_FILE).read_text() == (reference / TRAJECTORY_FILE).read_text()
+
+    inria = tmp_path / "inria"
+    inria.mkdir()
+    (inria / LEGACY_TRAJECTORY_FILE).write_text(json.dumps([{"id": 0, "img_name": "0", "width": 4, "height": 3,
+                                                             "position": [0, 0, 0], "rotation": np.eye(3).tolist(),
+                                                             "fx": 2.0, "fy": 2.0}]))
+    assert read_trajectory(inria) is None

@@ -155,7 +155,7 @@ def test_measure_errors(room_map, tmp_path, omnimap_command):
     without_cameras.mkdir()
     for name in ("instances.npz", "codebook.npz", "config.yaml", "mesh.ply", "run.json"):
         (without_cameras / name).write_bytes((Path(room_map) / name).read_bytes())
-    assert "cameras.json is missing: give the gravity axis" in fails(f"map={without_cameras}", "object=table")
+    assert "trajectory.json is missing: give the gravity axis" in fails(f"map={without_cameras}", "object=table")
     code, out, err = omnimap_command("measure", f"map={without_cameras}", "object=table", "up=[0,0,1]")
     assert code == 0, err
     assert json.loads(out)["map_frame"]["up"] == [0.0, 0.0, 1.0]

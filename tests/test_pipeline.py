@@ -121,7 +121,7 @@ def test_gaussian_stage_outputs(compose_config, registry, tmp_path):
                           "camera=blur_exposure", "mapping.render_mesh_voxel_size=0.03"])
     result = MappingPipeline(cfg, registry).run(tmp_path)
     names = {p.name for p in tmp_path.iterdir()}
-    assert {"gaussians.ply", "mesh.ply", "mesh_tsdf.ply", "mesh_rendered.ply", "cameras.json", "camera_model.json", "instances.ply"} <= names
+    assert {"gaussians.ply", "mesh.ply", "mesh_tsdf.ply", "mesh_rendered.ply", "trajectory.json", "camera_model.json", "instances.ply"} <= names
     splats = read_gaussians_ply(tmp_path / "gaussians.ply")
     field = result.map.gaussians.gaussians()
     assert torch_equal(splats.means, field.means) and len(splats) == result.metrics["gaussians"]["count"] > 1000
@@ -129,7 +129,7 @@ def test_gaussian_stage_outputs(compose_config, registry, tmp_path):
     exported = set(np.load(tmp_path / "instances.npz")["exported_instance_ids"].tolist())
     labelled = splats.instance_ids[splats.instance_ids > 0]
     assert set(labelled.tolist()) <= exported and len(labelled) > 0.05 * len(splats)
-    cameras = json.loads((tmp_path / "cameras.json").read_text())
+    cameras = json.loads((tmp_path / "trajectory.json").read_text())
     assert cameras["width"] == 160 and len(cameras["frames"]) == 12 and cameras["keyframes"][0] == 0
     # the camera model reports the frames it was applied to in training: every frame trains once
     assert sorted(json.loads((tmp_path / "camera_model.json").read_text())["frames"], key=int) == sorted(cameras["frames"], key=int)

@@ -58,7 +58,7 @@ def map_dir(tmp_path_factory):
         instance_ids=torch.tensor(np.where(left, 1, 2)),
     )
     write_gaussians_ply(directory / "gaussians.ply", gaussians)
-    (directory / "cameras.json").write_text(json.dumps(
+    (directory / "trajectory.json").write_text(json.dumps(
         {"width": WIDTH, "height": HEIGHT, "K": K, "frames": {"0": pose().tolist()}, "keyframes": [0]}))
     return directory
 
@@ -200,7 +200,7 @@ def test_bad_inputs_fail_clearly(capsys, map_dir, pose_files, tmp_path):
     err = fails(f"map={empty}", f"poses={pose_files['traj']}", f"out={tmp_path / 'out'}")
     assert "gaussians.ply is missing" in err and "omnimap run gaussians=incremental" in err
     (empty / "gaussians.ply").write_bytes((map_dir / "gaussians.ply").read_bytes())
-    assert "cameras.json is missing" in fails(f"map={empty}", f"poses={pose_files['traj']}", f"out={tmp_path}")
+    assert "trajectory.json is missing" in fails(f"map={empty}", f"poses={pose_files['traj']}", f"out={tmp_path}")
     bad = tmp_path / "traj.txt"
     bad.write_text("1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1\n1 0 0 0 0 1 0 0\n")
     assert f"{bad} line 2" in fails(f"map={map_dir}", f"poses={bad}", f"out={tmp_path}")

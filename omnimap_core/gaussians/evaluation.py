@@ -12,6 +12,7 @@ from pytorch_msssim import ssim
 
 from ..interfaces.errors import OmniMapError
 from ..interfaces import CameraModel, DatasetSource, Gaussians, NovelView, Rasterizer, RenderCamera
+from ..trajectory import Trajectory
 
 
 @dataclass
@@ -106,16 +107,16 @@ def is_withheld(position: int, holdout_every: int) -> bool:
     return holdout_every > 0 and position % holdout_every == holdout_every - 1
 
 
-def stream_views(dataset: DatasetSource, cameras: dict, holdout_every: int) -> tuple[list[ReferenceView], list[ReferenceView]]:
+def stream_views(dataset: DatasetSource, trajectory: Trajectory, holdout_every: int) -> tuple[list[ReferenceView], list[ReferenceView]]:
     """The pipeline's training views and held-out frames, against the input images (the
     sensor's, blur and exposure included). Training views: mapped stream positions 0,
-    TRAIN_VIEW_STRIDE, 2 TRAIN_VIEW_STRIDE, ... at the pose the map recorded in ``cameras.json``;
+    TRAIN_VIEW_STRIDE, 2 TRAIN_VIEW_STRIDE, ... at the pose the map recorded in its trajectory file;
     held-out frames (``holdout_every`` N > 0: stream positions N-1, 2N-1, ...) at the dataset's
     pose; each with the frame's own intrinsics (as the pipeline renders them)."""
-    poses = cameras["frames"]
+    poses, name = trajectory.frames, trajectory.path.name
     withheld = len(dataset) // holdout_every if holdout_every else 0
     if len(dataset) - withheld != len(poses):
-        raise OmniMapError(f"eval: the dataset delivers {len(dataset)} frames ({withheld} withheld) but cameras.json has "
+        raise OmniMapError(f"eval: the dataset delivers {len(dataset)} frames ({withheld} withheld) but {name} has "
                            f"{len(poses)}; evaluate with the dataset settings the map was built with")
     train, heldout = [], []
     mapped = 0
@@ -127,7 +128,7 @@ def stream_views(dataset: DatasetSource, cameras: dict, holdout_every: int) -> t
         if (mapped - 1) % TRAIN_VIEW_STRIDE:
             continue
         if str(frame.index) not in poses:
-            raise OmniMapError(f"eval: cameras.json has no pose for frame {frame.index}")
-        train.append(ReferenceView(f"frame_{frame.index}", frame.K, np.asarray(poses[str(frame.index)], np.float64),
+            raise OmniMapError(f"eval: {name} has no pose for frame {frame.index}")
+        train.append(ReferenceView(f"frame_{frame.index}", frame.K, poses[str(frame.index)],
                                    frame.rgb, frame.depth, frame_index=frame.index))
     return train, heldout
