@@ -38,6 +38,11 @@ Commands:
                     [video=true] [fps=10] [width=W height=H] [fx= fy= cx= cy=] [rasterizer=auto]
                     [overwrite=true: replace a non-empty OUT]
                     -> OUT/rgb/<name>.png (+ depth/ mm, normal/, instance/ PNGs, video.mp4); JSON summary
+    export    a saved map in other tools' layouts, into a new directory:
+                omnimap export map=DIR format=inria|nerfstudio|colmap out=DIR
+                    -> inria: cameras.json, point_cloud/iteration_N/point_cloud.ply, cfg_args, images/;
+                       nerfstudio: transforms.json, images/, depths/ (mm), sparse_pc.ply;
+                       colmap: sparse/0/{cameras,images,points3D}.txt, images/
     bench     time components on random data:
                 omnimap bench rasterizer [sizes=20000x160x120,100000x320x240] [repeats=5]
                     -> Markdown table of forward and forward+backward ms of every available rasterizer
@@ -357,6 +362,18 @@ def edit_command(args: list[str]) -> int:
     return 0
 
 
+def export_command(args: list[str]) -> int:
+    from .export import FORMATS, export
+
+    options = parse_options("export", args, literal=("map", "format", "out"), known={"map", "format", "out"})
+    missing = [key for key in ("map", "format", "out") if not str(options.get(key) or "").strip()]
+    if missing:
+        raise ConfigError(f"export: missing {', '.join(k + '=' for k in missing)} (format: {'|'.join(FORMATS)})")
+    warn_if_unfinished(options["map"], "export")
+    print(json.dumps(export(options["map"], options["format"], options["out"]), indent=2))
+    return 0
+
+
 def parse_options(command: str, args: list[str], literal: tuple[str, ...], known: set[str] | None = None) -> dict:
     """``key=value`` arguments: values of ``literal`` keys exactly as typed (text is never YAML:
     ``text=on`` searches for "on", not True); the others typed as YAML scalars. With ``known``,
@@ -450,6 +467,8 @@ def main(argv: list[str] | None = None) -> int:
             return edit_command(rest)
         if command == "ask":
             return ask_command(rest)
+        if command == "export":
+            return export_command(rest)
         if command in ("navmap", "navigate"):
             return navigation_command(command, rest)
         if command == "render":
@@ -476,7 +495,7 @@ def main(argv: list[str] | None = None) -> int:
     except OmniMapError as exc:
         print(f"omnimap {command}: {exc}", file=sys.stderr)
         return 1
-    print(f"omnimap: unknown command '{command}'. Commands: run, plugins, eval, query, measure, ask, grasp, navmap, navigate, edit, render, bench, report", file=sys.stderr)
+    print(f"omnimap: unknown command '{command}'. Commands: run, plugins, eval, query, measure, ask, grasp, navmap, navigate, edit, export, render, bench, report", file=sys.stderr)
     return 2
 
 

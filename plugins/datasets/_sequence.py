@@ -135,6 +135,9 @@ class FrameRecord:
     timestamp: float
     instance_path: Optional[Path] = None
     class_path: Optional[Path] = None
+    #: (K, width, height) of this frame's colour image as its file declares them, for sources
+    #: with per-frame intrinsics; None: the source's :meth:`FileSequenceSource.intrinsics`
+    color_intrinsics: Optional[tuple[np.ndarray, int, int]] = None
 
 
 class FileSequenceSource(DatasetSource):
@@ -192,6 +195,14 @@ class FileSequenceSource(DatasetSource):
     def load(self, index: int, record: FrameRecord) -> Frame:
         rgb = read_rgb(record.rgb_path)
         depth = read_depth(record.depth_path, self.depth_scale, self.invalid_depth_values)
+        if record.color_intrinsics is None:
+            K = self.intrinsics(depth.shape)
+        else:  # the colour camera's, at the depth image's resolution
+            K_color, width, height = record.color_intrinsics
+            if rgb.shape[:2] != (height, width):
+                raise DatasetError(f"colour {record.rgb_path} is {rgb.shape[1]}x{rgb.shape[0]} but its intrinsics are for "
+                                   f"{width}x{height}")
+            K = resize_intrinsics(K_color, depth.shape[1] / width, depth.shape[0] / height)
         if rgb.shape[:2] != depth.shape:
             if not self.resize_color_to_depth:
                 raise DatasetError(
@@ -203,7 +214,6 @@ class FileSequenceSource(DatasetSource):
             None if p is None else self._read_mask(p, depth.shape)
             for p in (record.instance_path, record.class_path)
         ]
-        K = self.intrinsics(depth.shape)
         T_world_cam = record.T_world_cam
         registration = self.depth_registration()
         if registration is not None:  # the frame becomes the colour camera's: its K, pose and a re-projected depth
