@@ -9,14 +9,19 @@ import re
 import shutil
 from pathlib import Path
 
+import cv2
 import numpy as np
 import plyfile
 import pycolmap
 import pytest
+import trimesh
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 from omnimap_apps.export import export, map_views, saved_gaussian_state
 from omnimap_core.interfaces.errors import DatasetError, OmniMapError
 from omnimap_core.gaussians.ply import read_gaussians_ply
+from omnimap_plugins.datasets.rosbag2 import Rosbag2Config, Rosbag2Source, TransformBuffer
 from omnimap_plugins.datasets.scannet import ScanNetConfig, ScanNetSource
 from omnimap_plugins.datasets.transforms import TransformsConfig, TransformsSource
 
@@ -207,3 +212,181 @@ def test_legacy_named_map_exports(gaussian_map, tmp_path):
     (old / "trajectory.json").rename(old / "cameras.json")
     result = export(old, "colmap", tmp_path / "colmap")
     assert result["cameras"] == len(json.loads((old / "cameras.json").read_text())["frames"])
+
+
+# --- ROS 2 bags ------------------------------------------------------------------------------
+class BagWriter:
+    """Writes the messages a robot records, with rosbags' own writer and type store."""
+
+    def __init__(self, path: Path):
+        from rosbags.rosbag2 import Writer
+        from rosbags.typesys import Stores, get_typestore
+
+        self.store = get_typestore(Stores.ROS2_HUMBLE)
+        self.types = self.store.types
+        self.writer = Writer(path, version=9)
+        self.connections = {}
+
+    def __enter__(self):
+        self.writer.open()
+        return self
+
+    def __exit__(self, *exc):
+        self.writer.close()
+
+    def header(self, stamp: float, frame_id: str):
+        sec = int(np.floor(stamp))
+        return self.types["std_msgs/msg/Header"](
+            stamp=self.types["builtin_interfaces/msg/Time"](sec=sec, nanosec=int(round((stamp - sec) * 1e9))), frame_id=frame_id)
+
+    def write(self, topic: str, message, stamp: float) -> None:
+        msgtype = message.__msgtype__
+        if topic not in self.connections:
+            self.connections[topic] = self.writer.add_connection(topic, msgtype, typestore=self.store)
+        self.writer.write(self.connections[topic], int(stamp * 1e9), self.store.serialize_cdr(message, msgtype))
+
+    def image(self, topic: str, stamp: float, frame_id: str, pixels: np.ndarray, encoding: str) -> None:
+        height, width = pixels.shape[:2]
+        data = np.ascontiguousarray(pixels).view(np.uint8).reshape(-1)
+        self.write(topic, self.types["sensor_msgs/msg/Image"](
+            header=self.header(stamp, frame_id), height=height, width=width, encoding=encoding, is_bigendian=0,
+            step=data.size // height, data=data), stamp)
+
+    def camera_info(self, topic: str, stamp: float, frame_id: str, K: np.ndarray, width: int, height: int, d=(0.0,) * 5) -> None:
+        T = self.types
+        self.write(topic, T["sensor_msgs/msg/CameraInfo"](
+            header=self.header(stamp, frame_id), height=height, width=width, distortion_model="plumb_bob",
+            d=np.array(d, np.float64), k=K.astype(np.float64).ravel(), r=np.eye(3).ravel(),
+            p=np.hstack([K, np.zeros((3, 1))]).ravel(), binning_x=0, binning_y=0,
+            roi=T["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)), stamp)
+
+    def _transform(self, T_parent_child: np.ndarray):
+        x, y, z, w = Rotation.from_matrix(T_parent_child[:3, :3]).as_quat()
+        t = T_parent_child[:3, 3]
+        return (self.types["geometry_msgs/msg/Vector3"](x=t[0], y=t[1], z=t[2]),
+                self.types["geometry_msgs/msg/Quaternion"](x=x, y=y, z=z, w=w))
+
+    def tf(self, stamp: float, parent: str, child: str, T_parent_child: np.ndarray, static: bool = False) -> None:
+        translation, rotation = self._transform(T_parent_child)
+        stamped = self.types["geometry_msgs/msg/TransformStamped"](
+            header=self.header(stamp, parent), child_frame_id=child,
+            transform=self.types["geometry_msgs/msg/Transform"](translation=translation, rotation=rotation))
+        self.write("/tf_static" if static else "/tf", self.types["tf2_msgs/msg/TFMessage"](transforms=[stamped]), stamp)
+
+    def odometry(self, topic: str, stamp: float, parent: str, child: str, T_parent_child: np.ndarray) -> None:
+        T = self.types
+        translation, rotation = self._transform(T_parent_child)
+        pose = T["geometry_msgs/msg/PoseWithCovariance"](
+            pose=T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=translation.x, y=translation.y, z=translation.z),
+                                             orientation=rotation), covariance=np.zeros(36))
+        zero = T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)
+        twist = T["geometry_msgs/msg/TwistWithCovariance"](twist=T["geometry_msgs/msg/Twist"](linear=zero, angular=zero),
+                                                          covariance=np.zeros(36))
+        self.write(topic, T["nav_msgs/msg/Odometry"](header=self.header(stamp, parent), child_frame_id=child, pose=pose,
+                                                     twist=twist), stamp)
+
+
+COLOR, DEPTH, INFO = "/camera/camera/color/image_raw", "/camera/camera/aligned_depth_to_color/image_raw", "/camera/camera/color/camera_info"
+#: the camera's optical frame on the robot's base (REP 103: optical z forward = base x)
+T_BASE_OPTICAL = np.array([[0.0, 0.0, 1.0, 0.10], [-1.0, 0.0, 0.0, 0.02], [0.0, -1.0, 0.0, 0.30], [0.0, 0.0, 0.0, 1.0]])
+
+
+def write_robot_bag(path: Path, scannet_root: Path, frames, pose_source: str = "tf") -> list[float]:
+    """The ScanNet layout's images as a robot records them: colour (the decoded JPEG, twice the depth
+    resolution) with its camera info, depth 16UC1 in mm 5 ms later, the base's pose in ``map`` at
+    50 Hz between the images (/tf or odometry) and the camera on the base in /tf_static."""
+    from omnimap_core.geometry import resize_intrinsics
+
+    stamps = [100.0 + 0.2 * i for i in range(len(frames))]
+    K_color = resize_intrinsics(frames[0].K, 2.0, 2.0)
+    with BagWriter(path) as bag:
+        bag.tf(stamps[0], "base_link", "camera_color_optical_frame", T_BASE_OPTICAL, static=True)
+        for i, (stamp, frame) in enumerate(zip(stamps, frames)):
+            color = cv2.cvtColor(cv2.imread(str(scannet_root / "color" / f"{i}.jpg")), cv2.COLOR_BGR2RGB)
+            depth = cv2.imread(str(scannet_root / "depth" / f"{i}.png"), cv2.IMREAD_UNCHANGED)
+            bag.camera_info(INFO, stamp, "camera_color_optical_frame", K_color, color.shape[1], color.shape[0])
+            bag.image(COLOR, stamp, "camera_color_optical_frame", color, "rgb8")
+            bag.image(DEPTH, stamp + 0.005, "camera_color_optical_frame", depth, "16UC1")
+            T_map_base = frame.T_world_cam @ np.linalg.inv(T_BASE_OPTICAL)
+            for offset in (-0.01, 0.0, 0.01):  # the pose at the image's own stamp among the samples
+                if pose_source == "tf":
+                    bag.tf(stamp + offset, "map", "base_link", T_map_base)
+                else:
+                    bag.odometry("/odom", stamp + offset, "map", "base_link", T_map_base)
+    return stamps
+
+
+@pytest.fixture
+def robot_bag(capture, tmp_path):
+    root, frames = capture
+    write_robot_bag(tmp_path / "bag", root, frames)
+    return tmp_path / "bag", root, frames
+
+
+@pytest.mark.parametrize("pose_source", ["tf", "odometry"])
+def test_a_ros2_bag_reads_as_the_same_frames_as_its_scannet_layout(capture, tmp_path, pose_source):
+    """Bugs caught: a pose missing the static camera-on-base transform, or composed in the wrong
+    order (T_base_cam T_map_base); colour left in BGR; depth not scaled from millimetres; the
+    camera info's intrinsics (colour resolution) not scaled to the depth image; frames paired
+    with the wrong depth image."""
+    root, frames = capture
+    write_robot_bag(tmp_path / "bag", root, frames, pose_source)
+    extra = {"pose_source": "odometry", "odometry_topic": "/odom"} if pose_source == "odometry" else {}
+    from_bag = list(Rosbag2Source(Rosbag2Config(root=str(tmp_path / "bag"), **extra)))
+    from_scannet = list(ScanNetSource(ScanNetConfig(root=str(root))))
+    assert len(from_bag) == len(frames)
+    for a, b, original in zip(from_bag, from_scannet, frames):
+        a.validate("test")
+        np.testing.assert_array_equal(a.rgb, b.rgb)
+        np.testing.assert_array_equal(a.depth, b.depth)
+        np.testing.assert_allclose(a.K, original.K, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(a.T_world_cam, original.T_world_cam, rtol=0, atol=1e-9)
+
+
+def test_transforms_between_samples_are_interpolated():
+    """Bug caught: the nearest transform taken instead of interpolating (a 10 ms offset at 1 m/s
+    and 90 deg/s is 1 cm and 0.9 deg), or a pose accepted from samples too far away."""
+    def motion(t):
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_rotvec([0.0, 0.0, np.pi / 2 * t]).as_matrix()
+        T[:3, 3] = [1.0 * t, 0.5, 0.0]
+        return T
+
+    buffer = TransformBuffer()
+    for t in (0.0, 0.02, 0.04):
+        buffer.add("map", "base", t, motion(t), static=False)
+    buffer.add("base", "camera", 0.0, T_BASE_OPTICAL, static=True)
+    np.testing.assert_allclose(buffer.lookup("map", "camera", 0.03, 0.1), motion(0.03) @ T_BASE_OPTICAL, atol=1e-12)
+    np.testing.assert_allclose(buffer.lookup("camera", "map", 0.03, 0.1), np.linalg.inv(motion(0.03) @ T_BASE_OPTICAL), atol=1e-12)
+    assert buffer.lookup("map", "camera", 0.05, 0.1) is None  # after the last sample
+    assert buffer.lookup("map", "camera", 0.03, 0.005) is None  # samples 10 ms away, tolerance 5 ms
+    with pytest.raises(DatasetError, match="no transform chain from 'odom' to 'camera'"):
+        buffer.lookup("odom", "camera", 0.03, 0.1)
+
+
+@pytest.mark.slow
+def test_a_ros2_bag_maps_end_to_end_to_the_scannet_layouts_mesh(robot_bag, tmp_path):
+    """Bug caught: the source registered but its options not reachable from the command line,
+    or frames dropped on the way (the mesh then differs from the ScanNet layout's)."""
+    bag, root, _ = robot_bag
+    common = ["segmenter=none", "encoder=none", "gaussians=none", "eval.enabled=false", "volumetric.voxel_size=0.05"]
+    for name, source in (("rosbag2", bag), ("scannet", root)):
+        done = omnimap("run", f"dataset={name}", f"dataset.root={source}", f"output_dir={tmp_path / name}", *common, cwd=tmp_path)
+        assert done.returncode == 0, done.stderr
+    a = trimesh.load(tmp_path / "rosbag2" / "mesh.ply", process=False)
+    b = trimesh.load(tmp_path / "scannet" / "mesh.ply", process=False)
+    assert len(a.vertices) == len(b.vertices)
+    distance, _ = cKDTree(b.vertices).query(a.vertices)
+    assert distance.max() < 1e-6  # poses equal to 1e-9: the same surface
+
+
+def test_bag_problems_are_named(robot_bag):
+    bag, _, frames = robot_bag
+    with pytest.raises(DatasetError, match=r"has no topic \['/color'\].*its topics: .*/camera/camera/color/image_raw \(sensor_msgs/msg/Image\)"):
+        Rosbag2Source(Rosbag2Config(root=str(bag), color_topic="/color"))
+    with pytest.raises(DatasetError, match="no transform chain from 'odom' to 'camera_color_optical_frame'"):
+        Rosbag2Source(Rosbag2Config(root=str(bag), world_frame="odom"))
+    with pytest.raises(DatasetError, match=rf"\({len(frames)} without depth, 0 without a pose\)"):
+        Rosbag2Source(Rosbag2Config(root=str(bag), sync_tolerance=0.001))  # depth comes 5 ms after colour
+    with pytest.raises(DatasetError, match="is not a readable ROS 2 bag"):
+        Rosbag2Source(Rosbag2Config(root=str(bag / "metadata.yaml")))

@@ -71,6 +71,16 @@ def apply_resize_and_trunc(
     return rgb, depth, K, masks
 
 
+def color_at_depth_resolution(rgb: np.ndarray, K_color: np.ndarray, depth_shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """A colour image of another resolution than its (registered) depth image resized to the
+    depth's (area interpolation), and its intrinsics scaled to match."""
+    height, width = rgb.shape[:2]
+    if (height, width) == tuple(depth_shape):
+        return rgb, K_color
+    K = resize_intrinsics(K_color, depth_shape[1] / width, depth_shape[0] / height)
+    return cv2.resize(rgb, (depth_shape[1], depth_shape[0]), interpolation=cv2.INTER_AREA), K
+
+
 #: the last bytes of a complete file: JPEG's end-of-image marker (0xFFD9 appears nowhere else:
 #: entropy-coded 0xFF bytes are stuffed), PNG's IEND chunk
 _JPEG_END, _PNG_END = b"\xff\xd9", b"IEND\xaeB`\x82"
@@ -202,7 +212,7 @@ class FileSequenceSource(DatasetSource):
             if rgb.shape[:2] != (height, width):
                 raise DatasetError(f"colour {record.rgb_path} is {rgb.shape[1]}x{rgb.shape[0]} but its intrinsics are for "
                                    f"{width}x{height}")
-            K = resize_intrinsics(K_color, depth.shape[1] / width, depth.shape[0] / height)
+            rgb, K = color_at_depth_resolution(rgb, K_color, depth.shape)
         if rgb.shape[:2] != depth.shape:
             if not self.resize_color_to_depth:
                 raise DatasetError(
