@@ -5,9 +5,10 @@ change it (e.g. ``dataset.root=...`` on another machine, ``eval.f_score_threshol
 metric is recomputed from the map's files (docs/EVALUATION.md gives the protocol):
 
 * ``mesh`` (``mesh.ply``) and, for Gaussian runs, ``mesh_tsdf`` (``mesh_tsdf.ply``): accuracy,
-  completion, completion ratio, precision, F-score against the GT points the cameras saw;
-  ``eval.f_score_threshold`` may be a list here, the first threshold giving the main entry and
-  all of them ``at_thresholds``;
+  completion, completion ratio, precision, F-score against the GT points the cameras saw (the
+  dataset's GT, or with ``eval.gt_mesh=PATH`` a GT mesh file culled to the map's cameras;
+  ``mesh_gt`` says which); ``eval.f_score_threshold`` may be a list here, the first threshold
+  giving the main entry and all of them ``at_thresholds``;
 * ``semantics`` (the instance map): mIoU, fIoU, mAcc, fAcc over the foreground classes;
 * ``rendering`` (``gaussians.ply`` rendered from the poses in ``trajectory.json``): PSNR, SSIM,
   LPIPS and depth L1 on the training views (every ``TRAIN_VIEW_STRIDE``-th mapped frame), raw and
@@ -43,6 +44,7 @@ from omnimap_core.gaussians.ply import read_gaussians_ply
 from omnimap_core.interfaces import CameraModel, DatasetSource, Gaussians, Rasterizer, RenderCamera, RenderOutput, SceneGroundTruth
 from omnimap_core.interfaces.errors import ConfigError, OmniMapError
 from omnimap_core.io import read_json, write_json
+from omnimap_core.gt_mesh import mesh_ground_truth
 from omnimap_core.metrics import evaluate_mesh
 from omnimap_core.registry import AUTO, PluginRegistry
 from omnimap_core.semantics.evaluation import semantic_metrics
@@ -76,26 +78,29 @@ def evaluate_map(directory: str | Path, overrides: list[str] = (), registry: Plu
     validate(cfg, registry)
     dataset = dataset or registry.build("dataset", cfg.dataset)
     gt = dataset.ground_truth()
+    mesh_gt = gt if not cfg.eval.gt_mesh else mesh_ground_truth(
+        cfg.eval.gt_mesh, map_cameras(directory), cfg.eval.gt_mesh_density, cfg.eval.seed)
     metrics_path = directory / "metrics.json"
     metrics = read_json(metrics_path) if metrics_path.is_file() else {}
-    if gt is None:
-        metrics.update(mesh=None, mesh_reason="the dataset provides no ground truth")
+    if mesh_gt is None:
+        metrics.update(mesh=None, mesh_reason="the dataset provides no ground truth (give eval.gt_mesh=PATH)")
     else:
         metrics.pop("mesh_reason", None)
         mesh_file = directory / "mesh.ply"
         if not mesh_file.is_file():
             raise OmniMapError(f"eval: {mesh_file} is missing")
-        metrics["mesh"] = mesh_quality(mesh_file, gt, cfg.eval)
+        metrics["mesh"] = mesh_quality(mesh_file, mesh_gt, cfg.eval)
+        metrics["mesh_gt"] = str(cfg.eval.gt_mesh) if cfg.eval.gt_mesh else "dataset"
         for name in ("mesh_tsdf", "mesh_rendered"):
             if (directory / f"{name}.ply").is_file():
-                metrics[name] = mesh_quality(directory / f"{name}.ply", gt, cfg.eval)
-        if (directory / "instances.npz").is_file():
-            instances = load_instance_map(directory)
-            metrics["semantics"] = semantic_metrics(
-                instances.centers, instances.voxel_ids, instances.instance_ids, instances.embeddings, gt,
-                build_encoder(instances, registry).encode, list(cfg.eval.semantic_exclude), cfg.eval.label_transfer_k,
-                instances.credibility)
-            log_semantics(metrics["semantics"])
+                metrics[name] = mesh_quality(directory / f"{name}.ply", mesh_gt, cfg.eval)
+    if gt is not None and (directory / "instances.npz").is_file():
+        instances = load_instance_map(directory)
+        metrics["semantics"] = semantic_metrics(
+            instances.centers, instances.voxel_ids, instances.instance_ids, instances.embeddings, gt,
+            build_encoder(instances, registry).encode, list(cfg.eval.semantic_exclude), cfg.eval.label_transfer_k,
+            instances.credibility)
+        log_semantics(metrics["semantics"])
     splats = None
     if (directory / "gaussians.ply").is_file():
         splats = read_gaussians_ply(directory / "gaussians.ply")
@@ -103,6 +108,14 @@ def evaluate_map(directory: str | Path, overrides: list[str] = (), registry: Plu
     metrics["efficiency"] = efficiency(directory, splats)
     write_json(metrics_path, metrics)
     return metrics
+
+
+def map_cameras(directory: Path) -> list[tuple[np.ndarray, np.ndarray, int, int]]:
+    """(K, T_world_cam, width, height) of every mapped frame, from ``trajectory.json``."""
+    trajectory = read_trajectory(directory)
+    if trajectory is None:
+        raise OmniMapError(f"eval.gt_mesh: {directory / TRAJECTORY_FILE} is missing (the GT mesh is culled to the map's cameras)")
+    return [(trajectory.K, T, trajectory.width, trajectory.height) for T in trajectory.frames.values()]
 
 
 def load_run_config(directory: Path, overrides: list[str]) -> DictConfig:

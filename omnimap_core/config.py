@@ -99,6 +99,11 @@ class EvalConfig:
     semantic_exclude: List[str] = field(default_factory=lambda: ["unlabeled", "wall", "floor", "ceiling"])
     #: GT points take the label of their k nearest map points (1: ConceptGraphs; 5: HOV-SG's vote)
     label_transfer_k: int = 1
+    #: a GT mesh file (Replica's, ScanNet's *_vh_clean_2.ply) for the mesh metrics, in the poses'
+    #: world frame, culled to what the cameras saw (omnimap_core/gt_mesh.py); null: the dataset's GT
+    gt_mesh: Optional[str] = None
+    #: GT surface points per m² sampled on eval.gt_mesh (the synthetic room's GT density)
+    gt_mesh_density: float = 1000.0
 
 
 @dataclass

@@ -80,6 +80,17 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: tuple[float, float, float] 
     return T
 
 
+def nearest_pixels(points: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray, width: int, height: int):
+    """(u, v, z, inside) of world ``points`` [N, 3]: the nearest pixel (integer pixel centres), the
+    z-depth, and whether the point lies in front of the camera and inside the image."""
+    cam = (points - T_world_cam[:3, 3]) @ T_world_cam[:3, :3]
+    z = cam[:, 2]
+    safe_z = np.where(z > 1e-6, z, 1.0)
+    u = np.floor(K[0, 0] * cam[:, 0] / safe_z + K[0, 2] + 0.5).astype(np.int64)
+    v = np.floor(K[1, 1] * cam[:, 1] / safe_z + K[1, 2] + 0.5).astype(np.int64)
+    return u, v, z, (z > 1e-6) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+
+
 def resize_intrinsics(K: np.ndarray, scale_x: float, scale_y: float) -> np.ndarray:
     """Intrinsics after resizing an image by (scale_x, scale_y), pixel centres at integers.
 

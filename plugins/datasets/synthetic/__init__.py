@@ -17,7 +17,8 @@ from typing import Iterator
 import numpy as np
 
 from omnimap_core.interfaces.errors import DatasetError
-from omnimap_core.geometry import look_at
+from omnimap_core.geometry import look_at, nearest_pixels
+from omnimap_core.gt_mesh import surface_seen_from
 from omnimap_core.interfaces import DatasetSource, Frame, NovelView, PluginSpec, SceneGroundTruth, hookimpl
 
 from .._sequence import SequenceOptions, apply_resize_and_trunc, select_frames
@@ -208,23 +209,12 @@ class SyntheticSource(DatasetSource):
     def _pixels(self, points: np.ndarray, T_world_cam: np.ndarray):
         """(u, v, z, inside): the nearest pixel of each point (integer pixel centres), its depth, and
         whether it lies in front of the camera and inside the image."""
-        c = self.config
-        cam = (points - T_world_cam[:3, 3]) @ T_world_cam[:3, :3]
-        z = cam[:, 2]
-        safe_z = np.where(z > 1e-6, z, 1.0)
-        u = np.floor(self.K[0, 0] * cam[:, 0] / safe_z + self.K[0, 2] + 0.5).astype(np.int64)
-        v = np.floor(self.K[1, 1] * cam[:, 1] / safe_z + self.K[1, 2] + 0.5).astype(np.int64)
-        return u, v, z, (z > 1e-6) & (u >= 0) & (u < c.width) & (v >= 0) & (v < c.height)
+        return nearest_pixels(points, self.K, T_world_cam, self.config.width, self.config.height)
 
     def _visible_from(self, points: np.ndarray, normals: np.ndarray, T_world_cam: np.ndarray, depth: np.ndarray) -> np.ndarray:
         """Points in the view of ``T_world_cam`` (rendered z-depth ``depth``), facing it, and not
-        occluded (within 3 cm of the rendered depth)."""
-        u, v, z, inside = self._pixels(points, T_world_cam)
-        inside &= np.einsum("ij,ij->i", normals, T_world_cam[:3, 3] - points) > 0  # back faces of thin slabs
-        seen = np.zeros(len(points), bool)
-        d = depth[v[inside], u[inside]]
-        seen[inside] = (d > 0) & (np.abs(d - z[inside]) < 0.03)
-        return seen
+        occluded (within 3 cm of the rendered depth): the rule GT mesh files are culled by."""
+        return surface_seen_from(points, normals, self.K, T_world_cam, depth)
 
 
 @hookimpl
