@@ -6,6 +6,7 @@ as PNGs under ``out/<modality>/<name>.png`` and, on request, as ``out/video.mp4`
 
 from __future__ import annotations
 
+import importlib.util
 import logging
 import math
 import shutil
@@ -177,8 +178,10 @@ def render_views(map_dir: str | Path, poses: list[tuple[str, np.ndarray]], out_d
         # takes it, so that a long video never holds all its frames in memory
         frames = _render_frames(renderer, _to_device(gaussians, device), poses, K, width, height, device,
                                 work_dir, modalities)
+        codec = None
         if video:
-            atomic_write(work_dir / "video.mp4", lambda tmp: _write_video(tmp, frames, fps, (width, height), out_dir / "video.mp4"))
+            codec = video_codec()
+            atomic_write(work_dir / "video.mp4", lambda tmp: _write_video(tmp, frames, fps, (width, height), codec))
         else:
             for _ in frames:
                 pass
@@ -189,7 +192,8 @@ def render_views(map_dir: str | Path, poses: list[tuple[str, np.ndarray]], out_d
     video_path = out_dir / "video.mp4"
     log.info("render: %d views (%dx%d, %s) -> %s", len(poses), width, height, rasterizer_name, out_dir)
     return {"count": len(poses), "out": str(out_dir), "rasterizer": rasterizer_name, "width": width,
-            "height": height, "modalities": ["rgb", *modalities], "video": str(video_path) if video else None}
+            "height": height, "modalities": ["rgb", *modalities], "video": str(video_path) if video else None,
+            "video_codec": codec}
 
 
 def _to_device(gaussians: Gaussians, device: torch.device) -> Gaussians:
@@ -235,11 +239,36 @@ def write_png(path: Path, image: np.ndarray) -> None:
     atomic_write(path, write)
 
 
-def _write_video(tmp: Path, frames: Iterator[np.ndarray], fps: float, size: tuple[int, int], path: Path) -> None:
+def video_codec() -> str:
+    """``h264`` where imageio-ffmpeg (the extra ``video``) is installed: what browsers, GitHub and
+    editors play; else OpenCV's MPEG-4 Part 2 (``mp4v``), which they do not, with a warning."""
+    if importlib.util.find_spec("imageio_ffmpeg") is None:
+        log.warning("video: imageio-ffmpeg is not installed, so video.mp4 is MPEG-4 Part 2 (mp4v), which browsers "
+                    "and GitHub do not play; pip install 'omnimap[video]' (imageio-ffmpeg) for H.264")
+        return "mp4v"
+    return "h264"
+
+
+def _write_video(tmp: Path, frames: Iterator[np.ndarray], fps: float, size: tuple[int, int], codec: str) -> None:
+    """The BGR uint8 ``frames`` as an MP4 in ``codec`` (see :func:`video_codec`)."""
+    if codec == "h264":
+        import imageio_ffmpeg
+
+        # yuv420p: the pixel format every H.264 player decodes (it needs even sizes: an odd one is
+        # scaled up by one pixel, macro_block_size=2)
+        writer = imageio_ffmpeg.write_frames(str(tmp), size, fps=float(fps), codec="libx264", pix_fmt_out="yuv420p",
+                                             macro_block_size=2, output_params=["-movflags", "+faststart"])
+        writer.send(None)
+        try:
+            for frame in frames:
+                writer.send(np.ascontiguousarray(frame[:, :, ::-1]))
+        finally:
+            writer.close()
+        return
     writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), size)
     if not writer.isOpened():
-        raise OmniMapError(f"video: OpenCV cannot open an MPEG-4 ('mp4v') writer for {path}; "
-                           "render with video=false, or install an OpenCV build with FFmpeg")
+        raise OmniMapError(f"video: OpenCV cannot open an MPEG-4 ('mp4v') writer for {tmp.name}; "
+                           "render with video=false, or install imageio-ffmpeg for H.264")
     try:
         for frame in frames:
             writer.write(frame)

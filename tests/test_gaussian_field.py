@@ -64,9 +64,25 @@ def test_a_standard_ply_without_instance_loads(tmp_path):
     assert torch.equal(field.log_scales[0], torch.tensor([-3.0, -3.0, -4.0]))
 
 
+@pytest.mark.parametrize("form", [{"text": True}, {"byte_order": ">"}])
+def test_ascii_and_big_endian_splat_files_read_as_the_same_field(tmp_path, form):
+    """Bug caught: a reader that takes every file as binary little-endian (other tools write
+    ASCII or big-endian PLYs): values come back as garbage or the file is refused."""
+    import plyfile
+
+    field = random_gaussians(12, 1)
+    write_gaussians_ply(tmp_path / "little.ply", field)
+    table = plyfile.PlyData.read(str(tmp_path / "little.ply"))["vertex"].data
+    plyfile.PlyData([plyfile.PlyElement.describe(table, "vertex")], **form).write(str(tmp_path / "other.ply"))
+    assert (tmp_path / "other.ply").read_bytes() != (tmp_path / "little.ply").read_bytes()
+    back = read_gaussians_ply(tmp_path / "other.ply")
+    for name in ("means", "quats", "log_scales", "opacity_logits", "sh", "instance_ids"):
+        torch.testing.assert_close(getattr(back, name), getattr(field, name), rtol=1e-6, atol=0)
+
+
 def test_bad_splat_files_fail_with_the_reason(tmp_path):
-    (tmp_path / "text.ply").write_text("ply\nformat ascii 1.0\nelement vertex 0\nend_header\n")
-    with pytest.raises(StageInputError, match="binary_little_endian"):
+    (tmp_path / "text.ply").write_text("ply\nformat ascii 1.0\nelement face 0\nproperty float x\nend_header\n")
+    with pytest.raises(StageInputError, match="no 'vertex' element"):
         read_gaussians_ply(tmp_path / "text.ply")
     write_ply_vertices(tmp_path / "points.ply", {"x": np.zeros(2, np.float32), "y": np.zeros(2, np.float32), "z": np.zeros(2, np.float32)})
     with pytest.raises(StageInputError, match="missing properties"):

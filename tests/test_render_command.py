@@ -176,7 +176,28 @@ def test_depth_normal_instance_and_video(capsys, map_dir, pose_files, tmp_path):
         frames.append(frame)
     video.release()
     assert len(frames) == 3 and frames[0].shape == (HEIGHT, WIDTH, 3)
-    assert summary["video"] == str(tmp_path / "video.mp4")
+    assert summary["video"] == str(tmp_path / "video.mp4") and summary["video_codec"] == "h264"
+    import imageio_ffmpeg
+
+    meta = next(imageio_ffmpeg.read_frames(str(tmp_path / "video.mp4")))
+    assert meta["codec"] == "h264" and tuple(meta["size"]) == (WIDTH, HEIGHT)  # browsers play it
+    # the first view in its colours (lossy: compared with what it could wrongly be instead)
+    error = lambda image: np.abs(frames[0].astype(int) - image).mean()
+    first, third = (cv2.imread(str(tmp_path / "rgb" / f"{name}.png")).astype(int) for name in ("000000", "000002"))
+    assert error(first) < 0.5 * min(error(first[:, :, ::-1]), error(third)), (error(first), error(first[:, :, ::-1]), error(third))
+
+
+def test_without_imageio_ffmpeg_the_video_is_mpeg4_with_a_warning(capsys, map_dir, pose_files, tmp_path, monkeypatch, caplog):
+    """Bug caught: a missing optional extra failing the render, or silently writing a video
+    browsers do not play."""
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "imageio_ffmpeg" else real(name, *a))
+    with caplog.at_level(logging.WARNING):
+        summary = render(capsys, map_dir, pose_files["traj"], tmp_path, "video=true")
+    assert summary["video_codec"] == "mp4v" and "pip install 'omnimap[video]'" in caplog.text
+    assert cv2.VideoCapture(str(tmp_path / "video.mp4")).read()[0]
 
 
 def test_width_height_override_scales_the_intrinsics(capsys, map_dir, pose_files, tmp_path):

@@ -8,15 +8,17 @@ One ``vertex`` element, binary little-endian float32 properties in this order::
 ``opacity`` is the logit, ``scale_*`` natural-log standard deviations, ``rot_*`` the quaternion
 (w, x, y, z), normals are zero (3DGS writes zeros). ``f_rest`` is channel-major: coefficient k
 (k >= 1) of channel c is ``f_rest_{c (K-1) + k - 1}``, K = (degree + 1)^2. omnimap adds an int
-``instance`` property (0 = none); a PLY without it loads with every instance 0.
+``instance`` property (0 = none); a PLY without it loads with every instance 0. Files are read
+with ``plyfile``: binary little- or big-endian and ASCII, any property types, extra properties
+ignored.
 """
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
+import plyfile
 import torch
 
 from ..interfaces.errors import StageInputError
@@ -24,9 +26,6 @@ from ..interfaces.rasterizer import Gaussians
 from ..io import write_ply_vertices
 
 STAGE = "gaussians.ply"
-_PLY_DTYPES = {"float": "<f4", "float32": "<f4", "double": "<f8", "float64": "<f8", "int": "<i4", "int32": "<i4",
-               "uint": "<u4", "uint32": "<u4", "short": "<i2", "int16": "<i2", "ushort": "<u2", "uint16": "<u2",
-               "uchar": "u1", "uint8": "u1", "char": "i1", "int8": "i1"}
 
 
 def write_gaussians_ply(path: Path, gaussians: Gaussians) -> Path:
@@ -57,52 +56,24 @@ def write_gaussians_ply(path: Path, gaussians: Gaussians) -> Path:
 
 
 def _read_vertex_table(path: Path) -> np.ndarray:
-    with open(path, "rb") as f:
-        if f.readline().strip() != b"ply":
-            raise StageInputError(STAGE, str(path), "not a PLY file (no 'ply' magic line)")
-        fmt, count, fields, element = None, None, [], None
-        while True:
-            line = f.readline()
-            if not line:
-                raise StageInputError(STAGE, str(path), "header has no 'end_header'")
-            words = line.decode("ascii", errors="replace").split()
-            if not words or words[0] in ("comment", "obj_info"):
-                continue
-            if words[0] == "end_header":
-                break
-            sizes = {"format": 2, "element": 3, "property": 3}
-            if len(words) < sizes.get(words[0], 0):
-                raise StageInputError(STAGE, str(path), f"malformed header line {line.strip()[:80]!r}")
-            if words[0] == "format":
-                fmt = words[1]
-            elif words[0] == "element":
-                element = words[1]
-                if element == "vertex":
-                    if not words[2].isdigit():
-                        raise StageInputError(STAGE, str(path), f"vertex count {words[2][:20]!r} is not a non-negative integer")
-                    count = int(words[2])
-                elif count is not None:
-                    raise StageInputError(STAGE, str(path), f"element '{element}' after 'vertex' is not supported")
-            elif words[0] == "property" and element == "vertex":
-                if words[1] == "list":
-                    raise StageInputError(STAGE, str(path), f"list property '{words[-1]}' in vertex element")
-                if words[1] not in _PLY_DTYPES:
-                    raise StageInputError(STAGE, str(path), f"property '{words[2]}' has unknown type '{words[1]}'")
-                if words[2] in (name for name, _ in fields):
-                    raise StageInputError(STAGE, str(path), f"property '{words[2]}' is declared twice")
-                fields.append((words[2], _PLY_DTYPES[words[1]]))
-        if fmt != "binary_little_endian":
-            raise StageInputError(STAGE, str(path), f"format '{fmt}': only binary_little_endian splat files are read")
-        if count is None:
-            raise StageInputError(STAGE, str(path), "no 'vertex' element")
-        dtype = np.dtype(fields)
-        remaining = os.fstat(f.fileno()).st_size - f.tell()
-        if dtype.itemsize * count > remaining:  # checked before reading: a corrupt count may be huge
-            raise StageInputError(STAGE, str(path), f"truncated: {count} vertices need {dtype.itemsize * count} bytes, file has {remaining}")
-        data = f.read(dtype.itemsize * count)
-    if len(data) != dtype.itemsize * count:
-        raise StageInputError(STAGE, str(path), f"truncated: {count} vertices need {dtype.itemsize * count} bytes, file has {len(data)}")
-    return np.frombuffer(data, dtype=dtype, count=count)
+    """The ``vertex`` element of a PLY file (binary of either byte order, or ASCII) as a structured array."""
+    try:
+        # mmap=False: a file cut short or with a corrupt count is an error now, not a fault on first access
+        ply = plyfile.PlyData.read(str(path), mmap=False)
+    except plyfile.PlyParseError as exc:
+        problem = str(exc)
+        if "early end-of-file" in problem or "end of file" in problem:
+            problem = f"truncated ({problem})"
+        raise StageInputError(STAGE, str(path), f"not a readable PLY file: {problem}") from None
+    except (ValueError, TypeError, UnicodeDecodeError, MemoryError, OverflowError) as exc:  # header values numpy cannot take
+        raise StageInputError(STAGE, str(path), f"not a readable PLY file ({type(exc).__name__}: {exc})") from None
+    if "vertex" not in ply:
+        raise StageInputError(STAGE, str(path), "no 'vertex' element")
+    vertex = ply["vertex"]
+    lists = [p.name for p in vertex.properties if isinstance(p, plyfile.PlyListProperty)]
+    if lists:
+        raise StageInputError(STAGE, str(path), f"list properties {lists} in the vertex element")
+    return vertex.data
 
 
 def read_gaussians_ply(path: Path) -> Gaussians:
