@@ -72,6 +72,7 @@ from omnimap_core.interfaces.errors import ConfigError, OmniMapError
 from omnimap_core.registry import DISABLED, STAGES, PluginRegistry
 
 from . import rundir
+from .evaluate import objective_value
 from .run import MappingPipeline
 from .rundir import check_output_dir, publish, staging_dir, warn_if_unfinished
 
@@ -91,19 +92,27 @@ _composed = False
 
 
 @hydra.main(config_path=f"pkg://{CONFIG_MODULE}", config_name="config", version_base="1.3")
-def run_app(cfg: DictConfig) -> None:
+def run_app(cfg: DictConfig) -> float | None:
+    """One run; returns ``eval.objective``'s value (what an optimising sweeper minimises or maximises)."""
     global _composed
     _composed = True
     limit_threads_per_job(cfg)
     try:
+        if cfg.eval.objective and not cfg.eval.enabled:
+            raise ConfigError(f"eval.objective={cfg.eval.objective} needs the evaluation: eval.enabled=true")
         pipeline = MappingPipeline(cfg)
         if cfg.resume:
-            pipeline.run(cfg.resume, resume=True)
+            result = pipeline.run(cfg.resume, resume=True)
         elif _staged is not None:
-            pipeline.run(_staged[0])
+            result = pipeline.run(_staged[0])
             publish(*_staged)
         else:
-            pipeline.run(cfg.output_dir or HydraConfig.get().runtime.output_dir, overwrite=cfg.overwrite)
+            result = pipeline.run(cfg.output_dir or HydraConfig.get().runtime.output_dir, overwrite=cfg.overwrite)
+        if cfg.eval.objective:
+            value = objective_value(result.metrics, cfg.eval.objective)
+            log.info("objective %s = %.6g", cfg.eval.objective, value)
+            return value
+        return None
     except OmniMapError as exc:
         log.error("%s", exc)
         raise SystemExit(1) from None

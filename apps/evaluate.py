@@ -110,6 +110,22 @@ def evaluate_map(directory: str | Path, overrides: list[str] = (), registry: Plu
     return metrics
 
 
+def objective_value(metrics: dict, path: str) -> float:
+    """The number at the dotted ``path`` of ``metrics`` (``eval.objective``); ConfigError naming
+    what is there where it is missing or not a finite number."""
+    node, walked = metrics, []
+    for key in path.split("."):
+        if not isinstance(node, dict) or key not in node:
+            there = sorted(node) if isinstance(node, dict) else type(node).__name__
+            raise ConfigError(f"eval.objective={path}: metrics.json has no {'.'.join([*walked, key])!r} "
+                              f"({'.'.join(walked) or 'the top level'} has {there})")
+        node = node[key]
+        walked.append(key)
+    if isinstance(node, bool) or not isinstance(node, (int, float)) or not math.isfinite(node):
+        raise ConfigError(f"eval.objective={path}: {node!r} is not a finite number")
+    return float(node)
+
+
 def map_cameras(directory: Path) -> list[tuple[np.ndarray, np.ndarray, int, int]]:
     """(K, T_world_cam, width, height) of every mapped frame, from ``trajectory.json``."""
     trajectory = read_trajectory(directory)

@@ -104,6 +104,9 @@ class EvalConfig:
     gt_mesh: Optional[str] = None
     #: GT surface points per m² sampled on eval.gt_mesh (the synthetic room's GT density)
     gt_mesh_density: float = 1000.0
+    #: a metrics.json entry as a dotted path (e.g. rendering.novel.psnr, mesh.f_score) that
+    #: ``omnimap run`` returns to Hydra, for sweepers that optimise it (Optuna); null: none
+    objective: Optional[str] = None
 
 
 @dataclass

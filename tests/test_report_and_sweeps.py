@@ -55,6 +55,41 @@ def test_multirun_over_two_voxel_sizes_and_its_report(launcher, tmp_path):
     assert "| run | volumetric.voxel_size | mesh_fscore_pct |" in markdown and "metrics_vs_volumetric.voxel_size.png" in markdown
 
 
+@pytest.mark.slow
+def test_an_optuna_sweep_optimises_the_objective_omnimap_run_returns(tmp_path):
+    """Bug caught: ``omnimap run`` not returning eval.objective (Optuna then fails every trial),
+    returning another metric than the one named, or its sign flipped (the sweep's best would not
+    be the trials' best)."""
+    pytest.importorskip("hydra_plugins.hydra_optuna_sweeper")
+    sweep = tmp_path / "sweep"
+    done = subprocess.run([sys.executable, "-m", "omnimap_apps.cli", "run", "-m", "hydra/sweeper=optuna", *TINY,
+                           "hydra.sweeper.n_trials=3", "hydra.sweeper.direction=maximize", "hydra.sweeper.sampler.seed=0",
+                           "volumetric.voxel_size=choice(0.03,0.06,0.12)", "eval.objective=mesh.f_score",
+                           f"hydra.sweep.dir={sweep}"], capture_output=True, text=True, timeout=600, cwd=tmp_path, check=False)
+    assert done.returncode == 0, done.stderr[-3000:]
+    results = OmegaConf.load(sweep / "optimization_results.yaml")
+    trials = {}
+    for job in (d for d in sweep.iterdir() if d.is_dir()):
+        voxel = next(o for o in OmegaConf.load(job / ".hydra" / "overrides.yaml") if o.startswith("volumetric.voxel_size="))
+        trials[float(voxel.split("=")[1])] = json.loads((job / "metrics.json").read_text())["mesh"]["f_score"]
+    assert len(trials) >= 2  # the sampler tried more than one voxel size
+    assert results.best_value == pytest.approx(max(trials.values()))
+    assert results.best_params["volumetric.voxel_size"] == max(trials, key=trials.get)
+
+
+def test_an_objective_not_in_the_metrics_is_named(tmp_path):
+    from omnimap_apps.evaluate import objective_value
+
+    metrics = {"mesh": {"f_score": 0.9, "accuracy_cm": 1.0}, "rendering": None}
+    assert objective_value(metrics, "mesh.f_score") == 0.9
+    with pytest.raises(ConfigError, match=r"no 'mesh.fscore' \(mesh has \['accuracy_cm', 'f_score'\]\)"):
+        objective_value(metrics, "mesh.fscore")
+    with pytest.raises(ConfigError, match="no 'rendering.novel'"):
+        objective_value(metrics, "rendering.novel.psnr")
+    with pytest.raises(ConfigError, match="not a finite number"):
+        objective_value({"mesh": {"f_score": None}}, "mesh.f_score")
+
+
 def test_report_of_run_directories_compares_their_configs(compose_config, registry, tmp_path, capsys):
     """Runs without Hydra's record (as the benchmarks write them) are told apart by config.yaml;
     a job without metrics.json is listed as skipped."""
