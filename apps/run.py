@@ -48,7 +48,7 @@ from tqdm import tqdm
 
 from omnimap_core.config import validate
 from omnimap_core.gaussians.evaluation import is_withheld
-from omnimap_core.interfaces import DatasetSource
+from omnimap_core.interfaces import DatasetSource, Frame, MapViewer
 from omnimap_core.io import write_json, write_text
 from omnimap_core.mapper import MapState, Mapper
 from omnimap_core.registry import PluginRegistry
@@ -127,6 +127,7 @@ class MappingPipeline:
         self.dataset: DatasetSource = self.registry.build("dataset", cfg.dataset)
         self.dataset_stage = f"dataset:{cfg.dataset.name}"
         self.mapper = Mapper(cfg, self.registry, self.dataset.class_names)
+        self.viewer: MapViewer | None = self.registry.build("viz", OmegaConf.select(cfg, "viz"))
         self.saves: list[dict] = []  # frames, seconds and MB of each state save
         self.writing = False  # past the stream: writing the products and evaluating
 
@@ -165,12 +166,14 @@ class MappingPipeline:
         mapper, every, holdout = self.mapper, self.cfg.mapping.checkpoint_every, self.cfg.mapping.holdout_every
         frames = timed_frames(self.dataset.frames_from(mapper.stream_position), mapper.timer)
         with tqdm(total=len(self.dataset), initial=mapper.stream_position, unit="frame",
-                  disable=not self.cfg.mapping.progress_bar) as bar, interrupt_between_frames() as interrupted:
+                  disable=not self.cfg.mapping.progress_bar) as bar, interrupt_between_frames() as interrupted, \
+                self.viewing(work_dir) as show:
             for frame in frames:
                 if is_withheld(mapper.stream_position, holdout):
                     mapper.skip()
                 else:
                     mapper.integrate(frame, self.dataset_stage)
+                    show(frame)
                     if every and mapper.frames_integrated % every == 0:
                         self.save_state(work_dir)
                 bar.update(1)
@@ -182,6 +185,26 @@ class MappingPipeline:
             mapper.finish()
         log.info("mapped %d frames in %.1f s of mapping (%.2f frames/s)", mapper.frames_integrated, mapper.mapping_seconds,
                  mapper.frames_integrated / max(mapper.mapping_seconds, 1e-9))
+
+    @contextmanager
+    def viewing(self, work_dir: Path):
+        """A function that shows an integrated frame to the ``viz`` viewer (timed as the ``viz``
+        stage; nothing without a viewer), open for the stream, closed however it ends."""
+        viewer = self.viewer
+        if viewer is None:
+            yield lambda frame: None
+            return
+
+        def show(frame: Frame) -> None:
+            with self.mapper.timer.frame("viz"):
+                viewer.frame_integrated(frame, self.mapper.snapshot())
+
+        viewer.open(work_dir)
+        try:
+            yield show
+        finally:
+            with self.mapper.timer.run_once("viz_close"):  # the map after the last frame, flushed
+                viewer.close()
 
     def save_state(self, work_dir: Path) -> None:
         """Save the mapper's state (a checkpoint, or the final state), recording its cost."""

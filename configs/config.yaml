@@ -14,6 +14,7 @@ defaults:
   - volumetric: open3d_tsdf
   - gaussians: incremental  # the 3DGS field (gaussians=none: TSDF + instances only)
   - camera: identity
+  - viz: none               # viz=rerun: a live view / .rrd recording of the map being built
   - fusion: probabilistic
   - experiment: null
 

@@ -118,6 +118,8 @@ class OmniMapConfig:
     volumetric: Any = None
     gaussians: Any = None
     camera: Any = None
+    #: a viewer of the map while it is built (viz=rerun); none by default
+    viz: Any = None
     mapping: MappingConfig = field(default_factory=MappingConfig)
     fusion: FusionSettings = field(default_factory=FusionSettings)
     eval: EvalConfig = field(default_factory=EvalConfig)

@@ -60,6 +60,12 @@ def omnimap_camera_models() -> list:
     """Image-formation models (:class:`~omnimap_core.interfaces.CameraModel`)."""
 
 
+@hookspec
+def omnimap_map_viewers() -> list:
+    """Viewers of the map while it is built (:class:`~omnimap_core.interfaces.MapViewer`), the
+    top-level ``viz`` section of the run config."""
+
+
 # --- using the map ------------------------------------------------------------------------
 @hookspec
 def omnimap_vqa_models() -> list:

@@ -39,7 +39,8 @@ from .interfaces.errors import ConfigError
 from .gaussians.labels import gaussian_instance_labels
 from .gaussians.mesh import rendered_depth_mesh
 from .gaussians.ply import write_gaussians_ply
-from .interfaces import Frame, GaussianOptimizer, Gaussians, VolumetricBackend
+from .gaussians.projection import SH_C0
+from .interfaces import Frame, GaussianOptimizer, Gaussians, MapSnapshot, VolumetricBackend
 from .io import atomic_write, write_json
 from .keytable import KeyTable, unique_keys
 from .registry import AUTO, STAGES, PluginRegistry
@@ -61,7 +62,7 @@ RELEASE_MEMORY_EVERY_S = 1.0
 MESH_SOURCES = ("tsdf", "rendered_depth")
 #: config keys that may differ between a saved map and the run continuing it: how the run goes,
 #: not what the map is
-RUN_ONLY_KEYS = ("output_dir", "overwrite", "resume", "eval", "mapping.num_threads", "mapping.progress_bar",
+RUN_ONLY_KEYS = ("output_dir", "overwrite", "resume", "eval", "viz", "mapping.num_threads", "mapping.progress_bar",
                  "mapping.retain_freed_memory_mb", "mapping.checkpoint_every", "gaussians.keyframe_memory_mb",
                  "gaussians.keyframe_spill_dir")
 
@@ -349,6 +350,30 @@ class Mapper:
                                            self.volume.voxel_size, keys[kept], voxel_ids[kept])
         splats.instance_ids = torch.from_numpy(ids).to(splats.means.device)
         return splats
+
+    def snapshot(self) -> MapSnapshot:
+        """The map as viewers see it (:class:`~omnimap_core.interfaces.MapSnapshot`): each view is
+        computed when a viewer calls it."""
+        volume = self.volume
+
+        def surface() -> tuple[np.ndarray, np.ndarray]:
+            threshold = float(self.cfg.mapping.mesh_weight_threshold)
+            keys = volume.surface_voxel_keys(None, float(np.nextafter(np.float32(threshold), np.float32(np.inf))))
+            colours = volume.lookup_values(keys).color
+            return volume.voxel_centers(keys).astype(np.float32), np.round(np.clip(colours, 0, 1) * 255).astype(np.uint8)
+
+        def gaussians() -> tuple[np.ndarray, np.ndarray]:
+            splats = self.gaussians.gaussians()
+            rgb = np.clip(SH_C0 * splats.sh[:, 0, :].detach().cpu().numpy() + 0.5, 0, 1)
+            return splats.means.detach().cpu().numpy().astype(np.float32), np.round(rgb * 255).astype(np.uint8)
+
+        def instances() -> tuple[np.ndarray, np.ndarray]:
+            keys, ids, _ = self.fusion.voxels.labels()
+            labelled = ids.numpy() >= 0
+            return volume.voxel_centers(keys.numpy()[labelled]).astype(np.float32), ids.numpy()[labelled].astype(np.int64)
+
+        return MapSnapshot(self.frames_integrated, float(volume.voxel_size), surface,
+                           gaussians if self.gaussians is not None else None, instances if self.fusion is not None else None)
 
     def surface_coverage(self) -> float | None:
         """Fraction of the TSDF's surface voxels (|sdf| within the Gaussian stage's band, weight

@@ -28,6 +28,7 @@ from .interfaces import (
     DatasetSource,
     Detector,
     GaussianOptimizer,
+    MapViewer,
     Rasterizer,
     SegmenterCaptioner,
     TextEncoder,
@@ -69,6 +70,7 @@ STAGES: dict[str, Stage] = {
         Stage("volumetric", "omnimap_volumetric_backends", VolumetricBackend, optional=False),
         Stage("gaussians", "omnimap_gaussian_optimizers", GaussianOptimizer, optional=True),
         Stage("camera", "omnimap_camera_models", CameraModel, optional=True),
+        Stage("viz", "omnimap_map_viewers", MapViewer, optional=True),
         Stage("rasterizer", "omnimap_rasterizers", Rasterizer, optional=True, selected_by="gaussians.rasterizer"),
         Stage("vqa", "omnimap_vqa_models", VisualQuestionAnswerer, optional=True, selected_by="ask.vqa"),
     )

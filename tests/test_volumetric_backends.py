@@ -75,6 +75,8 @@ def test_sdf_colour_and_weight_along_the_optical_axis(make_backend):
     np.testing.assert_allclose(values.color, np.broadcast_to(COLOR, values.color.shape), atol=1e-6)
     far = backend.lookup_values(np.array([[1000, 1000, 1000]], np.int64))
     assert not far.found[0] and far.weight[0] == 0
+    none = backend.lookup_values(np.zeros((0, 3), np.int64))  # e.g. a map with no surface yet
+    assert none.sdf.shape == none.weight.shape == none.found.shape == (0,) and none.color.shape == (0, 3)
 
 
 def test_surface_voxels_lie_in_the_band(make_backend):

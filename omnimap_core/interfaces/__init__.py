@@ -25,6 +25,7 @@ from .types import (
     VoxelUpdate,
     VoxelValues,
 )
+from .viewer import MapSnapshot, MapViewer
 from .volumetric import VolumetricBackend
 from .vqa import Answer, ObjectView, Question, SceneFacts, VisualQuestionAnswerer
 
@@ -46,6 +47,8 @@ __all__ = [
     "GaussianOptimizer",
     "Gaussians",
     "InstanceMask",
+    "MapSnapshot",
+    "MapViewer",
     "NovelView",
     "ObjectView",
     "Rasterizer",

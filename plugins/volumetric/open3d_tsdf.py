@@ -112,7 +112,9 @@ class Open3DTSDF(VolumetricBackend):
         return VoxelUpdate(new_voxel_keys=keys.numpy().astype(np.int64), new_block_count=int(new_blocks.numel()))
 
     def lookup_values(self, keys: np.ndarray) -> VoxelValues:
-        keys_t = torch.from_numpy(np.ascontiguousarray(keys, dtype=np.int64))
+        keys_t = torch.from_numpy(np.ascontiguousarray(keys, dtype=np.int64)).reshape(-1, 3)
+        if len(keys_t) == 0:  # Open3D's hash map refuses an empty query
+            return VoxelValues(np.zeros(0, np.float32), np.zeros(0, np.float32), np.zeros((0, 3), np.float32), np.zeros(0, bool))
         blocks = torch.div(keys_t, self.block_resolution, rounding_mode="floor")
         local = keys_t - blocks * self.block_resolution
         buf, found = self.grid.hashmap().find(self._tensor(blocks.int().numpy()))

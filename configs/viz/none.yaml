@@ -1,0 +1,2 @@
+# No viewer of the map while it is built (viz=rerun: a recording / live view).
+name: none

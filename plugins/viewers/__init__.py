@@ -1,0 +1,1 @@
+"""Viewers of the map while it is built (MapViewer interface)."""

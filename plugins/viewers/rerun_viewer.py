@@ -1,0 +1,138 @@
+"""``viz=rerun``: the map while it is built, as a Rerun recording (``map.rrd`` in the run's
+directory) and, where a display exists, in a Rerun viewer spawned for the run.
+
+Per frame (timeline ``frame``, the frame's index): the camera (``world/camera``: its pose and
+pinhole), its colour image and depth; every ``map_every`` frames and after the last one, the
+map: the TSDF's surface voxels (``world/surface``, their fused colours), the Gaussians' centres
+(``world/gaussians``, their base colours) and the labelled voxels coloured by instance
+(``world/instances``), each at most ``max_points`` points (an even subsample). World axes are
+the map's; the camera is OpenCV's (right, down, forward: Rerun's ``RDF``). Rerun puts pixel
+centres at +0.5 (its pinhole's default principal point is resolution / 2, the image centre only
+with the corner at 0), so the principal point logged is the frame's cx, cy + 0.5.
+
+Needs ``rerun-sdk`` (the extra ``viz``): ``pip install 'omnimap[viz]'``; the viewer itself is
+``rerun map.rrd`` afterwards, or live with ``spawn=true``.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import logging
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from omnimap_core.interfaces import Frame, MapSnapshot, MapViewer, PluginSpec, hookimpl
+from omnimap_core.interfaces.errors import PluginError
+
+log = logging.getLogger(__name__)
+
+#: Rerun's pixel centres are at +0.5, omnimap's at integers
+PIXEL_CENTRE_OFFSET = 0.5
+
+
+@dataclass
+class RerunConfig:
+    #: the recording; a relative path is under the run's output directory
+    path: str = "map.rrd"
+    #: also stream to a Rerun viewer spawned for the run: null = where a display exists ($DISPLAY or $WAYLAND_DISPLAY)
+    spawn: Optional[bool] = None
+    #: log the map's points every this many frames (and after the last); cameras and images every frame
+    map_every: int = 10
+    #: at most this many points per map layer (an even subsample beyond)
+    max_points: int = 200_000
+
+    def __post_init__(self):
+        if self.map_every < 1 or self.max_points < 1:
+            raise ValueError(f"map_every and max_points must be >= 1, got {self.map_every}, {self.max_points}")
+
+
+def instance_colours(ids: np.ndarray) -> np.ndarray:
+    """uint8 [N, 3]: a fixed, well-spread colour per instance id (hues a golden-ratio turn apart)."""
+    from matplotlib.colors import hsv_to_rgb
+
+    hues = (ids.astype(np.float64) * 0.618033988749895) % 1.0
+    hsv = np.stack([hues, np.full_like(hues, 0.75), np.full_like(hues, 0.95)], axis=-1)
+    return np.round(hsv_to_rgb(hsv) * 255).astype(np.uint8).reshape(-1, 3)
+
+
+def subsample(count: int, limit: int) -> slice | np.ndarray:
+    return slice(None) if count <= limit else np.linspace(0, count - 1, limit).round().astype(np.int64)
+
+
+class RerunViewer(MapViewer):
+    def __init__(self, config: RerunConfig):
+        self.config = config
+        if importlib.util.find_spec("rerun") is None:
+            raise PluginError("viz 'rerun': the rerun-sdk package is not installed; pip install 'omnimap[viz]'")
+        self.stream = None
+        self.path: Path | None = None
+        self._last: tuple[int, MapSnapshot] | None = None
+
+    def open(self, output_dir: Path) -> None:
+        import rerun as rr
+
+        self.path = Path(self.config.path) if Path(self.config.path).is_absolute() else Path(output_dir) / self.config.path
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.stream = rr.RecordingStream("omnimap")
+        spawn = self.config.spawn if self.config.spawn is not None else bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+        if spawn:
+            self.stream.spawn(connect=False)
+            self.stream.set_sinks(rr.FileSink(str(self.path)), rr.GrpcSink())
+        else:
+            self.stream.save(str(self.path))
+        self.stream.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        log.info("viz: recording to %s%s", self.path, " and a spawned Rerun viewer" if spawn else "")
+
+    def frame_integrated(self, frame: Frame, snapshot: MapSnapshot) -> None:
+        import rerun as rr
+
+        stream = self.stream
+        stream.set_time("frame", sequence=int(frame.index))
+        T = frame.T_world_cam
+        stream.log("world/camera", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
+        K = frame.K
+        stream.log("world/camera/image", rr.Pinhole(
+            focal_length=[K[0, 0], K[1, 1]], principal_point=[K[0, 2] + PIXEL_CENTRE_OFFSET, K[1, 2] + PIXEL_CENTRE_OFFSET],
+            width=frame.width, height=frame.height, camera_xyz=rr.ViewCoordinates.RDF))
+        stream.log("world/camera/image/rgb", rr.Image(np.round(np.clip(frame.rgb, 0, 1) * 255).astype(np.uint8)))
+        stream.log("world/camera/image/depth", rr.DepthImage(frame.depth, meter=1.0))
+        self._last = (int(frame.index), snapshot)
+        if snapshot.frames_integrated % self.config.map_every == 0:
+            self._log_map(snapshot)
+            self._last = None
+
+    def _log_map(self, snapshot: MapSnapshot) -> None:
+        import rerun as rr
+
+        radius = 0.5 * snapshot.voxel_size
+        layers = {"surface": snapshot.surface, "gaussians": snapshot.gaussians}
+        for name, view in layers.items():
+            if view is None:
+                continue
+            points, colours = view()
+            keep = subsample(len(points), self.config.max_points)
+            self.stream.log(f"world/{name}", rr.Points3D(points[keep], colors=colours[keep], radii=radius))
+        if snapshot.instances is not None:
+            points, ids = snapshot.instances()
+            keep = subsample(len(points), self.config.max_points)
+            self.stream.log("world/instances", rr.Points3D(points[keep], colors=instance_colours(ids[keep]), radii=radius,
+                                                          class_ids=ids[keep]))
+
+    def close(self) -> None:
+        if self.stream is None:
+            return
+        if self._last is not None:  # the map after the last frame
+            self.stream.set_time("frame", sequence=self._last[0])
+            self._log_map(self._last[1])
+        self.stream.flush()
+        self.stream.disconnect()
+        self.stream = None
+
+
+@hookimpl
+def omnimap_map_viewers():
+    return [PluginSpec("rerun", RerunViewer, RerunConfig, "Rerun recording (map.rrd) and live viewer of the map being built")]
