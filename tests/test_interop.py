@@ -390,3 +390,67 @@ def test_bag_problems_are_named(robot_bag):
         Rosbag2Source(Rosbag2Config(root=str(bag), sync_tolerance=0.001))  # depth comes 5 ms after colour
     with pytest.raises(DatasetError, match="is not a readable ROS 2 bag"):
         Rosbag2Source(Rosbag2Config(root=str(bag / "metadata.yaml")))
+
+
+# --- Replica with masks (Semantic-NeRF / vMAP layout) -----------------------------------------
+def write_replica_semantic(root: Path, frames, class_names: dict[int, str]) -> Path:
+    for i, f in enumerate(frames):
+        for folder in ("rgb", "depth", "semantic_instance", "semantic_class"):
+            (root / folder).mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(root / "rgb" / f"rgb_{i}.png"), cv2.cvtColor(np.round(f.rgb * 255).astype(np.uint8), cv2.COLOR_RGB2BGR))
+        cv2.imwrite(str(root / "depth" / f"depth_{i}.png"), np.round(f.depth * 1000).astype(np.uint16))
+        cv2.imwrite(str(root / "semantic_instance" / f"semantic_instance_{i}.png"), f.gt_instance_mask.astype(np.uint16))
+        cv2.imwrite(str(root / "semantic_class" / f"semantic_class_{i}.png"), f.gt_class_mask.astype(np.uint16))
+    (root / "traj_w_c.txt").write_text("".join(" ".join(f"{v:.17g}" for v in f.T_world_cam.ravel()) + "\n" for f in frames))
+    (root / "info_semantic.json").write_text(json.dumps({"classes": [{"id": k, "name": v} for k, v in class_names.items()]}))
+    return root
+
+
+def test_replica_semantic_layout_reads_frames_masks_classes_and_a_labelled_ground_truth(tmp_path, tiny_frames):
+    """Bugs caught: instance and class masks swapped, class names not read from info_semantic.json,
+    GT points back-projected with the wrong pose (off the surface) or given another pixel's label."""
+    from omnimap_plugins.datasets.replica_semantic import ReplicaSemanticConfig, ReplicaSemanticSource
+    from omnimap_plugins.datasets.synthetic.scene import CLASS_NAMES
+
+    source_truth, frames = tiny_frames
+    K = frames[0].K
+    root = write_replica_semantic(tmp_path / "room_0", frames, dict(CLASS_NAMES))
+    source = ReplicaSemanticSource(ReplicaSemanticConfig(root=str(root), fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2],
+                                                         gt_frame_stride=2, gt_pixel_stride=2))
+    assert source.class_names == dict(CLASS_NAMES)
+    for a, b in zip(source, frames):
+        np.testing.assert_array_equal(a.gt_instance_mask, b.gt_instance_mask)
+        np.testing.assert_array_equal(a.gt_class_mask, b.gt_class_mask)
+        np.testing.assert_allclose(a.T_world_cam, b.T_world_cam, atol=1e-12)
+        assert np.abs(a.depth - b.depth).max() <= 0.5e-3 + 1e-6
+    gt, reference = source.ground_truth(), source_truth.ground_truth()
+    assert len(gt.surface_points) > 5000 and gt.visible.all()
+    tree = cKDTree(reference.surface_points)
+    distance, nearest = tree.query(gt.surface_points)
+    assert np.median(distance) < 0.02  # on the GT surface (1000 reference points per m²: ~1.6 cm apart)
+    agree = gt.point_class_ids == reference.point_class_ids[nearest]
+    assert agree.mean() > 0.95  # the same labels as the GT surface there (boundaries differ)
+
+
+@pytest.mark.slow
+def test_the_semantic_metrics_run_on_replica_semantic_as_on_the_same_frames_of_the_room(tmp_path, tiny_frames):
+    """Bug caught: the source's GT not reaching the semantic metrics (mIoU missing), or labels
+    that disagree with the frames' (the mIoU would fall far below the room's own on the same frames)."""
+    from omnimap_plugins.datasets.synthetic.scene import CLASS_NAMES
+
+    _, frames = tiny_frames
+    K = frames[0].K
+    root = write_replica_semantic(tmp_path / "room_0", frames, dict(CLASS_NAMES))
+    common = ["experiment=clean_masks", "gaussians=none", "fusion.instance_skip=1", "eval.mesh_samples=20000"]
+    runs = {"replica_semantic": ["dataset=replica_semantic", f"dataset.root={root}", f"dataset.fx={K[0, 0]}", f"dataset.fy={K[1, 1]}",
+                                 f"dataset.cx={K[0, 2]}", f"dataset.cy={K[1, 2]}"],
+            "synthetic": ["dataset.width=160", "dataset.height=120", "dataset.focal=130", "dataset.num_frames=40",
+                          f"dataset.max_frames={len(frames)}"]}
+    miou = {}
+    for name, dataset in runs.items():
+        done = omnimap("run", *dataset, *common, f"output_dir={tmp_path / name}", cwd=tmp_path)
+        assert done.returncode == 0, done.stderr[-3000:]
+        miou[name] = json.loads((tmp_path / name / "metrics.json").read_text())["semantics"]["mIoU"]
+    # scored on the very pixels the map was built from (the room's GT also holds surface the
+    # frames saw only at mask boundaries): not lower than the room's own score
+    assert miou["synthetic"] > 0.5 and miou["replica_semantic"] >= miou["synthetic"] - 0.05
