@@ -111,6 +111,11 @@ def run_app(cfg: DictConfig) -> float | None:
         if cfg.eval.objective:
             value = objective_value(result.metrics, cfg.eval.objective)
             log.info("objective %s = %.6g", cfg.eval.objective, value)
+            if not math.isfinite(value):
+                if HydraConfig.get().mode != RunMode.MULTIRUN:
+                    raise ConfigError(f"eval.objective={cfg.eval.objective} is {value}")
+                log.warning("objective %s is %s: the sweeper counts this trial as failed", cfg.eval.objective, value)
+                return float("nan")  # Optuna marks a NaN trial failed and goes on with the study
             return value
         return None
     except OmniMapError as exc:

@@ -78,17 +78,18 @@ def evaluate_map(directory: str | Path, overrides: list[str] = (), registry: Plu
     validate(cfg, registry)
     dataset = dataset or registry.build("dataset", cfg.dataset)
     gt = dataset.ground_truth()
+    mesh_file = directory / "mesh.ply"
+    if (gt is not None or cfg.eval.gt_mesh) and not mesh_file.is_file():
+        raise OmniMapError(f"eval: {mesh_file} is missing")
     mesh_gt = gt if not cfg.eval.gt_mesh else mesh_ground_truth(
         cfg.eval.gt_mesh, map_cameras(directory), cfg.eval.gt_mesh_density, cfg.eval.seed)
     metrics_path = directory / "metrics.json"
     metrics = read_json(metrics_path) if metrics_path.is_file() else {}
     if mesh_gt is None:
+        metrics.pop("mesh_gt", None)
         metrics.update(mesh=None, mesh_reason="the dataset provides no ground truth (give eval.gt_mesh=PATH)")
     else:
         metrics.pop("mesh_reason", None)
-        mesh_file = directory / "mesh.ply"
-        if not mesh_file.is_file():
-            raise OmniMapError(f"eval: {mesh_file} is missing")
         metrics["mesh"] = mesh_quality(mesh_file, mesh_gt, cfg.eval)
         metrics["mesh_gt"] = str(cfg.eval.gt_mesh) if cfg.eval.gt_mesh else "dataset"
         for name in ("mesh_tsdf", "mesh_rendered"):
@@ -111,18 +112,23 @@ def evaluate_map(directory: str | Path, overrides: list[str] = (), registry: Plu
 
 
 def objective_value(metrics: dict, path: str) -> float:
-    """The number at the dotted ``path`` of ``metrics`` (``eval.objective``); ConfigError naming
-    what is there where it is missing or not a finite number."""
-    node, walked = metrics, []
+    """The number at the dotted ``path`` of ``metrics`` (``eval.objective``; may be inf or nan, e.g.
+    the accuracy of an empty mesh); ConfigError naming what is there where it is missing or not a number."""
+    node, walked, parent = metrics, [], {}
     for key in path.split("."):
         if not isinstance(node, dict) or key not in node:
-            there = sorted(node) if isinstance(node, dict) else type(node).__name__
+            if isinstance(node, dict):
+                there = f"has {sorted(node)}"
+            elif node is None:  # e.g. mesh: null, with mesh_reason beside it
+                there = f"is null: {parent.get(walked[-1] + '_reason', 'no reason given')}"
+            else:
+                there = f"is a {type(node).__name__}"
             raise ConfigError(f"eval.objective={path}: metrics.json has no {'.'.join([*walked, key])!r} "
-                              f"({'.'.join(walked) or 'the top level'} has {there})")
-        node = node[key]
+                              f"({'.'.join(walked) or 'the top level'} {there})")
+        parent, node = node, node[key]
         walked.append(key)
-    if isinstance(node, bool) or not isinstance(node, (int, float)) or not math.isfinite(node):
-        raise ConfigError(f"eval.objective={path}: {node!r} is not a finite number")
+    if isinstance(node, bool) or not isinstance(node, (int, float)):
+        raise ConfigError(f"eval.objective={path}: {node!r} is not a number")
     return float(node)
 
 
@@ -131,7 +137,11 @@ def map_cameras(directory: Path) -> list[tuple[np.ndarray, np.ndarray, int, int]
     trajectory = read_trajectory(directory)
     if trajectory is None:
         raise OmniMapError(f"eval.gt_mesh: {directory / TRAJECTORY_FILE} is missing (the GT mesh is culled to the map's cameras)")
-    return [(trajectory.K, T, trajectory.width, trajectory.height) for T in trajectory.frames.values()]
+    cameras = []
+    for index, T in trajectory.frames.items():
+        K, width, height = trajectory.camera(index)
+        cameras.append((K, T, width, height))
+    return cameras
 
 
 def load_run_config(directory: Path, overrides: list[str]) -> DictConfig:

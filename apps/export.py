@@ -33,6 +33,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from omnimap_core.gaussians.ply import read_gaussians_ply
+from omnimap_core.geometry import CORNER_ORIGIN_OFFSET, OPENCV_TO_OPENGL
 from omnimap_core.gaussians.projection import SH_C0
 from omnimap_core.interfaces.errors import ConfigError, OmniMapError
 from omnimap_core.io import atomic_write, write_json, write_ply_vertices
@@ -42,10 +43,6 @@ from omnimap_core.trajectory import TRAJECTORY_FILE, read_trajectory
 from .rundir import publish, require_empty_output, staging_dir
 
 FORMATS = ("inria", "nerfstudio", "colmap")
-#: OpenCV camera axes (x right, y down, z forward) <-> OpenGL's (x right, y up, z backwards)
-OPENCV_TO_OPENGL = np.diag([1.0, -1.0, -1.0, 1.0])
-#: nerfstudio and COLMAP put pixel centres at +0.5 (the image's corner is 0), omnimap at 0
-PIXEL_CENTRE_OFFSET = 0.5
 #: depth PNGs in millimetres (nerfstudio's default depth_unit_scale_factor is 1e-3)
 DEPTH_PNG_UNITS_PER_METRE = 1000.0
 
@@ -74,7 +71,10 @@ def saved_gaussian_state(directory: Path) -> dict[str, np.ndarray] | None:
         state_dir = find_state(directory)
     except StateError:
         return None
-    return read_component(state_dir, "gaussians") if (state_dir / "gaussians.npz").is_file() else None
+    if not (state_dir / "gaussians.npz").is_file():
+        return None
+    wanted = lambda key: key == "keyframes" or key.startswith("keyframe.") or (key.startswith("adam.") and key.endswith(".step"))
+    return read_component(state_dir, "gaussians", wanted)
 
 
 def map_views(directory: Path, state: dict[str, np.ndarray] | None) -> list[ExportView]:
@@ -92,8 +92,11 @@ def map_views(directory: Path, state: dict[str, np.ndarray] | None) -> list[Expo
     trajectory = read_trajectory(directory)
     if trajectory is None:
         raise OmniMapError(f"export: {Path(directory) / TRAJECTORY_FILE} is missing: is {directory} an `omnimap run` output directory?")
-    return [ExportView(int(index), trajectory.K, T, trajectory.width, trajectory.height)
-            for index, T in sorted(trajectory.frames.items(), key=lambda item: int(item[0]))]
+    views = []
+    for index, T in sorted(trajectory.frames.items(), key=lambda item: int(item[0])):
+        K, width, height = trajectory.camera(index)
+        views.append(ExportView(int(index), K, T, width, height))
+    return views
 
 
 def optimiser_steps(state: dict[str, np.ndarray] | None) -> int:
@@ -168,7 +171,8 @@ def export_inria(directory: Path, views: list[ExportView], out: Path, steps: int
     write_json(out / "cameras.json", [inria_camera(i, v) for i, v in enumerate(views)])
     degree = read_gaussians_ply(splats).sh_degree
     # the Inria viewer parses this argparse.Namespace repr for the SH degree and the image folder
-    (out / "cfg_args").write_text(f"Namespace(sh_degree={degree}, source_path='', model_path='{out.name}', images='images', "
+    # (paths relative to the model directory, which holds images/ too)
+    (out / "cfg_args").write_text(f"Namespace(sh_degree={degree}, source_path='.', model_path='.', images='images', "
                                   "resolution=-1, white_background=False, data_device='cuda', eval=False)")
     images = write_images(views, out / "images")
     return {"cameras": len(views), "images": images, "point_cloud": str(ply.relative_to(out)), "sh_degree": degree}
@@ -176,21 +180,21 @@ def export_inria(directory: Path, views: list[ExportView], out: Path, steps: int
 
 def nerfstudio_intrinsics(K: np.ndarray, width: int, height: int) -> dict:
     return {"camera_model": "OPENCV", "fl_x": float(K[0, 0]), "fl_y": float(K[1, 1]),
-            "cx": float(K[0, 2]) + PIXEL_CENTRE_OFFSET, "cy": float(K[1, 2]) + PIXEL_CENTRE_OFFSET, "w": int(width), "h": int(height),
+            "cx": float(K[0, 2]) + CORNER_ORIGIN_OFFSET, "cy": float(K[1, 2]) + CORNER_ORIGIN_OFFSET, "w": int(width), "h": int(height),
             "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0}
 
 
 def export_nerfstudio(directory: Path, views: list[ExportView], out: Path, steps: int) -> dict:
     if any(v.rgb is None for v in views):
         raise OmniMapError(f"export format=nerfstudio: {directory} holds no keyframe images (map with gaussians=incremental)")
-    first = views[0]
-    shared = nerfstudio_intrinsics(first.K, first.width, first.height)
+    # nerfstudio takes a top-level intrinsic for every frame: keys that vary go on each frame only
+    own = [nerfstudio_intrinsics(view.K, view.width, view.height) for view in views]
+    shared = {key: value for key, value in own[0].items() if all(o[key] == value for o in own)}
     frames = []
-    for view in views:
+    for view, intrinsics in zip(views, own):
         frame = {"file_path": f"images/{view.image_name}", "depth_file_path": f"depths/{view.image_name}",
                  "transform_matrix": (view.T_world_cam @ OPENCV_TO_OPENGL).tolist()}
-        own = nerfstudio_intrinsics(view.K, view.width, view.height)
-        frame.update({k: v for k, v in own.items() if v != shared[k]})  # per-frame intrinsics where they differ
+        frame.update({key: value for key, value in intrinsics.items() if key not in shared})
         frames.append(frame)
         write_png_depth(out / "depths" / view.image_name, view.depth)
     write_images(views, out / "images")
@@ -204,8 +208,8 @@ def export_colmap(directory: Path, views: list[ExportView], out: Path, steps: in
     model.mkdir(parents=True)
     cameras, camera_lines, image_lines = {}, [], []
     for image_id, view in enumerate(views, start=1):
-        params = (float(view.K[0, 0]), float(view.K[1, 1]), float(view.K[0, 2]) + PIXEL_CENTRE_OFFSET,
-                  float(view.K[1, 2]) + PIXEL_CENTRE_OFFSET)
+        params = (float(view.K[0, 0]), float(view.K[1, 1]), float(view.K[0, 2]) + CORNER_ORIGIN_OFFSET,
+                  float(view.K[1, 2]) + CORNER_ORIGIN_OFFSET)
         key = (view.width, view.height, params)
         if key not in cameras:
             cameras[key] = len(cameras) + 1

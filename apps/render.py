@@ -254,16 +254,19 @@ def _write_video(tmp: Path, frames: Iterator[np.ndarray], fps: float, size: tupl
     if codec == "h264":
         import imageio_ffmpeg
 
-        # yuv420p: the pixel format every H.264 player decodes (it needs even sizes: an odd one is
-        # scaled up by one pixel, macro_block_size=2)
+        # yuv420p: the pixel format every H.264 player decodes; it needs even sizes, so an odd
+        # width or height gets one black column or row (padded, not resampled)
         writer = imageio_ffmpeg.write_frames(str(tmp), size, fps=float(fps), codec="libx264", pix_fmt_out="yuv420p",
-                                             macro_block_size=2, output_params=["-movflags", "+faststart"])
-        writer.send(None)
+                                             macro_block_size=1,
+                                             output_params=["-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2", "-movflags", "+faststart"])
         try:
+            writer.send(None)
             for frame in frames:
                 writer.send(np.ascontiguousarray(frame[:, :, ::-1]))
-        finally:
             writer.close()
+        except (OSError, RuntimeError) as exc:  # ffmpeg exited: imageio-ffmpeg raises these with its log
+            raise OmniMapError(f"video: ffmpeg could not write the H.264 video ({type(exc).__name__}: {exc}); "
+                               "render with video=false") from None
         return
     writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), size)
     if not writer.isOpened():

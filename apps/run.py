@@ -200,11 +200,13 @@ class MappingPipeline:
                 viewer.frame_integrated(frame, self.mapper.snapshot())
 
         viewer.open(work_dir)
+        completed = False
         try:
             yield show
+            completed = True
         finally:
             with self.mapper.timer.run_once("viz_close"):  # the map after the last frame, flushed
-                viewer.close()
+                viewer.close(completed)
 
     def save_state(self, work_dir: Path) -> None:
         """Save the mapper's state (a checkpoint, or the final state), recording its cost."""

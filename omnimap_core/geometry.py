@@ -80,6 +80,14 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: tuple[float, float, float] 
     return T
 
 
+#: flips OpenCV camera axes (x right, y down, z forward) to OpenGL's (x right, y up, z backwards)
+#: and back: ``T_world_cam_gl = T_world_cam_cv @ OPENCV_TO_OPENGL`` (nerfstudio, Blender, SuperSplat)
+OPENCV_TO_OPENGL = np.diag([1.0, -1.0, -1.0, 1.0])
+#: what tools that put pixel centres at +0.5 (the image's corner at 0: COLMAP, nerfstudio, gsplat,
+#: Rerun) add to omnimap's principal point, whose pixel centres are at integers
+CORNER_ORIGIN_OFFSET = 0.5
+
+
 def nearest_pixels(points: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray, width: int, height: int):
     """(u, v, z, inside) of world ``points`` [N, 3]: the nearest pixel (integer pixel centres), the
     z-depth, and whether the point lies in front of the camera and inside the image."""

@@ -13,6 +13,7 @@ ScanNet's do.
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +22,8 @@ import trimesh
 from .geometry import nearest_pixels, resize_intrinsics
 from .interfaces import SceneGroundTruth
 from .interfaces.errors import OmniMapError
+
+log = logging.getLogger(__name__)
 
 #: a point within this distance (m) of the rendered GT depth is seen
 OCCLUSION_TOLERANCE = 0.03
@@ -91,6 +94,12 @@ def mesh_ground_truth(path: str | Path, cameras: list[tuple[np.ndarray, np.ndarr
             new_width, new_height = RENDER_WIDTH, max(round(height * RENDER_WIDTH / width), 1)
             K, width, height = resize_intrinsics(K, new_width / width, new_height / height), new_width, new_height
         visible |= surface_seen_from(points, normals, K, T, depth_of_mesh(scene, K, T, width, height))
+    if not visible.any():
+        raise OmniMapError(f"eval.gt_mesh: no point of {path} faces a camera of the map unoccluded: is it in the poses' "
+                           "world frame and metres, and are its triangles wound outwards?")
+    if visible.mean() < 0.02:
+        log.warning("eval.gt_mesh: the cameras saw %.2f %% of %s: triangles wound inwards or another frame?",
+                    100 * visible.mean(), path)
     return SceneGroundTruth(surface_points=points, surface_normals=normals, visible=visible, point_class_ids=np.zeros(len(points), np.int32),
                             point_instance_ids=np.zeros(len(points), np.int32), class_names={},
                             surface_vertices=vertices, surface_faces=faces)

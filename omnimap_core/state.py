@@ -21,6 +21,7 @@ import json
 import os
 import shutil
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -135,11 +136,13 @@ def read_state_meta(state_dir: Path) -> dict:
     return meta
 
 
-def read_component(state_dir: Path, name: str) -> Arrays:
+def read_component(state_dir: Path, name: str, keys: Callable[[str], bool] | None = None) -> Arrays:
+    """The arrays of a state component (only those whose name ``keys`` accepts: a large map's
+    Gaussian state is mostly optimiser moments that a reader of its keyframes does not need)."""
     path = Path(state_dir) / f"{name}.npz"
     try:
         with np.load(path, allow_pickle=False) as data:
-            return {key: data[key] for key in data.files}
+            return {key: data[key] for key in data.files if keys is None or keys(key)}
     except FileNotFoundError:
         raise StateError(f"{path}: missing from the saved state") from None
     except Exception as exc:  # zipfile, zlib and numpy's format parser each raise their own types

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Iterator, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -90,7 +90,8 @@ LEGACY_TRAJECTORY_FILE = "cameras.json"
 @dataclass
 class Trajectory:
     """What :data:`TRAJECTORY_FILE` holds: the first frame's image size and intrinsics, every
-    mapped frame's camera-to-world pose by frame index (as written, a string) and the keyframes."""
+    mapped frame's camera-to-world pose by frame index (as written, a string), the keyframes,
+    and the intrinsics of the frames whose camera differs from the first's."""
 
     path: Path
     width: int
@@ -98,16 +99,26 @@ class Trajectory:
     K: np.ndarray
     frames: dict[str, np.ndarray]
     keyframes: list[int]
+    other_intrinsics: dict[str, tuple[np.ndarray, int, int]] = field(default_factory=dict)
+
+    def camera(self, index: str) -> tuple[np.ndarray, int, int]:
+        """(K, width, height) of frame ``index``."""
+        return self.other_intrinsics.get(index, (self.K, self.width, self.height))
 
 
 def write_trajectory(path: Path, cameras: CameraTrack, keyframes: list[int]) -> None:
     arrays = cameras.arrays()
     order = np.argsort(arrays["indices"], kind="stable")
     first = order[0]
+    differs = [i for i in order if not (np.array_equal(arrays["K"][i], arrays["K"][first])
+                                        and np.array_equal(arrays["size"][i], arrays["size"][first]))]
     write_json(path, {
         "width": int(arrays["size"][first, 0]), "height": int(arrays["size"][first, 1]), "K": arrays["K"][first].tolist(),
         "frames": {str(arrays["indices"][i]): arrays["T_world_cam"][i].tolist() for i in order},
         "keyframes": list(keyframes),
+        **({"frame_intrinsics": {str(arrays["indices"][i]): {"K": arrays["K"][i].tolist(), "width": int(arrays["size"][i, 0]),
+                                                            "height": int(arrays["size"][i, 1])} for i in differs}}
+           if differs else {}),
     })
 
 
@@ -142,12 +153,19 @@ def read_trajectory(directory: Path) -> Trajectory | None:
         width, height = int(data["width"]), int(data["height"])
         frames = {str(k): np.array(v, dtype=np.float64) for k, v in data["frames"].items()}
         keyframes = [int(k) for k in data.get("keyframes", [])]
+        others = {str(k): (np.array(v["K"], dtype=np.float64), int(v["width"]), int(v["height"]))
+                  for k, v in data.get("frame_intrinsics", {}).items()}
     except (ValueError, KeyError, TypeError, AttributeError) as exc:
         raise OmniMapError(f"{path}: not an omnimap trajectory (need width, height, K, frames): "
                            f"{type(exc).__name__}: {exc}") from None
+    if not frames:
+        raise OmniMapError(f"{path}: 'frames' is empty (a map of no frames)")
+    bad = next((k for k, (K_k, w, h) in others.items() if K_k.shape != (3, 3) or not np.isfinite(K_k).all() or min(w, h) < 1), None)
+    if bad is not None:
+        raise OmniMapError(f"{path}: frame_intrinsics[{bad!r}] needs a finite 3x3 K and a positive width/height")
     if K.shape != (3, 3) or not np.isfinite(K).all() or width < 1 or height < 1:
         raise OmniMapError(f"{path}: need a finite 3x3 K and a positive width/height, got K {K.tolist()}, {width}x{height}")
     bad = next((k for k, T in frames.items() if T.shape != (4, 4) or not np.isfinite(T).all()), None)
     if bad is not None:
         raise OmniMapError(f"{path}: frames[{bad!r}] must be a finite 4x4 pose, got {frames[bad].tolist()}")
-    return Trajectory(path, width, height, K, frames, keyframes)
+    return Trajectory(path, width, height, K, frames, keyframes, others)

@@ -94,3 +94,37 @@ def test_a_bad_gt_mesh_is_named(room_map, tmp_path):
     (tmp_path / "bad.ply").write_text("ply\nformat ascii 1.0\nelement vertex 1\nend_header\n1 2\n")
     with pytest.raises(OmniMapError, match="eval.gt_mesh: .*bad.ply"):
         mesh_ground_truth(tmp_path / "bad.ply", map_cameras(room_map), DENSITY, seed=0)
+
+
+def test_a_wall_partly_hidden_behind_another_is_culled_as_by_hand_geometry(tmp_path):
+    """An independent case (not the synthetic room's rule the culling shares). A camera at x = 0.5,
+    z = 0 looks down +z with a 90-degree view (x within z/1 of 0.5). A back wall x, y in [-1, 1]
+    at z = 2 and a front wall x in [-1, 0] at z = 1. By hand: the view holds x in [-0.5, 1.5] at
+    z = 1, so the front wall is seen for x > -0.5 only; a ray through the front wall at x_f lands
+    on the back wall at 2 x_f - 0.5, so x_f in [-0.5, 0] hides the back wall for x in [-1.5, -0.5].
+    Bugs caught: occlusion not tested (hidden surface counted), the frustum not tested, the facing
+    sign flipped (nothing seen: an error)."""
+    def wall(x0, x1, z, towards_camera=True):
+        vertices = np.array([[x0, -1.0, z], [x1, -1.0, z], [x1, 1.0, z], [x0, 1.0, z]])
+        faces = [[0, 2, 1], [0, 3, 2]] if towards_camera else [[0, 1, 2], [0, 2, 3]]
+        return trimesh.Trimesh(vertices, faces, process=False)
+
+    back, front = wall(-1.0, 1.0, 2.0), wall(-1.0, 0.0, 1.0)
+    assert back.face_normals[0, 2] < 0  # facing the camera at z = 0
+    path = tmp_path / "walls.ply"
+    trimesh.util.concatenate([back, front]).export(path)
+    K = np.array([[100.0, 0, 99.5], [0, 100.0, 99.5], [0, 0, 1]])  # 200 x 200 px, 90 degrees
+    T = np.eye(4)
+    T[0, 3] = 0.5
+    gt = mesh_ground_truth(path, [(K, T, 200, 200)], 4000.0, seed=0)
+    x, y, z = gt.surface_points.T
+    margin = 0.02  # a pixel is 1-2 cm on these walls
+    on_back, on_front = np.abs(z - 2.0) < 1e-6, np.abs(z - 1.0) < 1e-6
+    assert on_back.sum() > 10_000 and on_front.sum() > 5_000
+    assert not gt.visible[on_back & (x < -0.5 - margin)].any() and gt.visible[on_back & (x > -0.5 + margin)].all()
+    inside = on_front & (np.abs(y) < 1 - margin)
+    assert not gt.visible[on_front & (x < -0.5 - margin)].any() and gt.visible[inside & (x > -0.5 + margin)].all()
+    flipped = tmp_path / "flipped.ply"
+    wall(-1.0, 1.0, 2.0, towards_camera=False).export(flipped)
+    with pytest.raises(OmniMapError, match="wound outwards"):
+        mesh_ground_truth(flipped, [(K, T, 200, 200)], 1000.0, seed=0)

@@ -5,6 +5,7 @@ reader (plyfile, pycolmap) or checked against the format's stated conventions.""
 from __future__ import annotations
 
 import json
+import logging
 import re
 import shutil
 from pathlib import Path
@@ -252,6 +253,10 @@ class BagWriter:
             header=self.header(stamp, frame_id), height=height, width=width, encoding=encoding, is_bigendian=0,
             step=data.size // height, data=data), stamp)
 
+    def compressed(self, topic: str, stamp: float, frame_id: str, data: bytes, format: str) -> None:
+        self.write(topic, self.types["sensor_msgs/msg/CompressedImage"](
+            header=self.header(stamp, frame_id), format=format, data=np.frombuffer(data, np.uint8).copy()), stamp)
+
     def camera_info(self, topic: str, stamp: float, frame_id: str, K: np.ndarray, width: int, height: int, d=(0.0,) * 5) -> None:
         T = self.types
         self.write(topic, T["sensor_msgs/msg/CameraInfo"](
@@ -291,10 +296,25 @@ COLOR, DEPTH, INFO = "/camera/camera/color/image_raw", "/camera/camera/aligned_d
 T_BASE_OPTICAL = np.array([[0.0, 0.0, 1.0, 0.10], [-1.0, 0.0, 0.0, 0.02], [0.0, -1.0, 0.0, 0.30], [0.0, 0.0, 0.0, 1.0]])
 
 
-def write_robot_bag(path: Path, scannet_root: Path, frames, pose_source: str = "tf") -> list[float]:
+def compressed_depth(depth_mm: np.ndarray, encoding: str) -> bytes:
+    """compressed_depth_image_transport's message body: a 12-byte header, then a 16-bit PNG (32FC1:
+    quantised inverse depth q = A / depth + B, its A and B in the header)."""
+    import struct
+
+    quant_a, quant_b = 1000.0, 10.0
+    if encoding == "16UC1":
+        raw = depth_mm
+    else:
+        metres = depth_mm.astype(np.float64) / 1000
+        raw = np.where(metres > 0, np.round(quant_a / np.where(metres > 0, metres, 1) + quant_b), 0).astype(np.uint16)
+    return struct.pack("<iff", 0, quant_a, quant_b) + cv2.imencode(".png", raw)[1].tobytes()
+
+
+def write_robot_bag(path: Path, scannet_root: Path, frames, pose_source: str = "tf", compression: str | None = None) -> list[float]:
     """The ScanNet layout's images as a robot records them: colour (the decoded JPEG, twice the depth
-    resolution) with its camera info, depth 16UC1 in mm 5 ms later, the base's pose in ``map`` at
-    50 Hz between the images (/tf or odometry) and the camera on the base in /tf_static."""
+    resolution) with its camera info, depth 16UC1 in mm 5 ms later, the base's pose in ``map``
+    10 ms before and after each image (/tf or odometry) and the camera on the base in /tf_static.
+    ``compression``: colour as PNG CompressedImage and depth as compressedDepth of that encoding."""
     from omnimap_core.geometry import resize_intrinsics
 
     stamps = [100.0 + 0.2 * i for i in range(len(frames))]
@@ -305,10 +325,16 @@ def write_robot_bag(path: Path, scannet_root: Path, frames, pose_source: str = "
             color = cv2.cvtColor(cv2.imread(str(scannet_root / "color" / f"{i}.jpg")), cv2.COLOR_BGR2RGB)
             depth = cv2.imread(str(scannet_root / "depth" / f"{i}.png"), cv2.IMREAD_UNCHANGED)
             bag.camera_info(INFO, stamp, "camera_color_optical_frame", K_color, color.shape[1], color.shape[0])
-            bag.image(COLOR, stamp, "camera_color_optical_frame", color, "rgb8")
-            bag.image(DEPTH, stamp + 0.005, "camera_color_optical_frame", depth, "16UC1")
+            if compression is None:
+                bag.image(COLOR, stamp, "camera_color_optical_frame", color, "rgb8")
+                bag.image(DEPTH, stamp + 0.005, "camera_color_optical_frame", depth, "16UC1")
+            else:
+                png = cv2.imencode(".png", cv2.cvtColor(color, cv2.COLOR_RGB2BGR))[1].tobytes()
+                bag.compressed(COLOR + "/compressed", stamp, "camera_color_optical_frame", png, "rgb8; png compressed bgr8")
+                bag.compressed(DEPTH + "/compressedDepth", stamp + 0.005, "camera_color_optical_frame",
+                               compressed_depth(depth, compression), f"{compression}; compressedDepth png")
             T_map_base = frame.T_world_cam @ np.linalg.inv(T_BASE_OPTICAL)
-            for offset in (-0.01, 0.0, 0.01):  # the pose at the image's own stamp among the samples
+            for offset in (-0.01, 0.01):  # the pose interpolated at the image's stamp
                 if pose_source == "tf":
                     bag.tf(stamp + offset, "map", "base_link", T_map_base)
                 else:
@@ -341,6 +367,25 @@ def test_a_ros2_bag_reads_as_the_same_frames_as_its_scannet_layout(capture, tmp_
         np.testing.assert_array_equal(a.depth, b.depth)
         np.testing.assert_allclose(a.K, original.K, rtol=0, atol=1e-9)
         np.testing.assert_allclose(a.T_world_cam, original.T_world_cam, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("encoding", ["16UC1", "32FC1"])
+def test_compressed_images_and_compressed_depth_read_as_the_raw_ones(capture, tmp_path, encoding):
+    """Bugs caught: compressedDepth's 12-byte header decoded as PNG, 32FC1's quantised inverse
+    depth read as millimetres, PNG colour left in OpenCV's BGR."""
+    root, frames = capture
+    write_robot_bag(tmp_path / "bag", root, frames, compression=encoding)
+    read = list(Rosbag2Source(Rosbag2Config(root=str(tmp_path / "bag"), color_topic=COLOR + "/compressed",
+                                            depth_topic=DEPTH + "/compressedDepth")))
+    from_scannet = list(ScanNetSource(ScanNetConfig(root=str(root))))
+    assert len(read) == len(frames)
+    for a, b in zip(read, from_scannet):
+        np.testing.assert_array_equal(a.rgb, b.rgb)
+        valid = b.depth > 0
+        np.testing.assert_array_equal(a.depth > 0, valid)
+        # 32FC1's quantisation: a step of q is z^2 / A in depth (A = 1000), rounding half of it
+        tolerance = 1e-6 if encoding == "16UC1" else 1.05 * b.depth[valid] ** 2 / 1000.0 / 2 + 1e-6
+        assert (np.abs(a.depth - b.depth)[valid] <= tolerance).all()
 
 
 def test_transforms_between_samples_are_interpolated():
@@ -454,3 +499,32 @@ def test_the_semantic_metrics_run_on_replica_semantic_as_on_the_same_frames_of_t
     # scored on the very pixels the map was built from (the room's GT also holds surface the
     # frames saw only at mask boundaries): not lower than the room's own score
     assert miou["synthetic"] > 0.5 and miou["replica_semantic"] >= miou["synthetic"] - 0.05
+
+
+def test_frames_with_their_own_intrinsics_export_and_read_as_nerfstudio_reads_them(gaussian_map, keyframes, tmp_path, caplog):
+    """Bugs caught: a varying intrinsic written at the top level (nerfstudio then uses it for every
+    frame), a top-level value not holding for every frame as in nerfstudio's dataparser, a 3x4
+    transform_matrix (written by some tools) refused."""
+    import dataclasses
+
+    from omnimap_apps.export import export_nerfstudio
+
+    views = [dataclasses.replace(v) for v in keyframes[:3]]
+    views[1].K = views[1].K.copy()
+    views[1].K[0, 0] *= 1.1  # e.g. ARKit's per-frame focal length
+    out = tmp_path / "ns"
+    out.mkdir()
+    export_nerfstudio(gaussian_map, views, out, steps=0)
+    document = json.loads((out / "transforms.json").read_text())
+    assert "fl_x" not in document and "fl_y" in document  # fl_x varies: on every frame only
+    assert [f["fl_x"] for f in document["frames"]] == [v.K[0, 0] for v in views]
+    for frame, view in zip(TransformsSource(TransformsConfig(root=str(out))), views):
+        np.testing.assert_allclose(frame.K, view.K, atol=1e-9)
+
+    document["fl_x"] = float(views[0].K[0, 0])  # at the top level it holds for every frame (nerfstudio's rule)
+    document["frames"][0]["transform_matrix"] = document["frames"][0]["transform_matrix"][:3]
+    (out / "transforms.json").write_text(json.dumps(document))
+    with caplog.at_level(logging.WARNING):
+        read = list(TransformsSource(TransformsConfig(root=str(out))))
+    assert all(f.K[0, 0] == views[0].K[0, 0] for f in read) and "frames[1]: its fl_x" in caplog.text
+    np.testing.assert_allclose(read[0].T_world_cam, views[0].T_world_cam, atol=1e-9)

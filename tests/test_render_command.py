@@ -187,6 +187,18 @@ def test_depth_normal_instance_and_video(capsys, map_dir, pose_files, tmp_path):
     assert error(first) < 0.5 * min(error(first[:, :, ::-1]), error(third)), (error(first), error(first[:, :, ::-1]), error(third))
 
 
+def test_an_odd_sized_video_is_padded_not_resampled(capsys, map_dir, pose_files, tmp_path):
+    """Bug caught: an odd size failing H.264's even-size rule, or the video shifted against the views."""
+    import imageio_ffmpeg
+
+    render(capsys, map_dir, pose_files["traj"], tmp_path, "width=33", "height=25", "video=true")
+    meta = next(imageio_ffmpeg.read_frames(str(tmp_path / "video.mp4")))
+    assert tuple(meta["size"]) == (34, 26)
+    ok, first = cv2.VideoCapture(str(tmp_path / "video.mp4")).read()
+    rgb = cv2.imread(str(tmp_path / "rgb" / "000000.png")).astype(int)
+    assert ok and np.abs(first[:25, :33].astype(int) - rgb).mean() < 0.8 * np.abs(first[:25, 1:34].astype(int) - rgb).mean()
+
+
 def test_without_imageio_ffmpeg_the_video_is_mpeg4_with_a_warning(capsys, map_dir, pose_files, tmp_path, monkeypatch, caplog):
     """Bug caught: a missing optional extra failing the render, or silently writing a video
     browsers do not play."""

@@ -80,14 +80,15 @@ def test_an_optuna_sweep_optimises_the_objective_omnimap_run_returns(tmp_path):
 def test_an_objective_not_in_the_metrics_is_named(tmp_path):
     from omnimap_apps.evaluate import objective_value
 
-    metrics = {"mesh": {"f_score": 0.9, "accuracy_cm": 1.0}, "rendering": None}
+    metrics = {"mesh": {"f_score": 0.9, "accuracy_cm": 1.0}, "rendering": None, "rendering_reason": "no Gaussian stage"}
     assert objective_value(metrics, "mesh.f_score") == 0.9
     with pytest.raises(ConfigError, match=r"no 'mesh.fscore' \(mesh has \['accuracy_cm', 'f_score'\]\)"):
         objective_value(metrics, "mesh.fscore")
-    with pytest.raises(ConfigError, match="no 'rendering.novel'"):
+    with pytest.raises(ConfigError, match=r"no 'rendering.novel' \(rendering is null: no Gaussian stage\)"):
         objective_value(metrics, "rendering.novel.psnr")
-    with pytest.raises(ConfigError, match="not a finite number"):
+    with pytest.raises(ConfigError, match="None is not a number"):
         objective_value({"mesh": {"f_score": None}}, "mesh.f_score")
+    assert objective_value({"mesh": {"accuracy_cm": float("inf")}}, "mesh.accuracy_cm") == float("inf")  # run decides
 
 
 def test_report_of_run_directories_compares_their_configs(compose_config, registry, tmp_path, capsys):

@@ -34,3 +34,26 @@ def test_cameras_come_back_as_added_past_the_arrays_growth_and_out_of_order():
     assert arrays["indices"].tolist() == indices and arrays["T_world_cam"].shape == (7, 4, 4)
     arrays["T_world_cam"][0] = 0  # a copy: the track keeps its own
     np.testing.assert_array_equal(track[0].T_world_cam.numpy(), poses[0])
+
+
+def test_the_trajectory_file_keeps_every_frames_camera(tmp_path):
+    """Bug caught: only the first frame's intrinsics written, so that readers (the GT mesh culling,
+    exports of maps without keyframes) give every frame the first camera; an empty map read."""
+    from omnimap_core.interfaces.errors import OmniMapError
+    from omnimap_core.trajectory import TRAJECTORY_FILE, read_trajectory, write_trajectory
+
+    track = CameraTrack()
+    K0, K1 = np.array([[100.0, 0, 79.5], [0, 100, 59.5], [0, 0, 1]]), np.array([[90.0, 0, 39.5], [0, 90, 29.5], [0, 0, 1]])
+    track.add(0, K0, np.eye(4), 160, 120)
+    track.add(1, K1, np.eye(4), 80, 60)
+    track.add(2, K0, np.eye(4), 160, 120)
+    write_trajectory(tmp_path / TRAJECTORY_FILE, track, [0])
+    trajectory = read_trajectory(tmp_path)
+    for index, (K, width, height) in {"0": (K0, 160, 120), "1": (K1, 80, 60), "2": (K0, 160, 120)}.items():
+        K_read, w, h = trajectory.camera(index)
+        np.testing.assert_array_equal(K_read, K)
+        assert (w, h) == (width, height)
+    assert set(trajectory.other_intrinsics) == {"1"}
+    (tmp_path / TRAJECTORY_FILE).write_text('{"width": 4, "height": 3, "K": [[1,0,1],[0,1,1],[0,0,1]], "frames": {}}')
+    with pytest.raises(OmniMapError, match="'frames' is empty"):
+        read_trajectory(tmp_path)

@@ -84,3 +84,22 @@ def test_viz_rerun_without_the_sdk_names_the_extra(monkeypatch):
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "rerun" else real(name, *a))
     with pytest.raises(PluginError, match=r"pip install 'omnimap\[viz\]'"):
         RerunViewer(RerunConfig())
+
+
+def test_a_run_that_stops_early_draws_no_half_updated_map_and_a_resumed_one_records_beside(tmp_path):
+    """Bugs caught: the closing map drawn from a mapper an error left half-updated (an error there
+    would hide the run's own), a resumed run overwriting the first recording."""
+    from omnimap_core.interfaces import Frame, MapSnapshot
+    from omnimap_plugins.viewers.rerun_viewer import RerunConfig, RerunViewer
+
+    def broken():
+        raise AssertionError("the map must not be read after a failed frame")
+
+    frame = Frame(index=0, timestamp=0.0, rgb=np.zeros((6, 8, 3), np.float32), depth=np.ones((6, 8), np.float32),
+                  K=np.array([[8.0, 0, 3.5], [0, 8, 2.5], [0, 0, 1]]), T_world_cam=np.eye(4))
+    for expected in ("map.rrd", "map.1.rrd"):
+        viewer = RerunViewer(RerunConfig(spawn=False, map_every=5))
+        viewer.open(tmp_path)
+        viewer.frame_integrated(frame, MapSnapshot(1, 0.05, broken))
+        viewer.close(completed=False)
+        assert viewer.path == tmp_path / expected and viewer.path.stat().st_size > 0

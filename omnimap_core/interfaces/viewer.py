@@ -46,5 +46,6 @@ class MapViewer(ABC):
     def frame_integrated(self, frame: Frame, snapshot: MapSnapshot) -> None:
         """``frame`` has just been integrated into the map that ``snapshot`` shows."""
 
-    def close(self) -> None:
-        """Called once after the last frame (also when the run fails): flush and release."""
+    def close(self, completed: bool) -> None:
+        """Called once after the last frame, and when the run stops early (``completed`` False: an
+        error or Ctrl-C; the map may be half-updated, so draw nothing more): flush and release."""

@@ -34,6 +34,8 @@ from typing import Iterator, Optional
 import cv2
 import numpy as np
 from omegaconf import MISSING
+from rosbags.rosbag2 import Reader
+from rosbags.typesys import Stores, get_typestore
 from scipy.spatial.transform import Rotation, Slerp
 
 from omnimap_core.interfaces import DatasetSource, Frame, PluginSpec, hookimpl
@@ -160,11 +162,6 @@ class TransformBuffer:
 @contextmanager
 def _open_reader(path: Path):
     """(rosbags Reader, type store) of the bag at ``path``, open for the ``with`` block."""
-    try:
-        from rosbags.rosbag2 import Reader
-        from rosbags.typesys import Stores, get_typestore
-    except ImportError as exc:
-        raise DatasetError(f"rosbag2: the 'rosbags' package is needed to read bags ({exc}); pip install rosbags") from None
     try:
         reader = Reader(path)
         reader.open()
@@ -340,12 +337,7 @@ class Rosbag2Source(DatasetSource):
         """float32 [H, W] metres, 0 where there is no measurement."""
         topic = self.config.depth_topic
         if msgtype.endswith("CompressedImage"):
-            if "compressedDepth" not in message.format:
-                raise DatasetError(f"rosbag2: {topic}: compressed depth must be in compressedDepth form, got {message.format!r}")
-            raw = cv2.imdecode(np.asarray(message.data[COMPRESSED_DEPTH_HEADER:], np.uint8), cv2.IMREAD_UNCHANGED)
-            if raw is None or raw.dtype != np.uint16:
-                raise DatasetError(f"rosbag2: {topic}: undecodable compressedDepth image at {_stamp(message.header):.9f} s")
-            return raw.astype(np.float32) / np.float32(self.config.depth_scale)
+            return self._compressed_depth(message)
         if message.encoding in ("16UC1", "mono16"):
             raw = _pixels(message, np.dtype(">u2" if message.is_bigendian else "<u2"), 1, topic)
             return raw.astype(np.float32) / np.float32(self.config.depth_scale)
@@ -353,6 +345,29 @@ class Rosbag2Source(DatasetSource):
             metres = _pixels(message, np.dtype(">f4" if message.is_bigendian else "<f4"), 1, topic).astype(np.float32)
             return np.where(np.isfinite(metres) & (metres > 0), metres, np.float32(0))
         raise DatasetError(f"rosbag2: {topic}: depth encoding {message.encoding!r} is not read (16UC1, mono16, 32FC1)")
+
+
+    def _compressed_depth(self, message) -> np.ndarray:
+        """compressed_depth_image_transport's messages: a 12-byte header (format, then the two float32
+        quantisation parameters A, B), then a PNG: 16UC1 in raw units, or for 32FC1 quantised inverse
+        depth q = A / depth + B (0: none)."""
+        topic, stamp = self.config.depth_topic, _stamp(message.header)
+        encoding, _, compression = (part.strip() for part in message.format.partition(";"))
+        if not compression.startswith("compressedDepth") or encoding not in ("16UC1", "32FC1"):
+            raise DatasetError(f"rosbag2: {topic}: compressed depth must be 16UC1 or 32FC1 in compressedDepth PNG form, "
+                               f"got {message.format!r}")
+        data = np.asarray(message.data, np.uint8)
+        raw = cv2.imdecode(data[COMPRESSED_DEPTH_HEADER:], cv2.IMREAD_UNCHANGED) if data.size > COMPRESSED_DEPTH_HEADER else None
+        if raw is None or raw.dtype != np.uint16 or raw.ndim != 2:
+            raise DatasetError(f"rosbag2: {topic}: the compressedDepth image at {stamp:.9f} s is not a 16-bit PNG "
+                               f"(format {message.format!r}; RVL compression is not read)")
+        if encoding == "16UC1":
+            return raw.astype(np.float32) / np.float32(self.config.depth_scale)
+        quant_a, quant_b = np.frombuffer(data[4:COMPRESSED_DEPTH_HEADER].tobytes(), "<f4")
+        q = raw.astype(np.float32)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            metres = np.float32(quant_a) / (q - np.float32(quant_b))
+        return np.where((raw > 0) & np.isfinite(metres) & (metres > 0), metres, np.float32(0)).astype(np.float32)
 
 
 def _pixels(message, dtype: np.dtype, channels: int, topic: str) -> np.ndarray:

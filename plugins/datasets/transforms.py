@@ -7,7 +7,9 @@ nerfstudio's ``ns-process-data`` write it (and ``omnimap export format=nerfstudi
 
 ``transform_matrix`` is camera-to-world in OpenGL camera axes (x right, y up, z backwards) and
 nerfstudio puts pixel centres at +0.5; both are converted to omnimap's conventions (OpenCV axes,
-centres at integers: cx = cx_file - 0.5). A frame's own intrinsics replace the shared ones.
+centres at integers: cx = cx_file - 0.5). Intrinsics follow nerfstudio's dataparser: a key at
+the top level holds for every frame (a frame's own value for it is ignored, with a warning);
+keys not at the top level are read from each frame (Polycam writes them per frame).
 Depth images are 16-bit PNGs in ``depth_scale`` units per metre (nerfstudio's default
 ``depth_unit_scale_factor`` 1e-3: millimetres); a colour image larger than its depth image is
 resized to it, the intrinsics scaled with it. Frames are read in the file's order. Lens
@@ -16,6 +18,7 @@ distortion is not undistorted here: a file with non-zero distortion coefficients
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,6 +26,7 @@ from pathlib import Path
 import numpy as np
 from omegaconf import MISSING
 
+from omnimap_core.geometry import CORNER_ORIGIN_OFFSET, OPENCV_TO_OPENGL  # the flip is its own inverse
 from omnimap_core.interfaces import PluginSpec, hookimpl
 from omnimap_core.interfaces.errors import DatasetError
 from omnimap_core.io import read_json
@@ -30,10 +34,8 @@ from omnimap_core.io import read_json
 from ._sequence import FileSequenceSource, FrameRecord, SequenceOptions
 from .posefiles import check_pose
 
-#: OpenGL camera axes -> OpenCV's (its own inverse): flip y and z
-OPENGL_TO_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])
-#: nerfstudio puts pixel centres at +0.5, omnimap at integers
-PIXEL_CENTRE_OFFSET = 0.5
+log = logging.getLogger(__name__)
+
 INTRINSIC_KEYS = ("fl_x", "fl_y", "cx", "cy", "w", "h")
 DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
 SUPPORTED_MODELS = ("OPENCV", "PINHOLE", "SIMPLE_PINHOLE")
@@ -77,12 +79,12 @@ class TransformsSource(FileSequenceSource):
                 raise DatasetError(f"{where}.transform_matrix: expected 4x4, got shape {T_gl.shape}")
             records.append(FrameRecord(
                 rgb_path=self.root / str(frame["file_path"]), depth_path=self.root / str(frame["depth_file_path"]),
-                T_world_cam=check_pose(T_gl @ OPENGL_TO_OPENCV, f"{where}.transform_matrix"), timestamp=float(number),
+                T_world_cam=check_pose(T_gl @ OPENCV_TO_OPENGL, f"{where}.transform_matrix"), timestamp=float(number),
                 color_intrinsics=_intrinsics(document, frame, where)))
         return records
 
     def intrinsics(self, depth_shape):
-        raise AssertionError("every transforms frame carries its own intrinsics (FrameRecord.color_intrinsics)")
+        raise NotImplementedError("every transforms frame carries its own intrinsics (FrameRecord.color_intrinsics)")
 
 
 def _read_document(path: Path) -> dict:
@@ -102,10 +104,13 @@ def _intrinsics(document: dict, frame: dict, where: str) -> tuple[np.ndarray, in
     over the file's shared ones."""
     values = {}
     for key in (*INTRINSIC_KEYS, "camera_model", *DISTORTION_KEYS):
-        if key in frame:
-            values[key] = frame[key]
-        elif key in document:
+        if key in document:
             values[key] = document[key]
+            if key in frame and frame[key] != document[key]:
+                log.warning("%s: its %s=%r is ignored: the top-level %s=%r holds for every frame (nerfstudio's rule)",
+                            where, key, frame[key], key, document[key])
+        elif key in frame:
+            values[key] = frame[key]
     missing = [key for key in INTRINSIC_KEYS if key not in values]
     if missing:
         raise DatasetError(f"{where}: missing intrinsics {missing} (neither in the frame nor at the top level)")
@@ -124,7 +129,7 @@ def _intrinsics(document: dict, frame: dict, where: str) -> tuple[np.ndarray, in
         raise DatasetError(f"{where}: intrinsics must be numbers, got {[values[k] for k in INTRINSIC_KEYS]}") from None
     if not all(math.isfinite(v) for v in (fx, fy, cx, cy)) or fx <= 0 or fy <= 0 or width < 1 or height < 1:
         raise DatasetError(f"{where}: need positive finite focal lengths and size, got fl_x={fx}, fl_y={fy}, w={width}, h={height}")
-    K = np.array([[fx, 0.0, cx - PIXEL_CENTRE_OFFSET], [0.0, fy, cy - PIXEL_CENTRE_OFFSET], [0.0, 0.0, 1.0]])
+    K = np.array([[fx, 0.0, cx - CORNER_ORIGIN_OFFSET], [0.0, fy, cy - CORNER_ORIGIN_OFFSET], [0.0, 0.0, 1.0]])
     return K, width, height
 
 

@@ -5,8 +5,9 @@ Per frame (timeline ``frame``, the frame's index): the camera (``world/camera``:
 pinhole), its colour image and depth; every ``map_every`` frames and after the last one, the
 map: the TSDF's surface voxels (``world/surface``, their fused colours), the Gaussians' centres
 (``world/gaussians``, their base colours) and the labelled voxels coloured by instance
-(``world/instances``), each at most ``max_points`` points (an even subsample). World axes are
-the map's; the camera is OpenCV's (right, down, forward: Rerun's ``RDF``). Rerun puts pixel
+(``world/instances``), each at most ``max_points`` points (an even subsample). Colour is logged
+as JPEG, depth as 16-bit millimetres. World axes are the map's (no up axis is declared: it
+depends on the dataset); the camera is OpenCV's (right, down, forward: Rerun's ``RDF``). Rerun puts pixel
 centres at +0.5 (its pinhole's default principal point is resolution / 2, the image centre only
 with the corner at 0), so the principal point logged is the frame's cx, cy + 0.5.
 
@@ -25,13 +26,11 @@ from typing import Optional
 
 import numpy as np
 
+from omnimap_core.geometry import CORNER_ORIGIN_OFFSET
 from omnimap_core.interfaces import Frame, MapSnapshot, MapViewer, PluginSpec, hookimpl
 from omnimap_core.interfaces.errors import PluginError
 
 log = logging.getLogger(__name__)
-
-#: Rerun's pixel centres are at +0.5, omnimap's at integers
-PIXEL_CENTRE_OFFSET = 0.5
 
 
 @dataclass
@@ -44,10 +43,14 @@ class RerunConfig:
     map_every: int = 10
     #: at most this many points per map layer (an even subsample beyond)
     max_points: int = 200_000
+    #: colour images are logged as JPEG of this quality (depth as 16-bit millimetres): a long run's
+    #: recording stays a few hundred kB a frame at 640x480 rather than 2 MB
+    jpeg_quality: int = 90
 
     def __post_init__(self):
-        if self.map_every < 1 or self.max_points < 1:
-            raise ValueError(f"map_every and max_points must be >= 1, got {self.map_every}, {self.max_points}")
+        if self.map_every < 1 or self.max_points < 1 or not 1 <= self.jpeg_quality <= 100:
+            raise ValueError(f"map_every and max_points must be >= 1 and jpeg_quality in [1, 100], got {self.map_every}, "
+                             f"{self.max_points}, {self.jpeg_quality}")
 
 
 def instance_colours(ids: np.ndarray) -> np.ndarray:
@@ -57,6 +60,15 @@ def instance_colours(ids: np.ndarray) -> np.ndarray:
     hues = (ids.astype(np.float64) * 0.618033988749895) % 1.0
     hsv = np.stack([hues, np.full_like(hues, 0.75), np.full_like(hues, 0.95)], axis=-1)
     return np.round(hsv_to_rgb(hsv) * 255).astype(np.uint8).reshape(-1, 3)
+
+
+def next_free(path: Path) -> Path:
+    """``path`` if it does not exist, else the first free ``<stem>.<k><suffix>``."""
+    k = 0
+    while path.exists():
+        k += 1
+        path = path.with_name(f"{path.name.split('.')[0]}.{k}{path.suffix}")
+    return path
 
 
 def subsample(count: int, limit: int) -> slice | np.ndarray:
@@ -75,7 +87,8 @@ class RerunViewer(MapViewer):
     def open(self, output_dir: Path) -> None:
         import rerun as rr
 
-        self.path = Path(self.config.path) if Path(self.config.path).is_absolute() else Path(output_dir) / self.config.path
+        path = Path(self.config.path) if Path(self.config.path).is_absolute() else Path(output_dir) / self.config.path
+        self.path = next_free(path)  # a resumed run records beside the first recording: map.1.rrd, ...
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.stream = rr.RecordingStream("omnimap")
         spawn = self.config.spawn if self.config.spawn is not None else bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
@@ -84,7 +97,6 @@ class RerunViewer(MapViewer):
             self.stream.set_sinks(rr.FileSink(str(self.path)), rr.GrpcSink())
         else:
             self.stream.save(str(self.path))
-        self.stream.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         log.info("viz: recording to %s%s", self.path, " and a spawned Rerun viewer" if spawn else "")
 
     def frame_integrated(self, frame: Frame, snapshot: MapSnapshot) -> None:
@@ -96,10 +108,12 @@ class RerunViewer(MapViewer):
         stream.log("world/camera", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
         K = frame.K
         stream.log("world/camera/image", rr.Pinhole(
-            focal_length=[K[0, 0], K[1, 1]], principal_point=[K[0, 2] + PIXEL_CENTRE_OFFSET, K[1, 2] + PIXEL_CENTRE_OFFSET],
+            focal_length=[K[0, 0], K[1, 1]], principal_point=[K[0, 2] + CORNER_ORIGIN_OFFSET, K[1, 2] + CORNER_ORIGIN_OFFSET],
             width=frame.width, height=frame.height, camera_xyz=rr.ViewCoordinates.RDF))
-        stream.log("world/camera/image/rgb", rr.Image(np.round(np.clip(frame.rgb, 0, 1) * 255).astype(np.uint8)))
-        stream.log("world/camera/image/depth", rr.DepthImage(frame.depth, meter=1.0))
+        rgb = np.round(np.clip(frame.rgb, 0, 1) * 255).astype(np.uint8)
+        stream.log("world/camera/image/rgb", rr.Image(rgb).compress(jpeg_quality=self.config.jpeg_quality))
+        millimetres = np.round(np.clip(frame.depth, 0, np.iinfo(np.uint16).max / 1000) * 1000).astype(np.uint16)
+        stream.log("world/camera/image/depth", rr.DepthImage(millimetres, meter=1000.0))
         self._last = (int(frame.index), snapshot)
         if snapshot.frames_integrated % self.config.map_every == 0:
             self._log_map(snapshot)
@@ -122,10 +136,10 @@ class RerunViewer(MapViewer):
             self.stream.log("world/instances", rr.Points3D(points[keep], colors=instance_colours(ids[keep]), radii=radius,
                                                           class_ids=ids[keep]))
 
-    def close(self) -> None:
+    def close(self, completed: bool) -> None:
         if self.stream is None:
             return
-        if self._last is not None:  # the map after the last frame
+        if completed and self._last is not None:  # the map after the last frame
             self.stream.set_time("frame", sequence=self._last[0])
             self._log_map(self._last[1])
         self.stream.flush()
