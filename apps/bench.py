@@ -20,7 +20,7 @@ from omnimap_core.interfaces import Gaussians, Rasterizer, RenderCamera
 from omnimap_core.registry import PluginRegistry
 
 #: (Gaussians, width, height) of the default scenes
-DEFAULT_SIZES = ((20_000, 160, 120), (20_000, 320, 240), (100_000, 160, 120), (100_000, 320, 240))
+DEFAULT_SIZES = ((20_000, 160, 120), (20_000, 320, 240), (100_000, 160, 120), (100_000, 320, 240), (50_000, 640, 480))
 
 
 def random_scene(n: int, width: int, height: int, seed: int = 0) -> tuple[Gaussians, RenderCamera]:
