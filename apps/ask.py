@@ -155,7 +155,7 @@ class MapView:
             self.splats = read_gaussians_ply(ply)
             self.rasterizer_name, self._rasterizer = registry.build_default("rasterizer", rasterizer)
         else:
-            from .mesh_render import MeshRenderer
+            from omnimap_core.mesh_render import MeshRenderer
 
             self.kind = "mesh"
             self._mesh = MeshRenderer(saved.mesh)

@@ -43,15 +43,15 @@ from omnimap_core.gaussians.lpips import AlexLPIPS
 from omnimap_core.gaussians.ply import read_gaussians_ply
 from omnimap_core.interfaces import CameraModel, DatasetSource, Gaussians, Rasterizer, RenderCamera, RenderOutput, SceneGroundTruth
 from omnimap_core.interfaces.errors import ConfigError, OmniMapError
-from omnimap_core.io import read_json, write_json
+from omnimap_core.io import read_json, read_mesh, write_json
 from omnimap_core.gt_mesh import mesh_ground_truth
+from omnimap_core.mesh_render import MeshRenderer
 from omnimap_core.metrics import evaluate_mesh
 from omnimap_core.registry import AUTO, PluginRegistry
 from omnimap_core.semantics.evaluation import semantic_metrics
 from omnimap_core.state import StateError, find_state, read_component
 from omnimap_core.trajectory import TRAJECTORY_FILE, read_trajectory
 
-from .mesh_render import MeshRenderer
 from .query import build_encoder, load_instance_map
 from .rundir import warn_if_unfinished
 
@@ -168,23 +168,6 @@ def f_score_thresholds(eval_cfg: DictConfig) -> list[float]:
     if not thresholds or not all(isinstance(t, (int, float)) and not isinstance(t, bool) and t > 0 for t in thresholds):
         raise ConfigError(f"eval.f_score_threshold: expected a positive distance in m or a list of them, got {value!r}")
     return [float(t) for t in thresholds]
-
-
-def read_mesh(path: Path) -> trimesh.Trimesh:
-    """The triangle mesh in ``path``; OmniMapError naming the file where it is missing or corrupt."""
-    path = Path(path)
-    if not path.is_file():
-        raise OmniMapError(f"{path} is missing")
-    try:
-        mesh = trimesh.load(path, process=False, force="mesh")
-        vertices, faces = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
-    except Exception as exc:  # trimesh's parsers raise many types on corrupt files
-        raise OmniMapError(f"{path}: not a readable mesh ({type(exc).__name__}: {exc})") from None
-    if vertices.ndim != 2 or vertices.shape[1] != 3 or not np.isfinite(vertices).all():
-        raise OmniMapError(f"{path}: vertices must be finite [N, 3], got shape {vertices.shape}")
-    if faces.size and (faces.ndim != 2 or faces.shape[1] != 3 or faces.min() < 0 or faces.max() >= len(vertices)):
-        raise OmniMapError(f"{path}: triangles must index its {len(vertices)} vertices")
-    return mesh
 
 
 def mesh_quality(path: Path, gt: SceneGroundTruth, eval_cfg: DictConfig) -> dict:

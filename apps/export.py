@@ -34,17 +34,15 @@ from scipy.spatial.transform import Rotation
 
 from omnimap_core.gaussians.ply import read_gaussians_ply
 from omnimap_core.geometry import CORNER_ORIGIN_OFFSET, OPENCV_TO_OPENGL
-from omnimap_core.gaussians.projection import SH_C0
+from omnimap_core.gaussians.projection import base_colours
 from omnimap_core.interfaces.errors import ConfigError, OmniMapError
-from omnimap_core.io import atomic_write, write_json, write_ply_vertices
+from omnimap_core.io import atomic_write, depth_to_millimetres, write_json, write_ply_vertices
 from omnimap_core.state import StateError, find_state, read_component
 from omnimap_core.trajectory import TRAJECTORY_FILE, read_trajectory
 
+from .render import write_png
 from .rundir import publish, require_empty_output, staging_dir
 
-FORMATS = ("inria", "nerfstudio", "colmap")
-#: depth PNGs in millimetres (nerfstudio's default depth_unit_scale_factor is 1e-3)
-DEPTH_PNG_UNITS_PER_METRE = 1000.0
 
 
 @dataclass
@@ -111,8 +109,7 @@ def map_points(directory: Path) -> tuple[np.ndarray, np.ndarray]:
     directory = Path(directory)
     if (directory / "gaussians.ply").is_file():
         splats = read_gaussians_ply(directory / "gaussians.ply")
-        rgb = np.clip(SH_C0 * splats.sh[:, 0, :].numpy() + 0.5, 0.0, 1.0)
-        return splats.means.numpy().astype(np.float64), np.round(rgb * 255).astype(np.uint8)
+        return splats.means.numpy().astype(np.float64), base_colours(splats)
     if (directory / "mesh.ply").is_file():
         mesh = trimesh.load(directory / "mesh.ply", process=False, force="mesh")
         colours = np.asarray(mesh.visual.vertex_colors)[:, :3] if mesh.visual.kind == "vertex" else np.full((len(mesh.vertices), 3), 128)
@@ -120,30 +117,12 @@ def map_points(directory: Path) -> tuple[np.ndarray, np.ndarray]:
     raise OmniMapError(f"export: {directory} has neither gaussians.ply nor mesh.ply to take points from")
 
 
-def write_png_rgb(path: Path, rgb: np.ndarray) -> None:
-    image = cv2.cvtColor(np.round(np.clip(rgb, 0.0, 1.0) * 255).astype(np.uint8), cv2.COLOR_RGB2BGR)
-    atomic_write(path, lambda tmp: _imwrite(tmp, image))
-
-
-def write_png_depth(path: Path, depth: np.ndarray) -> None:
-    """Depth in metres as a 16-bit PNG in millimetres (0 = no depth; beyond 65.535 m: 0)."""
-    raw = np.round(np.nan_to_num(depth, nan=0.0, posinf=0.0) * DEPTH_PNG_UNITS_PER_METRE)
-    image = np.where((raw > 0) & (raw <= np.iinfo(np.uint16).max), raw, 0).astype(np.uint16)
-    atomic_write(path, lambda tmp: _imwrite(tmp, image))
-
-
-def _imwrite(path: Path, image: np.ndarray) -> None:
-    ok, data = cv2.imencode(".png", image)
-    if not ok:
-        raise OmniMapError(f"export: could not encode {path.name}")
-    path.write_bytes(data.tobytes())
-
-
 def write_images(views: list[ExportView], folder: Path) -> int:
     written = 0
     for view in views:
         if view.rgb is not None:
-            write_png_rgb(folder / view.image_name, view.rgb)
+            write_png(folder / view.image_name, cv2.cvtColor(np.round(np.clip(view.rgb, 0, 1) * 255).astype(np.uint8),
+                                                           cv2.COLOR_RGB2BGR))
             written += 1
     return written
 
@@ -196,7 +175,7 @@ def export_nerfstudio(directory: Path, views: list[ExportView], out: Path, steps
                  "transform_matrix": (view.T_world_cam @ OPENCV_TO_OPENGL).tolist()}
         frame.update({key: value for key, value in intrinsics.items() if key not in shared})
         frames.append(frame)
-        write_png_depth(out / "depths" / view.image_name, view.depth)
+        write_png(out / "depths" / view.image_name, depth_to_millimetres(view.depth))
     write_images(views, out / "images")
     write_points_ply(out / "sparse_pc.ply", *map_points(directory))
     write_json(out / "transforms.json", {**shared, "ply_file_path": "sparse_pc.ply", "frames": frames})
@@ -239,6 +218,7 @@ def _write_text(path: Path, header: str, lines: list[str]) -> None:
 
 
 EXPORTERS = {"inria": export_inria, "nerfstudio": export_nerfstudio, "colmap": export_colmap}
+FORMATS = tuple(EXPORTERS)
 
 
 def export(map_dir: str | Path, format: str, out: str | Path) -> dict:

@@ -234,7 +234,7 @@ def _encode(view: RenderOutput, modalities: list[str]) -> dict[str, np.ndarray]:
 def write_png(path: Path, image: np.ndarray) -> None:
     def write(tmp: Path) -> None:
         if not cv2.imwrite(str(tmp), image):
-            raise OmniMapError(f"render: OpenCV could not write {path}")
+            raise OmniMapError(f"OpenCV could not write the image {path}")
 
     atomic_write(path, write)
 

@@ -11,8 +11,9 @@ Output directory (a public contract; see README "Outputs"):
     mesh_rendered.ply  with the Gaussian stage: the paper's protocol (rendered keyframe depth
                    fused at ``mapping.render_mesh_voxel_size``)
     gaussians.ply  with the Gaussian stage: the splat field, standard 3DGS layout + ``instance``
-    trajectory.json  image size, intrinsics K of the first frame, every frame's camera-to-world
-                   pose and the Gaussian stage's keyframe indices (``omnimap render`` reads it)
+    trajectory.json  image size, intrinsics K of the first frame (and of each frame whose camera
+                   differs), every frame's camera-to-world pose and the Gaussian stage's keyframe
+                   indices (``omnimap render`` reads it)
     camera_model.json  with a parametric camera model: its per-frame parameters
     timings.json   per-stage seconds per frame, frames/s, per-run steps
     metrics.json   mesh accuracy / completion (cm), completion ratio, precision and F-score

@@ -22,6 +22,8 @@ import trimesh
 from .geometry import nearest_pixels, resize_intrinsics
 from .interfaces import SceneGroundTruth
 from .interfaces.errors import OmniMapError
+from .io import read_mesh
+from .mesh_render import MeshRenderer
 
 log = logging.getLogger(__name__)
 
@@ -34,29 +36,13 @@ RENDER_WIDTH = 640
 
 
 def read_gt_mesh(path: str | Path) -> trimesh.Trimesh:
-    path = Path(path).expanduser()
-    if not path.is_file():
-        raise OmniMapError(f"eval.gt_mesh: {path} does not exist")
     try:
-        mesh = trimesh.load(path, process=False, force="mesh")
-    except Exception as exc:  # trimesh's parsers raise many types
-        raise OmniMapError(f"eval.gt_mesh: {path} is not a readable mesh ({type(exc).__name__}: {exc})") from None
-    if len(mesh.faces) == 0 or not np.isfinite(mesh.vertices).all():
-        raise OmniMapError(f"eval.gt_mesh: {path} has no triangles or non-finite vertices")
+        mesh = read_mesh(Path(path).expanduser())
+    except OmniMapError as exc:
+        raise OmniMapError(f"eval.gt_mesh: {exc}") from None
+    if len(mesh.faces) == 0:
+        raise OmniMapError(f"eval.gt_mesh: {path} has no triangles")
     return mesh
-
-
-def depth_of_mesh(scene, K: np.ndarray, T_world_cam: np.ndarray, width: int, height: int) -> np.ndarray:
-    """float32 [H, W] z-depth of the ray-cast mesh at integer pixel centres (0: no surface)."""
-    import open3d as o3d
-
-    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
-    directions_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1)  # z = 1
-    directions = directions_cam.reshape(-1, 3) @ T_world_cam[:3, :3].T
-    origins = np.broadcast_to(T_world_cam[:3, 3], directions.shape)
-    rays = o3d.core.Tensor(np.concatenate([origins, directions], axis=1).astype(np.float32))
-    t_hit = scene.cast_rays(rays)["t_hit"].numpy().reshape(height, width)  # along a z = 1 direction: the z-depth
-    return np.where(np.isfinite(t_hit), t_hit, 0.0).astype(np.float32)
 
 
 def surface_seen_from(points: np.ndarray, normals: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray, depth: np.ndarray) -> np.ndarray:
@@ -73,8 +59,6 @@ def mesh_ground_truth(path: str | Path, cameras: list[tuple[np.ndarray, np.ndarr
                       seed: int) -> SceneGroundTruth:
     """A SceneGroundTruth for the mesh metrics: the GT mesh ``path`` (exact distances), its surface
     samples and which of them the ``cameras`` (K, T_world_cam, width, height) saw."""
-    import open3d as o3d
-
     if not density > 0:
         raise OmniMapError(f"eval.gt_mesh_density must be > 0 points per m², got {density}")
     if not cameras:
@@ -84,8 +68,7 @@ def mesh_ground_truth(path: str | Path, cameras: list[tuple[np.ndarray, np.ndarr
     points, face_index = trimesh.sample.sample_surface(mesh, count, seed=seed)
     points, normals = np.asarray(points, np.float64), np.asarray(mesh.face_normals[face_index], np.float64)
     vertices, faces = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
+    renderer = MeshRenderer(mesh)
     chosen = np.unique(np.linspace(0, len(cameras) - 1, min(len(cameras), MAX_VIEWS)).round().astype(int))
     visible = np.zeros(len(points), bool)
     for i in chosen:
@@ -93,7 +76,7 @@ def mesh_ground_truth(path: str | Path, cameras: list[tuple[np.ndarray, np.ndarr
         if width > RENDER_WIDTH:
             new_width, new_height = RENDER_WIDTH, max(round(height * RENDER_WIDTH / width), 1)
             K, width, height = resize_intrinsics(K, new_width / width, new_height / height), new_width, new_height
-        visible |= surface_seen_from(points, normals, K, T, depth_of_mesh(scene, K, T, width, height))
+        visible |= surface_seen_from(points, normals, K, T, renderer.depth(K, T, width, height))
     if not visible.any():
         raise OmniMapError(f"eval.gt_mesh: no point of {path} faces a camera of the map unoccluded: is it in the poses' "
                            "world frame and metres, and are its triangles wound outwards?")

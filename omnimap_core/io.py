@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+import trimesh
 
 from .interfaces.errors import OmniMapError
 
@@ -67,6 +68,13 @@ def strict_json(value):
     return None if isinstance(value, float) and not math.isfinite(value) else value
 
 
+def depth_to_millimetres(depth: np.ndarray) -> np.ndarray:
+    """uint16 [H, W] millimetres of a depth image in metres, as 16-bit depth PNGs hold it (0: no
+    depth; NaN, infinite, negative or beyond 65.535 m: 0)."""
+    mm = np.round(np.nan_to_num(np.asarray(depth, np.float64), nan=0.0, posinf=0.0, neginf=0.0) * 1000.0)
+    return np.where((mm > 0) & (mm <= np.iinfo(np.uint16).max), mm, 0).astype(np.uint16)
+
+
 def write_json(path: Path, data) -> Path:
     """Strict JSON (:func:`strict_json`), indented, written atomically."""
     text = json.dumps(strict_json(data), indent=2, allow_nan=False) + "\n"
@@ -111,3 +119,20 @@ def write_ply_vertices(path: Path, properties: dict[str, np.ndarray]) -> Path:
 def write_npz(path: Path, arrays: dict[str, np.ndarray]) -> Path:
     """Uncompressed .npz (no pickled objects: readers use ``np.load(..., allow_pickle=False)``)."""
     return atomic_write(path, lambda tmp: np.savez(tmp, **arrays))
+
+
+def read_mesh(path: Path) -> trimesh.Trimesh:
+    """The triangle mesh in ``path``; OmniMapError naming the file where it is missing or corrupt."""
+    path = Path(path)
+    if not path.is_file():
+        raise OmniMapError(f"{path} is missing")
+    try:
+        mesh = trimesh.load(path, process=False, force="mesh")
+        vertices, faces = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
+    except Exception as exc:  # trimesh's parsers raise many types on corrupt files
+        raise OmniMapError(f"{path}: not a readable mesh ({type(exc).__name__}: {exc})") from None
+    if vertices.ndim != 2 or vertices.shape[1] != 3 or not np.isfinite(vertices).all():
+        raise OmniMapError(f"{path}: vertices must be finite [N, 3], got shape {vertices.shape}")
+    if faces.size and (faces.ndim != 2 or faces.shape[1] != 3 or faces.min() < 0 or faces.max() >= len(vertices)):
+        raise OmniMapError(f"{path}: triangles must index its {len(vertices)} vertices")
+    return mesh

@@ -39,7 +39,7 @@ from .interfaces.errors import ConfigError
 from .gaussians.labels import gaussian_instance_labels
 from .gaussians.mesh import rendered_depth_mesh
 from .gaussians.ply import write_gaussians_ply
-from .gaussians.projection import SH_C0
+from .gaussians.projection import base_colours
 from .interfaces import Frame, GaussianOptimizer, Gaussians, MapSnapshot, VolumetricBackend
 from .io import atomic_write, write_json
 from .keytable import KeyTable, unique_keys
@@ -357,15 +357,13 @@ class Mapper:
         volume = self.volume
 
         def surface() -> tuple[np.ndarray, np.ndarray]:
-            threshold = float(self.cfg.mapping.mesh_weight_threshold)
-            keys = volume.surface_voxel_keys(None, float(np.nextafter(np.float32(threshold), np.float32(np.inf))))
+            keys = self._meshed_surface_keys(None)
             colours = volume.lookup_values(keys).color
             return volume.voxel_centers(keys).astype(np.float32), np.round(np.clip(colours, 0, 1) * 255).astype(np.uint8)
 
         def gaussians() -> tuple[np.ndarray, np.ndarray]:
             splats = self.gaussians.gaussians()
-            rgb = np.clip(SH_C0 * splats.sh[:, 0, :].detach().cpu().numpy() + 0.5, 0, 1)
-            return splats.means.detach().cpu().numpy().astype(np.float32), np.round(rgb * 255).astype(np.uint8)
+            return splats.means.detach().cpu().numpy().astype(np.float32), base_colours(splats)
 
         def instances() -> tuple[np.ndarray, np.ndarray]:
             keys, ids, _ = self.fusion.voxels.labels()
@@ -375,14 +373,19 @@ class Mapper:
         return MapSnapshot(self.frames_integrated, float(volume.voxel_size), surface,
                            gaussians if self.gaussians is not None else None, instances if self.fusion is not None else None)
 
+    def _meshed_surface_keys(self, band: float | None) -> np.ndarray:
+        """Keys of the TSDF's surface voxels (|sdf| <= ``band``, default a voxel) that the mesh
+        holds: weight above ``mapping.mesh_weight_threshold``."""
+        threshold = float(self.cfg.mapping.mesh_weight_threshold)  # surface_voxel_keys takes weight >= its bound
+        return self.volume.surface_voxel_keys(band, float(np.nextafter(np.float32(threshold), np.float32(np.inf))))
+
     def surface_coverage(self) -> float | None:
         """Fraction of the TSDF's surface voxels (|sdf| within the Gaussian stage's band, weight
         above the mesh threshold) that hold a Gaussian; None where the stage seeds no voxels."""
         band = self.gaussians.seeding_band(self.volume.voxel_size)
         if band is None:
             return None
-        threshold = float(self.cfg.mapping.mesh_weight_threshold)  # surface_voxel_keys takes weight >= its bound
-        surface = self.volume.surface_voxel_keys(band, float(np.nextafter(np.float32(threshold), np.float32(np.inf))))
+        surface = self._meshed_surface_keys(band)
         if len(surface) == 0:
             return None
         seeded = KeyTable()

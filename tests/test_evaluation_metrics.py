@@ -95,7 +95,7 @@ def test_render_quality_scores_input_frames_through_their_fitted_camera_model():
 def test_mesh_renderer_interpolates_vertex_colours_and_gives_depth():
     """A plane at z = 2 facing the camera, red at x = -1 and green at x = +1: each pixel's colour
     is the linear blend at the ray's hit point, depth 2 everywhere it hits, nothing outside."""
-    from omnimap_apps.mesh_render import MeshRenderer
+    from omnimap_core.mesh_render import MeshRenderer
 
     vertices = np.array([[-1, -1, 2], [1, -1, 2], [1, 1, 2], [-1, 1, 2]], np.float64)
     colors = np.array([[255, 0, 0, 255], [0, 255, 0, 255], [0, 255, 0, 255], [255, 0, 0, 255]], np.uint8)

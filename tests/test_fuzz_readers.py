@@ -75,7 +75,7 @@ def test_splat_ply_reader(tmp_path):
 def test_mesh_reader(tmp_path):
     import trimesh
 
-    from omnimap_apps.evaluate import read_mesh
+    from omnimap_core.io import read_mesh
 
     mesh = trimesh.creation.box(extents=(1, 2, 3))
     path = tmp_path / "mesh.ply"

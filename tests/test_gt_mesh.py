@@ -89,7 +89,7 @@ def _in_some_frustum(points, cameras) -> np.ndarray:
 
 
 def test_a_bad_gt_mesh_is_named(room_map, tmp_path):
-    with pytest.raises(OmniMapError, match="eval.gt_mesh: .*missing.ply does not exist"):
+    with pytest.raises(OmniMapError, match="eval.gt_mesh: .*missing.ply is missing"):
         mesh_ground_truth(tmp_path / "missing.ply", map_cameras(room_map), DENSITY, seed=0)
     (tmp_path / "bad.ply").write_text("ply\nformat ascii 1.0\nelement vertex 1\nend_header\n1 2\n")
     with pytest.raises(OmniMapError, match="eval.gt_mesh: .*bad.ply"):

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -85,6 +86,12 @@ def sh_basis(directions: torch.Tensor, degree: int) -> torch.Tensor:
                   SH_C3[3] * z * (2 * zz - 3 * xx - 3 * yy), SH_C3[4] * x * (4 * zz - xx - yy),
                   SH_C3[5] * z * (xx - yy), SH_C3[6] * x * (xx - 3 * yy)]
     return torch.stack(basis, dim=-1)
+
+
+def base_colours(gaussians: Gaussians) -> np.ndarray:
+    """uint8 [N, 3]: each Gaussian's view-independent (degree-0) colour, as viewers and exports show it."""
+    rgb = (SH_C0 * gaussians.sh[:, 0, :].detach() + 0.5).clamp(0.0, 1.0)
+    return (rgb * 255).round().to(torch.uint8).cpu().numpy()
 
 
 def sh_to_rgb(sh: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:

@@ -38,6 +38,7 @@ from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_typestore
 from scipy.spatial.transform import Rotation, Slerp
 
+from omnimap_core.geometry import quaternion_to_matrix
 from omnimap_core.interfaces import DatasetSource, Frame, PluginSpec, hookimpl
 from omnimap_core.interfaces.errors import ConfigError, DatasetError
 
@@ -79,9 +80,12 @@ def _stamp(header) -> float:
     return header.stamp.sec + header.stamp.nanosec * 1e-9
 
 
-def _transform_matrix(translation, rotation) -> np.ndarray:
+def _transform_matrix(translation, rotation, where: str) -> np.ndarray:
     T = np.eye(4)
-    T[:3, :3] = Rotation.from_quat([rotation.x, rotation.y, rotation.z, rotation.w]).as_matrix()
+    try:
+        T[:3, :3] = quaternion_to_matrix(rotation.x, rotation.y, rotation.z, rotation.w)
+    except ValueError as exc:  # a zero quaternion
+        raise DatasetError(f"rosbag2: {where}: {exc}") from None
     T[:3, 3] = [translation.x, translation.y, translation.z]
     return T
 
@@ -229,11 +233,14 @@ class Rosbag2Source(DatasetSource):
                 elif topic == cfg.odometry_topic:
                     pose = message.pose.pose
                     buffer.add(message.header.frame_id, message.child_frame_id, _stamp(message.header),
-                               _transform_matrix(pose.position, pose.orientation), static=False)
+                               _transform_matrix(pose.position, pose.orientation, f"{topic} at {_stamp(message.header):.9f} s"),
+                               static=False)
                 else:
                     for tf in message.transforms:
                         buffer.add(tf.header.frame_id, tf.child_frame_id, _stamp(tf.header),
-                                   _transform_matrix(tf.transform.translation, tf.transform.rotation), static=topic == "/tf_static")
+                                   _transform_matrix(tf.transform.translation, tf.transform.rotation,
+                                                     f"{topic} {tf.header.frame_id} -> {tf.child_frame_id} at {_stamp(tf.header):.9f} s"),
+                                   static=topic == "/tf_static")
         for topic in (cfg.color_topic, cfg.depth_topic):
             if not stamps[topic]:
                 raise DatasetError(f"rosbag2: {self.path} has no messages on {topic}")

@@ -4,8 +4,8 @@ directory) and, where a display exists, in a Rerun viewer spawned for the run.
 Per frame (timeline ``frame``, the frame's index): the camera (``world/camera``: its pose and
 pinhole), its colour image and depth; every ``map_every`` frames and after the last one, the
 map: the TSDF's surface voxels (``world/surface``, their fused colours), the Gaussians' centres
-(``world/gaussians``, their base colours) and the labelled voxels coloured by instance
-(``world/instances``), each at most ``max_points`` points (an even subsample). Colour is logged
+(``world/gaussians``, their base colours) and the labelled voxels coloured by instance as in
+``instances.ply`` (``world/instances``), each at most ``max_points`` points (an even subsample). Colour is logged
 as JPEG, depth as 16-bit millimetres. World axes are the map's (no up axis is declared: it
 depends on the dataset); the camera is OpenCV's (right, down, forward: Rerun's ``RDF``). Rerun puts pixel
 centres at +0.5 (its pinhole's default principal point is resolution / 2, the image centre only
@@ -29,6 +29,8 @@ import numpy as np
 from omnimap_core.geometry import CORNER_ORIGIN_OFFSET
 from omnimap_core.interfaces import Frame, MapSnapshot, MapViewer, PluginSpec, hookimpl
 from omnimap_core.interfaces.errors import PluginError
+from omnimap_core.io import depth_to_millimetres
+from omnimap_core.semantics.export import instance_colors
 
 log = logging.getLogger(__name__)
 
@@ -51,15 +53,6 @@ class RerunConfig:
         if self.map_every < 1 or self.max_points < 1 or not 1 <= self.jpeg_quality <= 100:
             raise ValueError(f"map_every and max_points must be >= 1 and jpeg_quality in [1, 100], got {self.map_every}, "
                              f"{self.max_points}, {self.jpeg_quality}")
-
-
-def instance_colours(ids: np.ndarray) -> np.ndarray:
-    """uint8 [N, 3]: a fixed, well-spread colour per instance id (hues a golden-ratio turn apart)."""
-    from matplotlib.colors import hsv_to_rgb
-
-    hues = (ids.astype(np.float64) * 0.618033988749895) % 1.0
-    hsv = np.stack([hues, np.full_like(hues, 0.75), np.full_like(hues, 0.95)], axis=-1)
-    return np.round(hsv_to_rgb(hsv) * 255).astype(np.uint8).reshape(-1, 3)
 
 
 def next_free(path: Path) -> Path:
@@ -112,8 +105,7 @@ class RerunViewer(MapViewer):
             width=frame.width, height=frame.height, camera_xyz=rr.ViewCoordinates.RDF))
         rgb = np.round(np.clip(frame.rgb, 0, 1) * 255).astype(np.uint8)
         stream.log("world/camera/image/rgb", rr.Image(rgb).compress(jpeg_quality=self.config.jpeg_quality))
-        millimetres = np.round(np.clip(frame.depth, 0, np.iinfo(np.uint16).max / 1000) * 1000).astype(np.uint16)
-        stream.log("world/camera/image/depth", rr.DepthImage(millimetres, meter=1000.0))
+        stream.log("world/camera/image/depth", rr.DepthImage(depth_to_millimetres(frame.depth), meter=1000.0))
         self._last = (int(frame.index), snapshot)
         if snapshot.frames_integrated % self.config.map_every == 0:
             self._log_map(snapshot)
@@ -133,7 +125,7 @@ class RerunViewer(MapViewer):
         if snapshot.instances is not None:
             points, ids = snapshot.instances()
             keep = subsample(len(points), self.config.max_points)
-            self.stream.log("world/instances", rr.Points3D(points[keep], colors=instance_colours(ids[keep]), radii=radius,
+            self.stream.log("world/instances", rr.Points3D(points[keep], colors=instance_colors(ids[keep]), radii=radius,
                                                           class_ids=ids[keep]))
 
     def close(self, completed: bool) -> None:

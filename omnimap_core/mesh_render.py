@@ -27,18 +27,30 @@ class MeshRenderer:
             self.scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
                                      o3d.core.Tensor(self.faces.astype(np.uint32)))
 
+    def _cast(self, K: np.ndarray, T_world_cam: np.ndarray, width: int, height: int) -> dict:
+        """Open3D's hits of one ray per pixel centre, with directions of camera z = 1 (so that
+        ``t_hit`` is the z-depth)."""
+        v, u = np.mgrid[0:height, 0:width].astype(np.float64)
+        directions = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1)
+        directions = directions.reshape(-1, 3) @ T_world_cam[:3, :3].T
+        origins = np.broadcast_to(T_world_cam[:3, 3], directions.shape)
+        rays = np.concatenate([origins, directions], axis=1).astype(np.float32)
+        return self.scene.cast_rays(self._o3d.core.Tensor(rays))
+
+    def depth(self, K: np.ndarray, T_world_cam: np.ndarray, width: int, height: int) -> np.ndarray:
+        """float32 [H, W] z-depth of the mesh (0 where no surface)."""
+        if len(self.faces) == 0:
+            return np.zeros((height, width), np.float32)
+        t_hit = self._cast(K, T_world_cam, width, height)["t_hit"].numpy().reshape(height, width)
+        return np.where(np.isfinite(t_hit), t_hit, 0.0).astype(np.float32)
+
     def render(self, K: np.ndarray, T_world_cam: np.ndarray, width: int, height: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """-> rgb float32 [H, W, 3] (black where no surface), depth [H, W] (z, 0 where none) and
         coverage alpha [H, W] (1 where a ray hit the mesh, else 0)."""
-        v, u = np.mgrid[0:height, 0:width].astype(np.float64)
-        directions = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1)
-        directions = directions.reshape(-1, 3) @ T_world_cam[:3, :3].T  # camera z = 1: t_hit is the depth
-        origins = np.broadcast_to(T_world_cam[:3, 3], directions.shape)
-        rays = np.concatenate([origins, directions], axis=1).astype(np.float32)
         if len(self.faces) == 0:
             zeros = torch.zeros((height, width))
             return torch.zeros((height, width, 3)), zeros, zeros
-        hits = self.scene.cast_rays(self._o3d.core.Tensor(rays))
+        hits = self._cast(K, T_world_cam, width, height)
         t_hit = hits["t_hit"].numpy()
         hit = np.isfinite(t_hit)
         ids = hits["primitive_ids"].numpy()[hit].astype(np.int64)
