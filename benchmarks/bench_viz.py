@@ -2,9 +2,12 @@
 
 Maps the synthetic room (320x240) with ``viz=rerun`` (recording to a file, no viewer) and reads
 ``timings.json``: the ``viz`` stage's seconds against the sum of every other per-frame stage
-(dataset, TSDF, semantics, Gaussians), per frame and in total. A ratio within one run holds on a
+(dataset, TSDF, semantics, Gaussians). A ratio within one run holds on a
 shared machine. Two maps: the main job's (Gaussian field, paper schedule) over ``--frames``
-frames, and geometry + instances only (``gaussians=none``), where a frame is far cheaper.
+frames, and geometry + instances only (``gaussians=none``, the room's 100 frames), where a frame is
+far cheaper. From the
+recording: on how many frames the images and the map layers were logged (``viz.budget`` thins them
+out on cheap frames).
 
     .venv/bin/python benchmarks/bench_viz.py [--frames 30] [--write]
 """
@@ -12,7 +15,6 @@ frames, and geometry + instances only (``gaussians=none``), where a frame is far
 from __future__ import annotations
 
 import argparse
-import statistics
 import tempfile
 from pathlib import Path
 
@@ -21,50 +23,63 @@ from results import commit, machine, run_pipeline, write_section
 from omnimap_core.config import register_configs
 from omnimap_core.registry import PluginRegistry
 
+#: name -> (frames, overrides); the cheap map's frames are ~50x shorter, so it maps the whole room
 MAPS = {
-    "main job (Gaussian field)": [],
-    "geometry + instances (gaussians=none)": ["gaussians=none"],
+    "main job (Gaussian field)": (None, []),
+    "geometry + instances (gaussians=none)": (100, ["gaussians=none"]),
 }
 
 
 def viz_share(timings: dict) -> tuple[float, float, float]:
-    """(total viz s / total other per-frame s, median per-frame ratio, mean viz ms a frame)."""
+    """(total viz s / total other per-frame s, other ms a frame, viz ms a frame). Every other stage's
+    time counts, also the stages that run on some frames only (the semantic front end)."""
     stages = timings["per_frame"]
-    viz = stages["viz"]["per_frame_s"]
-    others = [name for name in stages if name != "viz"]
-    frames = len(viz)
-    other_per_frame = [sum(stages[name]["per_frame_s"][i] for name in others if len(stages[name]["per_frame_s"]) == frames)
-                       for i in range(frames)]
-    ratios = [v / o for v, o in zip(viz, other_per_frame) if o > 0]
-    return sum(viz) / sum(other_per_frame), statistics.median(ratios), 1000 * sum(viz) / frames
+    frames = len(stages["viz"]["per_frame_s"])
+    viz = sum(stages["viz"]["per_frame_s"])
+    other = sum(sum(stage["per_frame_s"]) for name, stage in stages.items() if name != "viz")
+    return viz / other, 1000 * other / frames, 1000 * viz / frames
+
+
+def logged_frames(path: Path, entity: str) -> int:
+    """Frames with a row logged to ``entity`` in the recording."""
+    from rerun.chunk import RrdReader
+
+    frames = set()
+    for chunk in RrdReader(path).store().stream().to_chunks():
+        if str(chunk.entity_path) == entity:
+            frames.update(chunk.to_record_batch().column("frame").to_pylist())
+    return len(frames)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--frames", type=int, default=30)
+    parser.add_argument("--frames", type=int, default=30, help="frames of the main job's map")
     parser.add_argument("--write", action="store_true", help="write the table into RESULTS.md")
     args = parser.parse_args()
     registry = PluginRegistry()
     register_configs(registry)
     rows = []
-    for name, extra in MAPS.items():
+    for name, (frames, extra) in MAPS.items():
+        frames = frames or args.frames
         with tempfile.TemporaryDirectory() as tmp:
-            result = run_pipeline(registry, [f"dataset.num_frames={args.frames}", "viz=rerun", "viz.spawn=false",
+            result = run_pipeline(registry, [f"dataset.num_frames={frames}", "viz=rerun", "viz.spawn=false",
                                              "eval.enabled=false", *extra], out=Path(tmp) / "map")
-            size_mb = (Path(tmp) / "map" / "map.rrd").stat().st_size / 2**20
-        total, median, viz_ms = viz_share(result.timings)
+            recording = Path(tmp) / "map" / "map.rrd"
+            size_mb = recording.stat().st_size / 2**20
+            images, maps = logged_frames(recording, "/world/camera/image/rgb"), logged_frames(recording, "/world/surface")
+        share, other_ms, viz_ms = viz_share(result.timings)
         close_ms = 1000 * result.timings["per_run_s"].get("viz_close", 0.0)
-        other_ms = viz_ms / total
-        rows.append(f"| {name} | {args.frames} | {other_ms:.0f} | {viz_ms:.1f} | {100 * total:.2f} % | {100 * median:.2f} % | "
-                    f"{close_ms:.0f} | {size_mb:.1f} |")
+        rows.append(f"| {name} | {frames} | {other_ms:.0f} | {viz_ms:.1f} | {100 * share:.2f} % | "
+                    f"{close_ms:.0f} | {images} | {maps} | {size_mb:.1f} |")
         print(rows[-1], flush=True)
     body = "\n".join([
         f"Machine: {machine()}; commit {commit()}; synthetic room 320x240, `viz=rerun viz.spawn=false` (map.rrd only), "
-        "map layers every 10 frames (`viz.map_every`). Frame time: the other per-frame stages of the same run "
-        "(dataset, TSDF, semantics, Gaussians), so the share is a ratio within one run.", "",
-        "| map | frames | frame ms (without viz) | viz ms a frame | viz / frame (total) | viz / frame (median frame) | "
-        "closing ms (last map, flush) | map.rrd MB |",
-        "|---|---|---|---|---|---|---|---|", *rows])
+        "defaults: map layers every 10 frames (`viz.map_every`), `viz.budget=0.04`. Frame time: the other per-frame "
+        "stages of the same run (dataset, TSDF, semantic front end and fusion on the frames they run on, Gaussians), "
+        "so the share is a ratio within one run.", "",
+        "| map | frames | frame ms (without viz) | viz ms a frame | viz / frame time | "
+        "closing ms (last map, flush) | frames with images | frames with the map (incl. the last) | map.rrd MB |",
+        "|---|---|---|---|---|---|---|---|---|", *rows])
     print(body)
     if args.write:
         write_section("bench_viz", "Live view (viz=rerun): cost per frame", body)

@@ -370,7 +370,7 @@ class Mapper:
             labelled = ids.numpy() >= 0
             return volume.voxel_centers(keys.numpy()[labelled]).astype(np.float32), ids.numpy()[labelled].astype(np.int64)
 
-        return MapSnapshot(self.frames_integrated, float(volume.voxel_size), surface,
+        return MapSnapshot(self.frames_integrated, self.mapping_seconds, float(volume.voxel_size), surface,
                            gaussians if self.gaussians is not None else None, instances if self.fusion is not None else None)
 
     def _meshed_surface_keys(self, band: float | None) -> np.ndarray:

@@ -22,6 +22,8 @@ class MapSnapshot:
 
     Attributes:
         frames_integrated: frames in the map so far.
+        mapping_seconds: the mapper's time integrating them (what a viewer keeps its own cost a
+            small share of).
         voxel_size: the TSDF's voxel size, metres.
         surface: the TSDF's surface voxel centres and colours.
         gaussians: the Gaussians' centres and base (degree-0) colours; None without the Gaussian stage.
@@ -29,6 +31,7 @@ class MapSnapshot:
     """
 
     frames_integrated: int
+    mapping_seconds: float
     voxel_size: float
     surface: Callable[[], ColouredPoints]
     gaussians: Optional[Callable[[], ColouredPoints]] = None
