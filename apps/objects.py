@@ -257,6 +257,26 @@ def upright_box(points: np.ndarray, up: np.ndarray) -> UprightBox:
                       footprint_m2=float(cv2.contourArea(hull)), bottom=bottom, top=top)
 
 
+def brute_force_box_sides(points: np.ndarray, step_deg: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    """(sides, centre) of the smallest-area z-up box around ``points`` by trying every yaw in
+    ``step_deg`` steps: the reference :func:`upright_box` is scored against, and the box the
+    applications are scored with on a z-up ground truth (the seen part of a round object, half a
+    ball, fits a box turned with the view, not the axis-aligned one). ``sides``: the horizontal
+    sides, larger first, then the height; exact to about ``step_deg`` in radians times the size."""
+    best = (np.inf, None, None)
+    for yaw in np.deg2rad(np.arange(0.0, 90.0, step_deg)):
+        axes = np.array([[np.cos(yaw), np.sin(yaw)], [-np.sin(yaw), np.cos(yaw)]])
+        flat = points[:, :2] @ axes.T
+        lo, hi = flat.min(axis=0), flat.max(axis=0)
+        area = np.prod(hi - lo)
+        if area < best[0]:
+            best = (area, hi - lo, ((lo + hi) / 2) @ axes)
+    _, horizontal, centre = best
+    heights = points[:, 2]
+    sides = np.array([*sorted(horizontal, reverse=True), heights.max() - heights.min()])
+    return sides, np.array([*centre, (heights.max() + heights.min()) / 2])
+
+
 def surface_distance(a: MapObject, b: MapObject) -> tuple[float, np.ndarray, np.ndarray]:
     """The smallest distance between two objects' surface points, and the two closest points."""
     distance, nearest = cKDTree(b.surface).query(a.surface)

@@ -5,8 +5,8 @@
 Maps the room (320x240, 100 frames, oracle masks; ``--extra`` adds overrides, e.g.
 ``experiment=sensor_effects`` or ``gaussians=none``), then measures every exported instance of
 a foreground class and compares its sizes (horizontal sides, larger first, then the height) and
-box centre with the axis-aligned extents of its GT surface points that an input camera saw (the
-GT instance is the one most of its surface points lie on). Also: the cosine similarity of the
+box centre with the smallest z-up box around its GT surface points that an input camera saw
+(``objects.brute_force_box_sides``; the GT instance is the one most of its surface points lie on). Also: the cosine similarity of the
 encoder between the room's class names and paraphrases / unrelated words, which
 ``objects.MIN_SIMILARITY`` must separate. ``--write`` appends the run's rows to RESULTS.md's
 "Applications: measure" section (rows of earlier runs are kept).
@@ -30,7 +30,7 @@ WORDS = {"paraphrases": ["the red chair", "a wooden table", "orange ball", "smal
 
 def object_rows(directory, truth) -> list[dict]:
     from omnimap_apps.measure import measure_object
-    from omnimap_apps.objects import SavedMap, match_ground_truth
+    from omnimap_apps.objects import SavedMap, brute_force_box_sides, match_ground_truth
 
     saved = SavedMap(directory)
     up = saved.up_axis()
@@ -40,13 +40,11 @@ def object_rows(directory, truth) -> list[dict]:
         gt_class = truth.class_names[gt_class_id]
         if gt_class in ("wall", "floor", "ceiling"):
             continue
-        seen = truth.surface_points[(truth.point_instance_ids == gt) & truth.visible]
-        lo, hi = seen.min(axis=0), seen.max(axis=0)
-        sides = np.array([*sorted((hi - lo)[:2], reverse=True), (hi - lo)[2]])
+        sides, centre = brute_force_box_sides(truth.surface_points[(truth.point_instance_ids == gt) & truth.visible])
         measured = measure_object(saved, obj, up, floor)
         rows.append({"gt_instance": gt, "class": gt_class, "caption": max(obj.captions, key=obj.captions.get),
                      "error_cm": 100 * (np.array(measured["dimensions_m"]) - sides),
-                     "centre_error_cm": 100 * float(np.linalg.norm(np.array(measured["obb"]["center"][:2]) - (lo + hi)[:2] / 2))})
+                     "centre_error_cm": 100 * float(np.linalg.norm(np.array(measured["obb"]["center"][:2]) - centre[:2]))})
     return rows
 
 
@@ -95,8 +93,8 @@ def main() -> None:
         similarity = similarity_lines(out)
     label = args.label or " ".join(overrides)
     errors = np.array([r["error_cm"] for r in rows])
-    lines = [f"**{label}** (commit {commit()}, {machine()}): error of the measured sides against the GT seen extents, cm "
-             "(long side, short side, height); box centre error horizontally, cm", "",
+    lines = [f"**{label}** (commit {commit()}, {machine()}): error of the measured sides against the smallest "
+             "z-up box around the GT surface the cameras saw, cm (long side, short side, height); box centre error horizontally, cm", "",
              "| GT instance | class | caption | long | short | height | centre |", "|---|---|---|---|---|---|---|"]
     for r in sorted(rows, key=lambda r: (r["class"], r["gt_instance"])):
         e = r["error_cm"]

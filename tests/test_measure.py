@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from omnimap_apps.objects import MapObject, SavedMap, match_ground_truth, surface_distance, upright_box
+from omnimap_apps.objects import (MapObject, SavedMap, brute_force_box_sides, match_ground_truth, surface_distance,
+                                  upright_box)
 
 #: the synthetic room's classes that stand free in it (walls, floor and ceiling are not objects)
 FOREGROUND_CLASSES = {4: "table", 5: "chair", 6: "cabinet", 7: "ball", 8: "lamp", 9: "box"}
@@ -44,6 +45,25 @@ def test_the_upright_box_of_a_turned_box_is_the_box(yaw_deg):
     assert box.footprint_m2 == pytest.approx(1.2 * 0.7, rel=5e-3)
 
 
+def test_the_seen_half_of_a_ball_fits_a_turned_box_in_both_box_fits():
+    """Bug caught (in the reference the room's objects are scored against): the seen half of a
+    round object measured against its axis-aligned box, which is 1 + 1/sqrt(2) radii wide on
+    both sides for a half seen along a diagonal, where the smallest box is 2 x 1 radii."""
+    rng = np.random.default_rng(4)
+    radius, view = 0.13, np.array([np.cos(np.deg2rad(45)), np.sin(np.deg2rad(45)), 0.0])
+    directions = rng.normal(size=(40000, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    half = radius * directions[directions @ view > 0] + [0.4, -0.2, 0.3]
+    sides, centre = brute_force_box_sides(half)
+    np.testing.assert_allclose(sides, [2 * radius, radius, 2 * radius], atol=2e-3)
+    np.testing.assert_allclose(centre, [0.4, -0.2, 0.3] + 0.5 * radius * view, atol=2e-3)
+    box = upright_box(half, np.array([0.0, 0.0, 1.0]))
+    np.testing.assert_allclose(np.sort(box.extents[:2])[::-1], sides[:2], atol=2e-3)
+    np.testing.assert_allclose(box.center, centre, atol=2e-3)
+    aligned = half.max(axis=0) - half.min(axis=0)
+    np.testing.assert_allclose(aligned[:2], (1 + 0.5**0.5) * radius, atol=2e-3)
+
+
 def test_the_upright_box_follows_a_tilted_gravity_axis():
     """Bug caught: "up" hard-wired to the z axis (a map whose floor is the y = 0 plane, as in
     Replica's frame, measured lying on its side)."""
@@ -70,14 +90,12 @@ def test_the_surface_distance_is_the_closest_pair():
 
 
 # --- the synthetic room (fixtures room_map, room_truth: conftest.py) --------------------------
-def seen_extent(truth, instance: int) -> tuple[np.ndarray, np.ndarray]:
-    """Axis-aligned extents (horizontal sides sorted, larger first; then the height) and centre of
-    the GT surface points of ``instance`` that an input camera saw (the room's objects are
-    axis-aligned boxes, cylinders and spheres; what no camera saw cannot be measured)."""
-    points = truth.surface_points[(truth.point_instance_ids == instance) & truth.visible]
-    lo, hi = points.min(axis=0), points.max(axis=0)
-    size = hi - lo
-    return np.array([*sorted(size[:2], reverse=True), size[2]]), (lo + hi) / 2
+def seen_box(truth, instance: int) -> tuple[np.ndarray, np.ndarray]:
+    """Sides (horizontal, larger first; then the height) and centre of the smallest z-up box
+    around the GT surface points of ``instance`` that an input camera saw (what no camera saw
+    cannot be measured; the seen half of a ball or a lamp's shade fits a box turned with the
+    view, which the axis-aligned box of the same points overstates by up to 0.7 radius)."""
+    return brute_force_box_sides(truth.surface_points[(truth.point_instance_ids == instance) & truth.visible])
 
 
 def matched_objects(room_map, truth) -> list[tuple[MapObject, int, int]]:
@@ -88,11 +106,11 @@ def matched_objects(room_map, truth) -> list[tuple[MapObject, int, int]]:
 def test_measure_finds_the_room_and_its_objects_sizes(room_map, room_truth, omnimap_command):
     """Bug caught: the gravity axis or the floor taken wrongly from the cameras, object sizes from
     the voxel lattice or from another object's points, box sides swapped, the measurement of
-    another instance than the text names. Against the GT surface the cameras saw, on the TSDF
-    mesh at 3 cm voxels: the floor to 1 cm; every table, chair and box (standing free, seen from
-    several sides) to 5 cm per side (the issue's bound on the noisy room; its 3 cm on the clean
-    room is not met: RESULTS.md "Applications: measure") and its box centre to 4 cm horizontally
-    (half of one side's 5 cm, plus half a voxel for the other side's TSDF surface)."""
+    another instance than the text names. Against the smallest box around the GT surface the
+    cameras saw, on the TSDF mesh at 3 cm voxels: the floor to 1 cm; every object's sides to
+    5 cm (the issue's bound on the noisy room; its 3 cm on the clean room is not met: RESULTS.md
+    "Applications: measure") and its box centre to 4 cm horizontally (half of one side's 5 cm,
+    plus half a voxel for the other side's TSDF surface)."""
     code, out, err = omnimap_command("measure", f"map={room_map}", "object=table")
     assert code == 0, err
     result = json.loads(out)
@@ -106,17 +124,15 @@ def test_measure_finds_the_room_and_its_objects_sizes(room_map, room_truth, omni
     floor = saved.floor_height(up)
     from omnimap_apps.measure import measure_object
 
-    checked = 0
     for obj, gt_instance, gt_class in matches:
-        if FOREGROUND_CLASSES[gt_class] not in ("table", "chair", "box"):
-            continue
         measured = measure_object(saved, obj, up, floor)
-        sides, centre = seen_extent(room_truth, gt_instance)
+        sides, centre = seen_box(room_truth, gt_instance)
         np.testing.assert_allclose(measured["dimensions_m"], sides, atol=0.05, err_msg=f"instance {obj.instance}")
         np.testing.assert_allclose(measured["obb"]["center"][:2], centre[:2], atol=0.04, err_msg=f"instance {obj.instance}")
-        assert abs(measured["height_above_floor_m"]) < 0.05  # they stand on the floor
-        checked += 1
-    assert checked == 7  # two tables, three chairs, two boxes
+    on_the_floor = [obj for obj, _, c in matches if FOREGROUND_CLASSES[c] in ("table", "chair", "box", "cabinet")]
+    assert len(on_the_floor) == 9  # two tables, three chairs, two boxes, two cabinets
+    for obj in on_the_floor:
+        assert abs(measure_object(saved, obj, up, floor)["height_above_floor_m"]) < 0.05, obj.instance
 
 
 def test_distances_between_objects_match_the_ground_truth(room_map, room_truth, omnimap_command):
