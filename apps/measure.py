@@ -5,7 +5,10 @@
 
 Everything is taken from the object's surface points (:mod:`omnimap_apps.objects`): the box is
 the smallest-area box with one axis along gravity (objects stand on floors), its ``extents`` the
-object's dimensions (horizontal ones first, the larger first; then the height).
+object's dimensions (horizontal ones first, the larger first; then the height). Where the mesh
+shows the object standing on a surface (``resting_on_surface``), its bottom is that surface's
+height (``SavedMap.resting_height``: the object's lowest band takes its support's label); its
+top is its highest point that does not face down (``SIDEWAYS_COS``).
 """
 
 from __future__ import annotations
@@ -14,21 +17,33 @@ import numpy as np
 
 from .objects import MapObject, SavedMap, surface_distance, upright_box
 
+#: an object's top is its highest surface point whose normal does not face down (cosine with up
+#: above minus this): the top of a surface seen from above faces up or sideways, and down-facing
+#: points above it are the underside of something resting on the object (the bottom of a ball
+#: on a table takes the table's label at the voxel scale)
+SIDEWAYS_COS = 0.1
+
 
 def measure_object(saved: SavedMap, obj: MapObject, up: np.ndarray, floor: float) -> dict:
     box = upright_box(obj.surface, up)
+    resting = saved.resting_height(obj, up)
+    bottom = box.bottom if resting is None else resting  # below the surface's lowest point by construction
+    facing = obj.normals @ up > -SIDEWAYS_COS
+    top = float((obj.surface[facing] @ up).max()) if facing.any() else box.top
     order = np.argsort(-box.extents[:2])  # the longer horizontal side first
     rotation = np.concatenate([box.rotation[:, :2][:, order], box.rotation[:, 2:]], axis=1)
-    extents = np.concatenate([box.extents[:2][order], box.extents[2:]])
+    extents = np.concatenate([box.extents[:2][order], [top - bottom]])
     if np.linalg.det(rotation) < 0:  # keep a right-handed frame after the swap
         rotation[:, 1] *= -1
+    center = box.center + (0.5 * (bottom + top) - 0.5 * (box.bottom + box.top)) * up
     return {
         "object": obj.summary(),
         "centroid": obj.surface.mean(axis=0).tolist(),
         "dimensions_m": extents.tolist(),
-        "obb": {"center": box.center.tolist(), "rotation": rotation.tolist(), "extents": extents.tolist()},
-        "height_above_floor_m": box.bottom - floor,
-        "top_above_floor_m": box.top - floor,
+        "obb": {"center": center.tolist(), "rotation": rotation.tolist(), "extents": extents.tolist()},
+        "height_above_floor_m": bottom - floor,
+        "top_above_floor_m": top - floor,
+        "resting_on_surface": resting is not None,
         "footprint_m2": box.footprint_m2,
         "surface_points": int(len(obj.surface)),
     }

@@ -163,6 +163,26 @@ class SavedMap:
         return MapObject(instance, similarity, self.instances.captions[row], voxels, np.asarray(surface, np.float64),
                          np.asarray(self.mesh.vertex_normals[mine], np.float64))
 
+    def resting_height(self, obj: MapObject, up: np.ndarray) -> float | None:
+        """Height along ``up`` of the surface ``obj`` stands on, where the mesh shows it: the lowest
+        up-facing vertex of another instance (or of none) that shares a triangle with the
+        object's vertices and lies below its lowest one; None where there is none (the object
+        hangs, or lies on a single point, as a ball does).
+
+        At the voxel scale the band of an object's surface within a voxel of its support takes
+        the support's label (the support has far more pixels there), and a TSDF mesh's vertices on
+        a vertical side start one lattice row above the floor: from its own vertices alone an
+        object standing on something is up to a voxel short.
+        """
+        mesh = self.mesh
+        mine = self.vertex_instances == obj.instance
+        in_face = mine[mesh.faces]
+        shared = in_face.any(axis=1) & ~in_face.all(axis=1)  # triangles between the object and another surface
+        beside = np.unique(mesh.faces[shared][~in_face[shared]])
+        heights = mesh.vertices[beside] @ up
+        below = (heights < (mesh.vertices[mine] @ up).min()) & (mesh.vertex_normals[beside] @ up > UP_FACING_COS)
+        return float(heights[below].min()) if below.any() else None
+
     # --- gravity and floor ----------------------------------------------------------------
     def up_axis(self, given=None) -> np.ndarray:
         """Unit gravity axis ("up") of the map frame: ``given`` (3 numbers), else from the cameras."""

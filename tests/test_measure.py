@@ -110,7 +110,9 @@ def test_measure_finds_the_room_and_its_objects_sizes(room_map, room_truth, omni
     cameras saw, on the TSDF mesh at 3 cm voxels: the floor to 1 cm; every object's sides to
     5 cm (the issue's bound on the noisy room; its 3 cm on the clean room is not met: RESULTS.md
     "Applications: measure") and its box centre to 4 cm horizontally (half of one side's 5 cm,
-    plus half a voxel for the other side's TSDF surface)."""
+    plus half a voxel for the other side's TSDF surface); its bottom to half a voxel, which
+    the objects standing on the floor or a table miss by up to a voxel without their support
+    (their lowest band takes the support's label)."""
     code, out, err = omnimap_command("measure", f"map={room_map}", "object=table")
     assert code == 0, err
     result = json.loads(out)
@@ -129,10 +131,13 @@ def test_measure_finds_the_room_and_its_objects_sizes(room_map, room_truth, omni
         sides, centre = seen_box(room_truth, gt_instance)
         np.testing.assert_allclose(measured["dimensions_m"], sides, atol=0.05, err_msg=f"instance {obj.instance}")
         np.testing.assert_allclose(measured["obb"]["center"][:2], centre[:2], atol=0.04, err_msg=f"instance {obj.instance}")
+        bottom = floor + measured["height_above_floor_m"]
+        assert abs(bottom - (centre[2] - sides[2] / 2)) < 0.015, obj.instance  # half a voxel
     on_the_floor = [obj for obj, _, c in matches if FOREGROUND_CLASSES[c] in ("table", "chair", "box", "cabinet")]
     assert len(on_the_floor) == 9  # two tables, three chairs, two boxes, two cabinets
     for obj in on_the_floor:
-        assert abs(measure_object(saved, obj, up, floor)["height_above_floor_m"]) < 0.05, obj.instance
+        measured = measure_object(saved, obj, up, floor)
+        assert measured["resting_on_surface"] and abs(measured["height_above_floor_m"]) < 0.015, obj.instance
 
 
 def test_distances_between_objects_match_the_ground_truth(room_map, room_truth, omnimap_command):
