@@ -22,7 +22,7 @@ def test_views_beyond_the_budget_go_to_disk_and_come_back_identical(tmp_path):
     """Bug caught: the budget not enforced (memory grows with every keyframe), the wrong views
     spilled (the newest instead of the oldest), or a view read back from another frame's files
     or in another dtype or layout."""
-    per_view = view(0).nbytes  # 16 x 12 x 7 float32 = 5376 bytes
+    per_view = view(0).nbytes  # 16 x 12 x 7 float32 images + 2 SSIM maps of 6 x 2 x 3 float32 = 5664 bytes
     store = KeyframeStore(memory_budget_mb=2.5 * per_view / 2**20, device=torch.device("cpu"), spill_dir=str(tmp_path))
     originals = [view(i) for i in (3, 7, 11, 12, 20)]
     for v in originals:

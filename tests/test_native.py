@@ -10,7 +10,7 @@ import pytest
 
 from .conftest import REPO
 
-KERNEL_TESTS = ["tests/test_rasterizer_cpu_kernel.py", "tests/test_semantic_fusion.py"]
+KERNEL_TESTS = ["tests/test_rasterizer_cpu_kernel.py", "tests/test_semantic_fusion.py", "tests/test_fused_ssim.py"]
 
 
 @pytest.mark.slow

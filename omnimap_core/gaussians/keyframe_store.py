@@ -12,6 +12,7 @@ collected, and at interpreter exit.
 
 from __future__ import annotations
 
+import functools
 import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -22,6 +23,7 @@ import torch
 
 from ..interfaces import RenderCamera
 from ..interfaces.errors import OmniMapError
+from .fused_ssim import TargetStatistics, statistics_nbytes
 
 #: the per-pixel images of a view, spilled as one ``.npy`` file each
 IMAGES = ("rgb", "depth", "normals")
@@ -37,9 +39,19 @@ class TrainingView:
     depth: torch.Tensor  # [H, W], 0 = invalid
     normals: torch.Tensor  # [H, W, 3] from the sensor depth
 
+    @functools.cached_property
+    def ssim_target(self) -> TargetStatistics:
+        """The fused SSIM's statistics of ``rgb``, computed on first use and kept with the view. A
+        view read back from disk is a new object and computes them again (they are not spilled)."""
+        return TargetStatistics.of(self.rgb)
+
     @property
     def nbytes(self) -> int:
-        return sum(getattr(self, name).element_size() * getattr(self, name).nelement() for name in IMAGES)
+        """What the view holds in memory once trained on: its images and the fused SSIM's
+        statistics (about 0.8 x the images; counted before they are computed, and under the torch
+        SSIM, which never computes them, so that the keyframe budget bounds them)."""
+        images = sum(getattr(self, name).element_size() * getattr(self, name).nelement() for name in IMAGES)
+        return images + statistics_nbytes(*self.rgb.shape)
 
 
 class KeyframeStore:

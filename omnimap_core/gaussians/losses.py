@@ -5,6 +5,11 @@
 The rgb terms compare the render after the camera model (Ĉ^cam) with the observed image; the
 normal term compares normals from the rendered depth with normals from the sensor depth (both
 from :func:`omnimap_core.gaussians.normals.normals_from_depth`).
+
+The SSIM has two implementations with the same value and gradient: ``pytorch_msssim`` under torch
+autograd (:func:`ssim_rgb`, any device and dtype) and the compiled one of
+:mod:`omnimap_core.gaussians.fused_ssim` (float32 CPU images), which filters the render only,
+against the target's statistics computed once per keyframe; "auto" takes it where it can run.
 """
 
 from __future__ import annotations
@@ -14,8 +19,7 @@ from dataclasses import dataclass
 import torch
 from pytorch_msssim import ssim
 
-#: pytorch_msssim's default Gaussian window (11 px, sigma 1.5); smaller images use a smaller one
-SSIM_WINDOW = 11
+from .fused_ssim import K1, K2, SIGMA, TargetStatistics, fused_ssim, resolve, window_size
 
 
 @dataclass
@@ -40,13 +44,9 @@ def ssim_rgb(render_rgb: torch.Tensor, target_rgb: torch.Tensor) -> torch.Tensor
     fit inside the image; images smaller than its 11-pixel window get the largest odd window
     that fits (same sigma 1.5). Images under 3x3 pixels are refused.
     """
-    height, width = render_rgb.shape[:2]
-    window = min(SSIM_WINDOW, height, width)
-    window -= 1 - window % 2  # largest odd size that fits
-    if window < 3:
-        raise ValueError(f"SSIM needs images of at least 3x3 pixels, got {height}x{width}")
+    window = window_size(*render_rgb.shape[:2])
     return ssim(render_rgb.permute(2, 0, 1)[None], target_rgb.permute(2, 0, 1)[None],
-                data_range=1.0, size_average=True, win_size=window)
+                data_range=1.0, size_average=True, win_size=window, win_sigma=SIGMA, K=(K1, K2))
 
 
 def mapping_loss(
@@ -57,6 +57,8 @@ def mapping_loss(
     target_depth: torch.Tensor,
     target_normals: torch.Tensor,
     weights: LossWeights,
+    ssim_impl: str = "auto",
+    ssim_target: TargetStatistics | None = None,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """The paper's weighted loss for one keyframe.
 
@@ -68,6 +70,10 @@ def mapping_loss(
         target_depth: float [H, W] sensor depth, 0 where invalid.
         target_normals: float [H, W, 3] unit normals from ``target_depth`` (0 = undefined).
         weights: the term weights.
+        ssim_impl: the SSIM's implementation: "torch" (:func:`ssim_rgb`), "fused" (compiled) or
+            "auto" (fused for float32 CPU images where the kernel is built, else torch).
+        ssim_target: the fused SSIM's statistics of ``target_rgb`` (a keyframe's cached
+            ``TrainingView.ssim_target``); computed here when None. Unused by the torch path.
 
     Every term is a mean: the rgb L1 over all pixels and channels, the depth L1 over the pixels
     with valid sensor depth (> 0) only, the normal term over the pixels where both normals are
@@ -83,7 +89,10 @@ def mapping_loss(
     valid_depth = target_depth > 0
     depth_l1 = _masked_mean((render_depth - target_depth).abs(), valid_depth)
 
-    ssim_value = ssim_rgb(render_rgb, target_rgb)
+    if resolve(ssim_impl, render_rgb.device, torch.promote_types(render_rgb.dtype, target_rgb.dtype)) == "fused":
+        ssim_value = fused_ssim(render_rgb, TargetStatistics.of(target_rgb) if ssim_target is None else ssim_target)
+    else:
+        ssim_value = ssim_rgb(render_rgb, target_rgb)
 
     both_normals = (render_normals != 0).any(dim=-1) & (target_normals != 0).any(dim=-1)
     cosine = (render_normals * target_normals).sum(dim=-1)

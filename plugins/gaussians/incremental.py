@@ -32,6 +32,7 @@ import numpy as np
 import torch
 from torch.profiler import record_function
 
+from omnimap_core.gaussians.fused_ssim import resolve as resolve_ssim
 from omnimap_core.gaussians.keyframe_store import KeyframeStore, TrainingView
 from omnimap_core.gaussians.keyframes import KeyframeSelector
 from omnimap_core.geometry import pixel_voxel_keys
@@ -41,6 +42,7 @@ from omnimap_core.interfaces import (
     Frame, GaussianOptimizer, Gaussians, PluginSpec, RenderCamera, VolumetricBackend, VoxelUpdate,
     hookimpl,
 )
+from omnimap_core.interfaces.errors import ConfigError
 from omnimap_core.keytable import KeyTable, pack_keys, unique_keys
 from omnimap_core.state import generator_array, load_optimizer_arrays, optimizer_arrays
 
@@ -108,6 +110,9 @@ class IncrementalGaussiansConfig:
     loss_alpha: float = 0.9
     loss_ssim: float | None = None
     loss_normal: float = 0.05
+    #: SSIM implementation: auto (the compiled fused SSIM where it builds and the device is the
+    #: CPU, else torch), fused (an error where unavailable) or torch (pytorch_msssim under autograd)
+    loss_ssim_impl: str = "auto"
     #: remove Gaussians whose opacity falls below this at each keyframe (0 = never, as the paper)
     prune_opacity: float = 0.0
     #: RGB behind the Gaussians
@@ -127,6 +132,10 @@ class IncrementalGaussians(GaussianOptimizer):
         self.device = torch.device(("cuda" if torch.cuda.is_available() else "cpu") if config.device == "auto" else config.device)
         self.keyframer = KeyframeSelector(config.keyframe_threshold, config.keyframe_max_gap, config.keyframe_min_gap)
         self.loss_weights = LossWeights(alpha=config.loss_alpha, ssim=config.loss_ssim, normal=config.loss_normal)
+        try:
+            self.ssim_impl = resolve_ssim(config.loss_ssim_impl, self.device)
+        except (ValueError, RuntimeError) as error:
+            raise ConfigError(f"gaussians.loss_ssim_impl: {error}") from None
         self.background = torch.tensor(config.background, dtype=torch.float32, device=self.device)
         self.generator = torch.Generator().manual_seed(config.seed)
         rest = (config.sh_degree + 1) ** 2 - 1
@@ -352,8 +361,10 @@ class IncrementalGaussians(GaussianOptimizer):
             with record_function("gaussians.camera_model"):
                 sensor_rgb = self.camera.apply(render.rgb, view.frame_index)
             with record_function("gaussians.loss"):
+                # the fused SSIM filters the keyframe's image once, on its first iteration
+                ssim_target = view.ssim_target if self.ssim_impl == "fused" else None
                 loss, parts = mapping_loss(sensor_rgb, render.depth, render.normals, view.rgb, view.depth, view.normals,
-                                           self.loss_weights)
+                                           self.loss_weights, self.ssim_impl, ssim_target)
             with record_function("gaussians.backward"):
                 loss.backward()
             for k, v in parts.items():

@@ -1,0 +1,101 @@
+"""Forward + backward time of the Gaussian mapping loss with each SSIM implementation.
+
+    .venv/bin/python benchmarks/bench_loss.py [--repeats 30] [--threads 2] [--write]
+
+``mapping_loss`` on a random render against a random target at 320x240 and 640x480, as one
+training iteration calls it: "torch" (pytorch_msssim under autograd) and "fused" (the compiled
+SSIM against the target's statistics, cached per keyframe as in training, so not timed; their
+one-off cost per keyframe is its own column), and the SSIM term alone each way. Median over
+``--repeats`` after two warm-up calls; ``--write`` replaces this benchmark's section of
+benchmarks/RESULTS.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+from results import commit, machine, write_section
+
+from omnimap_core.gaussians.fused_ssim import TargetStatistics, fused_ssim, unavailable_reason
+from omnimap_core.gaussians.losses import LossWeights, mapping_loss, ssim_rgb
+from omnimap_core.gaussians.normals import normals_from_depth
+
+NAME, TITLE = "bench_loss", "Mapping loss: fused SSIM vs torch"
+SIZES = [(320, 240), (640, 480)]
+
+
+def median_ms(function, repeats: int) -> float:
+    for _ in range(2):
+        function()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        function()
+        times.append(time.perf_counter() - start)
+    return 1e3 * statistics.median(times)
+
+
+def loss_step(width: int, height: int, impl: str):
+    """A function running one forward + backward of mapping_loss, and (for fused) the target's
+    statistics it uses."""
+    generator = torch.Generator().manual_seed(0)
+    K = torch.tensor([[0.8 * width, 0.0, width / 2], [0.0, 0.8 * width, height / 2], [0.0, 0.0, 1.0]])
+    target_rgb = torch.rand(height, width, 3, generator=generator)
+    target_depth = 1.0 + torch.rand(height, width, generator=generator)
+    target_normals = normals_from_depth(target_depth, K)
+    render_rgb = torch.rand(height, width, 3, generator=generator).requires_grad_(True)
+    render_depth = (target_depth + 0.01 * torch.randn(height, width, generator=generator)).requires_grad_(True)
+    target = TargetStatistics.of(target_rgb) if impl == "fused" else None
+
+    def step():
+        render_rgb.grad = render_depth.grad = None
+        total, _ = mapping_loss(render_rgb, render_depth, normals_from_depth(render_depth, K), target_rgb, target_depth,
+                                target_normals, LossWeights(), impl, target)
+        total.backward()
+
+    return step, render_rgb, target_rgb
+
+
+def ssim_step(render_rgb: torch.Tensor, target_rgb: torch.Tensor, impl: str):
+    """A function running the SSIM term's forward + backward alone."""
+    target = TargetStatistics.of(target_rgb)
+
+    def step():
+        render_rgb.grad = None
+        (fused_ssim(render_rgb, target) if impl == "fused" else ssim_rgb(render_rgb, target_rgb)).backward()
+
+    return step
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--repeats", type=int, default=30)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--write", action="store_true", help="update benchmarks/RESULTS.md")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    reason = unavailable_reason()
+    if reason:
+        raise SystemExit(f"the fused SSIM is unavailable here: {reason}")
+    rows = ["| image | loss, torch SSIM (ms) | loss, fused SSIM (ms) | speed-up | SSIM alone, torch / fused (ms) "
+            "| target statistics, once per keyframe (ms) |", "|---|---|---|---|---|---|"]
+    for width, height in SIZES:
+        torch_ms = median_ms(loss_step(width, height, "torch")[0], args.repeats)
+        step, render_rgb, target_rgb = loss_step(width, height, "fused")
+        fused_ms = median_ms(step, args.repeats)
+        alone = [median_ms(ssim_step(render_rgb, target_rgb, impl), args.repeats) for impl in ("torch", "fused")]
+        statistics_ms = median_ms(lambda: TargetStatistics.of(target_rgb), args.repeats)
+        rows.append(f"| {width}x{height} | {torch_ms:.1f} | {fused_ms:.1f} | {torch_ms / fused_ms:.1f}x "
+                    f"| {alone[0]:.1f} / {alone[1]:.1f} | {statistics_ms:.1f} |")
+    section = (f"Machine: {machine()}. Commit: {commit()}. `mapping_loss` forward + backward (all four terms), median of "
+               f"{args.repeats} after two warm-up calls.\n\n" + "\n".join(rows))
+    print(section)
+    if args.write:
+        write_section(NAME, TITLE, section)
+
+
+if __name__ == "__main__":
+    main()
