@@ -10,7 +10,7 @@ largest element (measured: <= 1.5e-6 here, float32 torch and C++ alike against f
 values to 1e-5 absolute (SSIM is O(1)) and gradients to 1e-5 of their largest magnitude; an
 element-wise relative bound would be meaningless where a gradient element cancels to ~0. On flat
 regions the variance E[X^2] - mu^2 cancels and 1 / C2 ~ 1100 amplifies it: there both float32
-implementations are ~1e-4 off float64, and the test bounds the C++ error by the torch one's.
+implementations are ~1e-5 - 1e-4 off float64, and the test bounds the kernel's own error there.
 """
 
 from __future__ import annotations
@@ -135,11 +135,11 @@ def test_identical_render_and_target_give_ssim_one_and_zero_gradient(height, wid
 
 
 @needs_kernel
-def test_flat_regions_are_no_less_accurate_than_the_torch_ssim():
+def test_flat_regions_keep_the_kernels_float32_accuracy():
     """A smooth image with a flat patch in render and target (float32's worst case: the
-    variance E[X^2] - mu^2 cancels), both against float64. Bug caught: filters that accumulate
-    with a separate multiply and add instead of torch's fused multiply-add (~3x torch's error
-    in the gradient there, ~2x in the value), or another summation order of the taps."""
+    variance E[X^2] - mu^2 cancels), against float64. Bug caught: filters that accumulate with a
+    separate multiply and add instead of a fused multiply-add (~3x the error in the gradient
+    there, ~2x in the value), or another summation order of the taps."""
     height, width = 60, 80
     v, u = torch.meshgrid(torch.linspace(0, 1, height), torch.linspace(0, 1, width), indexing="ij")
     target = torch.stack([0.5 + 0.3 * torch.sin(6 * u), 0.4 + 0.2 * v, torch.full_like(u, 0.7)], dim=-1)
@@ -147,11 +147,13 @@ def test_flat_regions_are_no_less_accurate_than_the_torch_ssim():
     render = (target + 0.01 * torch.randn(height, width, 3, generator=torch.Generator().manual_seed(0))).clamp(0, 1)
     render[15:35, 25:55] = 0.8
     value, gradient = compiled_ssim(render, target)
-    value32, gradient32 = torch_ssim(render, target)
     value64, gradient64 = torch_ssim(render, target, torch.float64)
-    assert abs(value - value64) <= 1.2 * abs(value32 - value64) + 1e-7
-    norm_error = lambda g: float((g - gradient64).norm() / gradient64.norm())  # noqa: E731
-    assert norm_error(gradient) <= 1.5 * norm_error(gradient32)
+    # The kernel's rounding is the same on every CPU (explicit fma, a fixed summation order), so
+    # its error here is a constant: 5.3e-6 in the value and 3.1e-5 in the gradient's norm, as
+    # torch's float32 path on the machine the test was written on; bounded at 1.5x and 2x that,
+    # not by torch's, whose error depends on the CPU's convolution code.
+    assert abs(value - value64) <= 8e-6
+    assert float((gradient - gradient64).norm() / gradient64.norm()) <= 6e-5
 
 
 def loss_inputs(height: int, width: int, seed: int = 0):
