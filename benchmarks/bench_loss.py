@@ -1,6 +1,7 @@
 """Forward + backward time of the Gaussian mapping loss with each SSIM implementation.
 
     .venv/bin/python benchmarks/bench_loss.py [--repeats 30] [--threads 2] [--write]
+    .venv/bin/python benchmarks/bench_loss.py --pipeline [--frames 100] [--write]
 
 ``mapping_loss`` on a random render against a random target at 320x240 and 640x480, as one
 training iteration calls it: "torch" (pytorch_msssim under autograd) and "fused" (the compiled
@@ -8,6 +9,11 @@ SSIM against the target's statistics, cached per keyframe as in training, so not
 one-off cost per keyframe is its own column), and the SSIM term alone each way. Median over
 ``--repeats`` after two warm-up calls; ``--write`` replaces this benchmark's section of
 benchmarks/RESULTS.md.
+
+``--pipeline``: the README's main job (the synthetic room at 320x240, the paper's schedule and
+the 4000-iteration refinement, eval on) once with each implementation, one after the other in
+one process: the Gaussian stage's time per frame, the refinement's time and the train / novel
+PSNR (the fused SSIM must change the speed, not the map). Section ``bench_loss_pipeline``.
 """
 
 from __future__ import annotations
@@ -17,7 +23,7 @@ import statistics
 import time
 
 import torch
-from results import commit, machine, write_section
+from results import commit, machine, run_pipeline, write_section
 
 from omnimap_core.gaussians.fused_ssim import TargetStatistics, fused_ssim, unavailable_reason
 from omnimap_core.gaussians.losses import LossWeights, mapping_loss, ssim_rgb
@@ -70,16 +76,48 @@ def ssim_step(render_rgb: torch.Tensor, target_rgb: torch.Tensor, impl: str):
     return step
 
 
+def pipeline(frames: int, write: bool) -> None:
+    from omnimap_core.config import register_configs
+    from omnimap_core.registry import PluginRegistry
+
+    registry = PluginRegistry()
+    register_configs(registry)
+    rows = ["| SSIM | Gaussian stage s a frame | refinement s | mapping frames/s | train PSNR | novel PSNR / SSIM | Gaussians |",
+            "|---|---|---|---|---|---|---|"]
+    for impl in ("torch", "fused"):
+        result = run_pipeline(registry, [f"dataset.num_frames={frames}", f"gaussians.loss_ssim_impl={impl}"])
+        timings, rendering = result.timings, result.metrics["rendering"]
+        per_frame = statistics.mean(timings["per_frame"]["gaussians"]["per_frame_s"])
+        refinement = timings["per_run_s"]["gaussian_refinement"]
+        mapping_fps = frames / sum(sum(stage["per_frame_s"]) for stage in timings["per_frame"].values())
+        rows.append(f"| {impl} | {per_frame:.2f} | {refinement:.0f} | {mapping_fps:.2f} | {rendering['train']['psnr']:.2f} | "
+                    f"{rendering['novel']['psnr']:.2f} / {rendering['novel']['ssim']:.3f} | "
+                    f"{result.metrics['gaussians']['count']:,} |")
+        print(rows[-1], flush=True)
+    section = (f"Machine: {machine()}. Commit: {commit()}. The README's main job (`omnimap run`: synthetic room 320x240, "
+               f"{frames} frames, the paper's schedule, 4000 refinement iterations), `gaussians.loss_ssim_impl=torch` then "
+               "`fused`, one after the other in one process; mapping frames/s over the per-frame stages (refinement "
+               "excluded); PSNR on all pixels.\n\n" + "\n".join(rows))
+    print(section)
+    if write:
+        write_section("bench_loss_pipeline", "Mapping loss: the main job with each SSIM", section)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--repeats", type=int, default=30)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--pipeline", action="store_true", help="the main job with each implementation")
+    parser.add_argument("--frames", type=int, default=100, help="--pipeline: frames of the room")
     parser.add_argument("--write", action="store_true", help="update benchmarks/RESULTS.md")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     reason = unavailable_reason()
     if reason:
         raise SystemExit(f"the fused SSIM is unavailable here: {reason}")
+    if args.pipeline:
+        pipeline(args.frames, args.write)
+        return
     rows = ["| image | loss, torch SSIM (ms) | loss, fused SSIM (ms) | speed-up | SSIM alone, torch / fused (ms) "
             "| target statistics, once per keyframe (ms) |", "|---|---|---|---|---|---|"]
     for width, height in SIZES:

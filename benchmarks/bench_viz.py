@@ -9,7 +9,7 @@ far cheaper. From the
 recording: on how many frames the images and the map layers were logged (``viz.budget`` thins them
 out on cheap frames).
 
-    .venv/bin/python benchmarks/bench_viz.py [--frames 30] [--write]
+    .venv/bin/python benchmarks/bench_viz.py [--frames 30] [--maps main cheap] [--write]
 """
 
 from __future__ import annotations
@@ -23,10 +23,10 @@ from results import commit, machine, run_pipeline, write_section
 from omnimap_core.config import register_configs
 from omnimap_core.registry import PluginRegistry
 
-#: name -> (frames, overrides); the cheap map's frames are ~50x shorter, so it maps the whole room
+#: key -> (name, frames, overrides); the cheap map's frames are ~50x shorter, so it maps the whole room
 MAPS = {
-    "main job (Gaussian field)": (None, []),
-    "geometry + instances (gaussians=none)": (100, ["gaussians=none"]),
+    "main": ("main job (Gaussian field)", None, []),
+    "cheap": ("geometry + instances (gaussians=none)", 100, ["gaussians=none"]),
 }
 
 
@@ -54,12 +54,13 @@ def logged_frames(path: Path, entity: str) -> int:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--frames", type=int, default=30, help="frames of the main job's map")
+    parser.add_argument("--maps", nargs="+", choices=list(MAPS), default=list(MAPS))
     parser.add_argument("--write", action="store_true", help="write the table into RESULTS.md")
     args = parser.parse_args()
     registry = PluginRegistry()
     register_configs(registry)
     rows = []
-    for name, (frames, extra) in MAPS.items():
+    for name, frames, extra in (MAPS[key] for key in args.maps):
         frames = frames or args.frames
         with tempfile.TemporaryDirectory() as tmp:
             result = run_pipeline(registry, [f"dataset.num_frames={frames}", "viz=rerun", "viz.spawn=false",
