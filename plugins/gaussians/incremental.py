@@ -32,6 +32,7 @@ import numpy as np
 import torch
 from torch.profiler import record_function
 
+from omnimap_core.gaussians.culling import CellIndex
 from omnimap_core.gaussians.fused_ssim import resolve as resolve_ssim
 from omnimap_core.gaussians.keyframe_store import KeyframeStore, TrainingView
 from omnimap_core.gaussians.keyframes import KeyframeSelector
@@ -113,6 +114,10 @@ class IncrementalGaussiansConfig:
     #: SSIM implementation: auto (the compiled fused SSIM where it builds and the device is the
     #: CPU, else torch), fused (an error where unavailable) or torch (pytorch_msssim under autograd)
     loss_ssim_impl: str = "auto"
+    #: visible-set culling (:mod:`omnimap_core.gaussians.culling`): each training view renders only
+    #: the Gaussians of the cells (cubes of this side, metres) that may reach its image, with the
+    #: same image and gradients as rendering all of them; null = render every Gaussian
+    cull_cell_size: Optional[float] = 0.5
     #: remove Gaussians whose opacity falls below this at each keyframe (0 = never, as the paper)
     prune_opacity: float = 0.0
     #: RGB behind the Gaussians
@@ -145,7 +150,7 @@ class IncrementalGaussians(GaussianOptimizer):
         lrs = {"means": config.lr_means, "sh_dc": config.lr_colors, "sh_rest": config.lr_colors / 20.0,
                "opacity_logits": config.lr_opacity, "log_scales": config.lr_scaling, "quats": config.lr_rotation}
         self.optimizer = torch.optim.Adam([{"params": [self.params[k]], "lr": lrs[k], "name": k} for k in PARAMETERS],
-                                          lr=0.0, eps=1e-15)
+                                          lr=0.0, eps=1e-15, fused=True)
         self.camera_optimizer: torch.optim.Adam | None = None
         #: frames whose camera-model parameters are in camera_optimizer, in the order added
         self._camera_frames: dict[int, None] = {}
@@ -153,6 +158,10 @@ class IncrementalGaussians(GaussianOptimizer):
         #: voxels that received a Gaussian (kept when it is pruned: a voxel is seeded once)
         self.seeded = KeyTable()
         self.views = KeyframeStore(config.keyframe_memory_mb, self.device, config.keyframe_spill_dir)
+        if config.cull_cell_size is not None and not config.cull_cell_size > 0:
+            raise ConfigError(f"gaussians.cull_cell_size: must be > 0 metres or null (no culling), got {config.cull_cell_size}")
+        self.cells = CellIndex(config.cull_cell_size) if config.cull_cell_size else None
+        self._cell_bounds_stale = True
 
     # --- GaussianOptimizer ----------------------------------------------------------------
     def step(self, frame: Frame, update: VoxelUpdate, volume: VolumetricBackend) -> None:
@@ -224,6 +233,8 @@ class IncrementalGaussians(GaussianOptimizer):
         state["camera_frames"] = np.array(list(self._camera_frames), np.int64)
         if self.camera_optimizer is not None:
             state.update(optimizer_arrays(self.camera_optimizer, "camera_adam"))
+        if self.cells is not None:
+            state.update(self.cells.state_dict())
         state.update(source_keys=self.source_keys, seeded_keys=self.seeded.keys.numpy(), generator=generator_array(self.generator),
                      registered_keys=self.keyframer.registered.keys.numpy(), keyframer_keyframes=np.array(self.keyframer.keyframes, np.int64),
                      keyframer_frames_since=np.array(self.keyframer.frames_since_keyframe), keyframes=np.array(list(self.views), np.int64))
@@ -248,6 +259,9 @@ class IncrementalGaussians(GaussianOptimizer):
         if self.camera_optimizer is not None:
             load_optimizer_arrays(self.camera_optimizer, state, "camera_adam")
         self.source_keys = state["source_keys"].astype(np.int64).reshape(-1, 3)
+        if self.cells is not None:
+            self.cells.load_state_dict(state, self.params["means"])
+            self._cell_bounds_stale = True
         self.seeded = KeyTable()
         self.seeded.append_codes(pack_keys(torch.from_numpy(state["seeded_keys"]).long().reshape(-1, 3)))
         self.generator.set_state(torch.from_numpy(state["generator"]))
@@ -312,6 +326,8 @@ class IncrementalGaussians(GaussianOptimizer):
         }
         self._replace_parameters(lambda name, old, state: torch.cat([old, new[name] if state is None else torch.zeros_like(new[name])]))
         self.source_keys = np.concatenate([self.source_keys, keys.astype(np.int64)])
+        if self.cells is not None:
+            self.cells.append(self.params["means"])
 
     def _prune(self, remove: torch.Tensor) -> None:
         if not bool(remove.any()):
@@ -319,6 +335,8 @@ class IncrementalGaussians(GaussianOptimizer):
         keep = ~remove
         self._replace_parameters(lambda name, old, state: old[keep])
         self.source_keys = self.source_keys[keep.cpu().numpy()]
+        if self.cells is not None:
+            self.cells.regroup(self.params["means"])
         log.debug("pruned %d transparent Gaussians", int(remove.sum()))
 
     def _replace_parameters(self, edit) -> None:
@@ -335,6 +353,7 @@ class IncrementalGaussians(GaussianOptimizer):
                 self.optimizer.state[param] = state
             group["params"][0] = param
             self.params[name] = param
+        self._cell_bounds_stale = True
 
     # --- optimisation ---------------------------------------------------------------------
     def _camera_groups(self, views: list[TrainingView]) -> None:
@@ -354,10 +373,20 @@ class IncrementalGaussians(GaussianOptimizer):
         if not views or len(self.params["means"]) == 0:
             return
         self._camera_groups(views)
+        if self.cells is not None:
+            if self._cell_bounds_stale:
+                self.cells.refresh(self.params["means"], self.params["log_scales"])
+                self._cell_bounds_stale = False
+            grads = {name: torch.zeros_like(param) for name, param in self.params.items()}
         totals: dict[str, float] = {}
         for view in views:  # backward per view: the sum's gradient without holding every graph
             with record_function("gaussians.render"):
-                render = self.rasterizer.render(self._as_gaussians(self.params), view.camera, self.background)
+                if self.cells is None:
+                    render = self.rasterizer.render(self._as_gaussians(self.params), view.camera, self.background)
+                else:
+                    rows = self.cells.visible(view.camera)
+                    subset = {name: param.detach()[rows].requires_grad_() for name, param in self.params.items()}
+                    render = self.rasterizer.render(self._as_gaussians(subset), view.camera, self.background)
             with record_function("gaussians.camera_model"):
                 sensor_rgb = self.camera.apply(render.rgb, view.frame_index)
             with record_function("gaussians.loss"):
@@ -367,11 +396,19 @@ class IncrementalGaussians(GaussianOptimizer):
                                            self.loss_weights, self.ssim_impl, ssim_target)
             with record_function("gaussians.backward"):
                 loss.backward()
+                if self.cells is not None:
+                    for name, leaf in subset.items():
+                        if leaf.grad is not None:
+                            grads[name].index_add_(0, rows, leaf.grad)
             for k, v in parts.items():
                 totals[k] = totals.get(k, 0.0) + v / len(views)
         with record_function("gaussians.adam"):
+            if self.cells is not None:
+                for name, param in self.params.items():
+                    param.grad = grads[name]
             self.optimizer.step()
             self.optimizer.zero_grad(set_to_none=True)
+            self._cell_bounds_stale = True
             if self.camera_optimizer is not None:
                 self.camera_optimizer.step()
                 self.camera_optimizer.zero_grad(set_to_none=True)

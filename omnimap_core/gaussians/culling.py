@@ -1,0 +1,161 @@
+"""Visible-set culling: the Gaussians a view can show, found through cells of the map.
+
+A rasterizer projects every Gaussian it is given, so a view of a large map would pay for all of
+it. :class:`CellIndex` groups the Gaussians into cells (cubes of ``cell_size`` metres, by their
+centre when they were grouped) and keeps, per cell, the box of its members' current centres and
+their largest standard deviation. A view then tests the cells, not the Gaussians, and hands the
+rasterizer only the members of the cells it cannot rule out: per view the cost is that of the
+cells and of what is visible, not of the map.
+
+The test is conservative for the rasterizers' shared projection
+(:func:`~omnimap_core.gaussians.projection.project_gaussians`: a Gaussian is composited only if
+its centre is beyond ``camera.near`` and its square of radius ``ceil(e·sqrt(λ_max))`` touches
+the image, e ≤ sqrt(2 ln 255), λ_max of the 2D covariance J W Σ Wᵀ Jᵀ + 0.3 I with the Jacobian's
+x/z, y/z clamped): with s the largest standard deviation, sqrt(λ_max) ≤ ‖J‖_F s + sqrt(0.3) and
+‖J‖_F ≤ G / z, G = sqrt(fx² (1 + lim_x²) + fy² (1 + lim_y²)). For the image's left edge that
+gives a plane test linear in the camera-frame centre (x, z):
+
+    fx x + (cx + m) z + e G s >= 0      (m = e sqrt(0.3) + 1 + MARGIN_PX, the 1 for the ceil)
+
+and likewise for the other three edges; a cell all of whose box fails one edge's test, or lies
+wholly at z <= near, holds no Gaussian the rasterizer would composite. So rendering the kept
+subset gives the same image and the same gradients as rendering everything (tested).
+
+Membership is fixed when Gaussians are grouped; only the boxes follow the optimiser
+(:meth:`CellIndex.refresh`, once per optimiser step), so a Gaussian that drifts out of its cube
+only loosens its cell's box. Gaussians added later get cells of their own (:meth:`append`); the
+index is regrouped from scratch when such cells have doubled the count of a fresh grouping.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from ..interfaces.rasterizer import ALPHA_THRESHOLD, RenderCamera
+from ..keytable import pack_keys
+from .projection import FOV_CLAMP, LOW_PASS_VARIANCE
+
+#: the largest Mahalanobis extent of a splat's square: sqrt(2 ln(255 · opacity)) at opacity 1
+SPLAT_EXTENT = math.sqrt(2.0 * math.log(1.0 / ALPHA_THRESHOLD))
+#: pixels added to every edge's test beyond the radius's ceil: a +0.5 px pixel-centre convention
+#: (gsplat) and float rounding
+MARGIN_PX = 1.0
+#: relative slack on the cells' largest standard deviation (torch's exp vs a kernel's expf)
+SCALE_SLACK = 1e-3
+
+
+def _cells_of(means: torch.Tensor, cell_size: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(order, lengths): the rows of ``means`` grouped by cube (ascending row within a cube), and
+    each cube's member count."""
+    codes = pack_keys(torch.floor(means.detach().double() / cell_size).long())
+    _, cell, lengths = torch.unique(codes, return_inverse=True, return_counts=True)
+    return torch.argsort(cell, stable=True), lengths
+
+
+class CellIndex:
+    """Cells over N Gaussians (rows 0..N-1 of the optimiser's parameters)."""
+
+    def __init__(self, cell_size: float):
+        if not cell_size > 0:
+            raise ValueError(f"cell size must be > 0 metres, got {cell_size}")
+        self.cell_size = float(cell_size)
+        self.order = torch.zeros(0, dtype=torch.long)  # rows, cell after cell
+        self.offsets = torch.zeros(1, dtype=torch.long)  # cell c's rows: order[offsets[c]:offsets[c + 1]]
+        self.cell = torch.zeros(0, dtype=torch.long)  # each row's cell
+        self._cells_when_grouped = 0
+        self.lower = self.upper = torch.zeros((0, 3), dtype=torch.float64)
+        self.sigma = torch.zeros(0, dtype=torch.float64)
+
+    def __len__(self) -> int:
+        return len(self.order)
+
+    @property
+    def cells(self) -> int:
+        return len(self.offsets) - 1
+
+    def regroup(self, means: torch.Tensor) -> None:
+        """Group every Gaussian afresh (after Gaussians were removed, or to compact appended cells)."""
+        order, lengths = _cells_of(means, self.cell_size)
+        self.order = order
+        self.offsets = torch.cat([torch.zeros(1, dtype=torch.long), torch.cumsum(lengths, 0)])
+        self._cells_when_grouped = self.cells
+        self._index_rows()
+
+    def append(self, means: torch.Tensor) -> None:
+        """Give the Gaussians in rows len(self).. of ``means`` (newly added) cells of their own."""
+        start = len(self)
+        if len(means) == start:
+            return
+        if self.cells + 1 > 2 * max(self._cells_when_grouped, 1):
+            self.regroup(means)
+            return
+        order, lengths = _cells_of(means[start:], self.cell_size)
+        self.order = torch.cat([self.order, order + start])
+        self.offsets = torch.cat([self.offsets, self.offsets[-1] + torch.cumsum(lengths, 0)])
+        self._index_rows()
+
+    def _index_rows(self) -> None:
+        self.cell = torch.empty_like(self.order)
+        self.cell[self.order] = torch.repeat_interleave(torch.arange(self.cells), self.offsets.diff())
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """The grouping (not the boxes, which follow from the parameters): a map resumed from a
+        save culls with the same cells as one that never stopped, hence renders the same subsets
+        (torch's vectorised and scalar loops round a Gaussian's exp differently by its position)."""
+        return {"cells.size": np.array(self.cell_size), "cells.order": self.order.numpy(),
+                "cells.offsets": self.offsets.numpy(), "cells.when_grouped": np.array(self._cells_when_grouped)}
+
+    def load_state_dict(self, state: dict[str, np.ndarray], means: torch.Tensor) -> None:
+        """Restore a saved grouping of ``means``; regroup when there is none, or it is another
+        cell size's or another number of Gaussians'."""
+        if "cells.order" not in state or float(state["cells.size"]) != self.cell_size or len(state["cells.order"]) != len(means):
+            self.regroup(means)
+            return
+        self.order = torch.from_numpy(state["cells.order"]).long()
+        self.offsets = torch.from_numpy(state["cells.offsets"]).long()
+        self._cells_when_grouped = int(state["cells.when_grouped"])
+        self._index_rows()
+
+    def refresh(self, means: torch.Tensor, log_scales: torch.Tensor) -> None:
+        """Recompute the cells' boxes and largest standard deviations from the current parameters."""
+        if len(means) != len(self):
+            raise ValueError(f"cell index over {len(self)} Gaussians refreshed with {len(means)}")
+        cells, cell, means = self.cells, self.cell, means.detach()
+        index = cell[:, None].expand(-1, 3)
+        self.lower = torch.full((cells, 3), math.inf).scatter_reduce_(0, index, means, "amin").double()
+        self.upper = torch.full((cells, 3), -math.inf).scatter_reduce_(0, index, means, "amax").double()
+        largest = torch.full((cells,), -math.inf).scatter_reduce_(0, cell, log_scales.detach().amax(1), "amax")
+        self.sigma = torch.exp(largest.double()) * (1.0 + SCALE_SLACK)
+
+    def visible_cells(self, camera: RenderCamera) -> torch.Tensor:
+        """bool [cells]: the cells that may hold a Gaussian ``camera``'s rasterizer would composite."""
+        T_cam_world = torch.linalg.inv(camera.T_world_cam.double().cpu())
+        R, t = T_cam_world[:3, :3], T_cam_world[:3, 3]
+        K = camera.K.double().cpu()
+        fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
+        lim_x = FOV_CLAMP * 0.5 * camera.width / fx
+        lim_y = FOV_CLAMP * 0.5 * camera.height / fy
+        spread = SPLAT_EXTENT * math.sqrt(fx * fx * (1 + lim_x * lim_x) + fy * fy * (1 + lim_y * lim_y))
+        m = SPLAT_EXTENT * math.sqrt(LOW_PASS_VARIANCE) + 1.0 + MARGIN_PX
+        # each edge's test as a linear function of the camera-frame centre (x, y, z)
+        edges = torch.tensor([[fx, 0.0, cx + m], [-fx, 0.0, camera.width - 1 - cx + m],
+                              [0.0, fy, cy + m], [0.0, -fy, camera.height - 1 - cy + m]], dtype=torch.float64)
+        # over a world box (centre c, half size h) a linear function a·(R p + t) peaks at a·(R c + t) + |a R|·h
+        centre, half = 0.5 * (self.lower + self.upper), 0.5 * (self.upper - self.lower)
+        planes = edges @ R  # [4, 3] in world coordinates
+        peaks = centre @ planes.T + half @ planes.abs().T + edges @ t  # [cells, 4]
+        keep = (peaks + spread * self.sigma[:, None] >= 0).all(1)
+        z_peak = centre @ R[2] + half @ R[2].abs() + t[2]
+        return keep & (z_peak > camera.near)
+
+    def visible(self, camera: RenderCamera) -> torch.Tensor:
+        """int64 ascending rows of the Gaussians in the cells ``camera`` may see (ascending, so
+        that a rasterizer breaking depth ties by position breaks them as on the whole set)."""
+        keep = self.visible_cells(camera)
+        starts, counts = self.offsets[:-1][keep], self.offsets.diff()[keep]
+        total = int(counts.sum())
+        ranks = torch.repeat_interleave(starts - (torch.cumsum(counts, 0) - counts), counts) + torch.arange(total)
+        return torch.sort(self.order[ranks]).values

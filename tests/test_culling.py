@@ -1,0 +1,192 @@
+"""Visible-set culling (:mod:`omnimap_core.gaussians.culling`): the cells a view keeps hold every
+Gaussian the rasterizer would composite (against the shared projection's own test), rendering
+the kept subset gives the whole set's image, and an optimiser that culls trains exactly as one
+that renders everything."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from omnimap_plugins.cameras.identity import IdentityCamera, IdentityCameraConfig
+from omnimap_plugins.gaussians.incremental import IncrementalGaussians, IncrementalGaussiansConfig
+from omnimap_plugins.rasterizers.cpu_kernel import CpuKernelRasterizer, CpuKernelRasterizerConfig
+from omnimap_plugins.rasterizers.torch_reference import TorchRasterizer
+
+from omnimap_core.gaussians.culling import CellIndex
+from omnimap_core.gaussians.keyframe_store import TrainingView
+from omnimap_core.gaussians.normals import normals_from_depth
+from omnimap_core.gaussians.projection import project_gaussians
+from omnimap_core.interfaces import Gaussians, RenderCamera
+
+from .test_rasterizer_torch import intrinsics, pose, random_scene
+
+KERNEL = CpuKernelRasterizer.unavailable_reason()
+RASTERIZERS = [pytest.param(TorchRasterizer, id="torch"),
+               pytest.param(CpuKernelRasterizer, id="cpu_kernel",
+                            marks=pytest.mark.skipif(KERNEL is not None, reason=f"cpu_kernel unavailable: {KERNEL}"))]
+BLACK = torch.zeros(3)
+
+
+def gaussians_of(p: dict) -> Gaussians:
+    return Gaussians(**{k: v.float() for k, v in p.items()})
+
+
+def indexed(means: torch.Tensor, log_scales: torch.Tensor, cell_size: float) -> CellIndex:
+    cells = CellIndex(cell_size)
+    cells.append(means)
+    cells.refresh(means, log_scales)
+    return cells
+
+
+def composited(gaussians: Gaussians, camera: RenderCamera) -> torch.Tensor:
+    """Rows the shared projection keeps (radius > 0): what every rasterizer composites."""
+    with torch.no_grad():
+        return torch.nonzero(project_gaussians(gaussians, camera).radii > 0).squeeze(1)
+
+
+def surrounding_cloud(n: int, seed: int) -> Gaussians:
+    """Gaussians in a 12 m cube around the origin: beside, behind and just in front of a camera
+    there, with standard deviations of 3 mm to 0.5 m (a few large ones reach far into the view)."""
+    gen = torch.Generator().manual_seed(seed)
+    return Gaussians(means=12.0 * torch.rand(n, 3, generator=gen) - 6.0, quats=torch.randn(n, 4, generator=gen),
+                     log_scales=math.log(0.003) + math.log(150.0) * torch.rand(n, 3, generator=gen) ** 3,
+                     opacity_logits=6.0 * torch.rand(n, generator=gen) - 1.0, sh=torch.randn(n, 1, 3, generator=gen))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_kept_cells_hold_every_gaussian_the_projection_keeps_and_few_others(seed):
+    """Catches a bound that is not conservative (a splat's extent, the low-pass term or the
+    Jacobian's spread left out, an edge's sign or the principal point wrong): a composited
+    Gaussian in a dropped cell. Also that the test culls: a camera sees ~1/8 of the directions."""
+    gaussians = surrounding_cloud(20_000, seed)
+    width, height = (64, 48) if seed % 2 else (41, 97)
+    K = intrinsics(0.8 * width * (1 + seed / 4), 0.9 * width, 0.3 * width + seed, 0.6 * height)  # off-centre
+    camera = RenderCamera(K, pose(seed), width, height)
+    cells = indexed(gaussians.means, gaussians.log_scales, cell_size=0.5)
+    kept, needed = cells.visible(camera), composited(gaussians, camera)
+    assert len(needed) > 500
+    assert torch.isin(needed, kept).all(), f"{int((~torch.isin(needed, kept)).sum())} composited Gaussians culled"
+    assert len(kept) < 0.6 * len(gaussians)
+
+
+def test_gaussians_just_outside_the_image_are_kept_exactly_when_their_splat_reaches_it():
+    """One Gaussian a cell, placed in a band around all four edges and in front of the near plane,
+    at every depth and size: catches a bound that is too tight at the edges (a margin or the ceil
+    of the radius forgotten), which the random clouds above may miss; and that the test does cull
+    far beyond the edges (a bound that keeps everything fails)."""
+    width, height = 48, 36
+    K = intrinsics(40.0, 44.0, 23.5, 17.0)
+    camera = RenderCamera(K, torch.eye(4, dtype=torch.float64), width, height)
+    gen = torch.Generator().manual_seed(3)
+    n = 40_000
+    z = torch.cat([0.011 + 0.05 * torch.rand(n // 4, generator=gen), 0.05 + 5.0 * torch.rand(n - n // 4, generator=gen)])
+    # centres in a 40 px band around the image, none inside it
+    u = -40.0 + (width + 79.0) * torch.rand(4 * n, generator=gen)
+    v = -40.0 + (height + 79.0) * torch.rand(4 * n, generator=gen)
+    outside = (u < 0) | (u > width - 1) | (v < 0) | (v > height - 1)
+    u, v = u[outside][:n], v[outside][:n]
+    means = torch.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], -1).float()
+    gaussians = Gaussians(means=means, quats=torch.randn(n, 4, generator=gen),
+                          log_scales=(torch.log(z)[:, None] + math.log(0.02) * torch.rand(n, 3, generator=gen) - 1.0).float(),
+                          opacity_logits=torch.full((n,), 8.0), sh=torch.zeros(n, 1, 3))
+    cells = indexed(gaussians.means, gaussians.log_scales, cell_size=1e-4)
+    assert cells.cells == n
+    kept, needed = cells.visible(camera), composited(gaussians, camera)
+    assert 0.05 * n < len(needed) < len(kept) < 0.9 * n
+    assert torch.isin(needed, kept).all(), f"{int((~torch.isin(needed, kept)).sum())} composited Gaussians culled"
+
+
+def test_cells_follow_the_gaussians_once_refreshed_and_new_gaussians_get_cells():
+    """Catches boxes that are not recomputed from the current centres (a Gaussian moved into view
+    stays culled) and Gaussians appended after the grouping that belong to no cell."""
+    camera = RenderCamera(intrinsics(30.0, 30.0, 15.5, 11.5), torch.eye(4, dtype=torch.float64), 32, 24)
+    behind = torch.tensor([[0.0, 0.0, -2.0], [0.3, 0.1, -3.0]])
+    log_scales = torch.full((2, 3), math.log(0.01))
+    cells = indexed(behind, log_scales, cell_size=0.5)
+    assert len(cells.visible(camera)) == 0
+    in_front = -behind
+    cells.refresh(in_front, log_scales)
+    assert cells.visible(camera).tolist() == [0, 1]
+    grown = torch.cat([in_front, torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]])])
+    cells.append(grown)
+    cells.refresh(grown, torch.full((4, 3), math.log(0.01)))
+    assert cells.visible(camera).tolist() == [0, 1, 2]
+
+
+@pytest.mark.parametrize("rasterizer_class", RASTERIZERS)
+def test_rendering_the_kept_subset_gives_the_whole_sets_image(rasterizer_class):
+    """Catches a subset whose rows are out of order (depth ties broken differently: two Gaussians
+    at one depth on either side of a cell boundary, the later cell holding the lower row) and any
+    composited Gaussian culled."""
+    width, height = 48, 40
+    K = intrinsics(45.0, 45.0, 23.5, 19.5)
+    T = pose(7)
+    p = random_scene(7, 3000, width, height, K, T)
+    # a tie: rows 10 and 11 at the same depth, overlapping on screen, in cells in the other order
+    centre = T[:3, :3] @ torch.tensor([0.0, 0.0, 2.0], dtype=torch.float64) + T[:3, 3]
+    side = T[:3, 0]
+    cell_size = 0.25
+    boundary = torch.round(centre / cell_size) * cell_size
+    for row, sign in ((10, 1.0), (11, -1.0)):
+        p["means"][row] = centre + (boundary - centre) @ side * side + sign * 1e-3 * side
+        p["log_scales"][row] = math.log(0.05)
+        p["opacity_logits"][row] = 0.0
+    p["sh"][10], p["sh"][11] = 2.0, -2.0
+    gaussians = gaussians_of(p)
+    camera = RenderCamera(K, T, width, height)
+    cells = indexed(gaussians.means, gaussians.log_scales, cell_size)
+    rows = cells.visible(camera)
+    assert len(rows) < len(gaussians)
+    rasterizer = rasterizer_class()
+    with torch.no_grad():
+        whole = rasterizer.render(gaussians, camera, BLACK)
+        part = rasterizer.render(Gaussians(**{k: getattr(gaussians, k)[rows] for k in
+                                              ("means", "quats", "log_scales", "opacity_logits", "sh")}), camera, BLACK)
+    for name in ("rgb", "depth", "alpha"):
+        torch.testing.assert_close(getattr(part, name), getattr(whole, name), rtol=0.0, atol=1e-6)
+
+
+def optimiser(cull_cell_size, p: dict, rasterizer_class) -> IncrementalGaussians:
+    """An optimiser holding the scene ``p``, means learning fast (Gaussians cross cell boxes). The
+    kernel runs one thread: its per-thread gradient sums are added in the order the threads
+    finish, which Adam's normalised steps would turn into differences between any two runs."""
+    opt = IncrementalGaussians(IncrementalGaussiansConfig(cull_cell_size=cull_cell_size, lr_means=0.2))
+    rasterizer = CpuKernelRasterizer(CpuKernelRasterizerConfig(threads=1)) if rasterizer_class is CpuKernelRasterizer else rasterizer_class()
+    opt.bind(rasterizer, IdentityCamera(IdentityCameraConfig()))
+    start = {"means": p["means"], "quats": p["quats"], "log_scales": p["log_scales"], "opacity_logits": p["opacity_logits"],
+             "sh_dc": p["sh"][:, :1], "sh_rest": p["sh"][:, 1:]}
+    opt._replace_parameters(lambda name, old, state: start[name].float().clone())
+    if opt.cells is not None:
+        opt.cells.append(opt.params["means"])
+    return opt
+
+
+@pytest.mark.parametrize("rasterizer_class", RASTERIZERS)
+def test_an_optimiser_that_culls_trains_as_one_that_renders_everything(rasterizer_class):
+    """Eight iterations over four views (each seeing part of the scene) with and without culling
+    end at the same parameters. Catches gradients of the subset not scattered back to their rows
+    (or to the wrong rows), a parameter left out, and cell boxes not refreshed after a step (the
+    Gaussians, 7-18 mm wide, move up to 20 cm (~4 px) a step across 5 cm cells)."""
+    width, height = 40, 32
+    K = intrinsics(36.0, 36.0, 19.5, 15.5)
+    T = pose(3)
+    p = random_scene(3, 2500, width, height, K, T, sh_degree=1, log_scale=(-5.0, -4.0))  # 7-18 mm: tight boxes
+    views = []
+    truth = gaussians_of({**p, "means": p["means"] + 0.01})
+    for i in range(4):
+        T_i = T.clone()
+        T_i[:3, 3] += T[:3, 0] * (0.6 * i - 0.9)  # slide sideways: each view sees a part
+        camera = RenderCamera(K, T_i, width, height)
+        with torch.no_grad():
+            target = TorchRasterizer().render(truth, camera, BLACK)
+        views.append(TrainingView(i, camera, target.rgb.clamp(0, 1), target.depth, normals_from_depth(target.depth, K)))
+    reference, culling = optimiser(None, p, rasterizer_class), optimiser(0.05, p, rasterizer_class)
+    for _ in range(8):
+        reference._iterate(views)
+        culling._iterate(views)
+    moved = (culling.params["means"] - torch.as_tensor(p["means"]).float()).norm(dim=1)
+    assert moved.max() > 0.5
+    for name in reference.params:
+        torch.testing.assert_close(culling.params[name], reference.params[name], rtol=1e-5, atol=1e-5, msg=name)
