@@ -1,4 +1,6 @@
-"""``omnimap bench rasterizer``: render time of every rasterizer that can run here.
+"""``omnimap bench``: timings a user can rerun on their own machine.
+
+``omnimap bench rasterizer``: render time of every rasterizer that can run here.
 
 Random scenes (a slab of Gaussians 1-4 m in front of the camera filling the view, standard
 deviations 1-3 cm, random rotations and opacities, SH degree 0 as the mapping uses) are rendered
@@ -6,12 +8,16 @@ by each available rasterizer: the median over ``repeats`` of the forward pass al
 graph) and of forward + backward of a loss on rgb, depth and alpha, with the speed-up over the
 ``torch`` reference. The table is Markdown; its last line is ``min speedup vs torch: X``, the
 smallest forward+backward speed-up of the other rasterizers.
+
+``omnimap bench mapping``: the whole pipeline (:func:`bench_mapping`) with the default compiled
+paths against the pure-torch reference paths, on the same frames of the same map.
 """
 
 from __future__ import annotations
 
 import math
 import statistics
+import tempfile
 import time
 
 import torch
@@ -121,3 +127,54 @@ def parse_sizes(text: str) -> tuple[tuple[int, int, int], ...]:
     if not sizes or any(len(size) != 3 or min(size) <= 0 for size in sizes):
         raise ValueError(f"sizes: expected NxWxH[,NxWxH...] (Gaussians x width x height), got {text!r}")
     return sizes
+
+
+#: the pure-torch paths every compiled one is tested against: rasterizer, SSIM, no culling
+TORCH_REFERENCE = ("gaussians.rasterizer=torch", "gaussians.loss_ssim_impl=torch", "gaussians.cull_cell_size=null")
+MAPPING_STAGES = ("volumetric", "segmenter", "encoder", "fusion", "gaussians")
+
+
+def bench_mapping(frames: int = 5, prefix: int = 60, overrides: list[str] = (), registry: PluginRegistry | None = None) -> str:
+    """The README's main job (the synthetic room at 320x240, the paper's schedule: 1000 warm-up
+    iterations, then one iteration a frame over it and 19 random keyframes) mapped for ``prefix``
+    frames, so that the keyframe window is full, and saved; then the next ``frames`` frames
+    mapped twice from that state, with the default paths and with :data:`TORCH_REFERENCE`
+    (run-only keys: the same map either way). Markdown: frames/s and ms per frame per stage of each;
+    the last line is ``speedup vs torch reference: X``, the ratio of their mapping times."""
+    from omnimap_core.mapper import Mapper
+
+    registry = registry or PluginRegistry()
+    config = [*overrides, f"dataset.num_frames={prefix + frames}", "eval.enabled=false"]
+    mapper = Mapper.from_overrides(config, registry)
+    dataset = registry.build("dataset", mapper.cfg.dataset)
+    stream = iter(dataset)
+    for _ in range(prefix):
+        mapper.integrate(next(stream))
+    timed = [next(stream) for _ in range(frames)]
+    views = 1 + min(mapper.cfg.gaussians.window_size, len(mapper.gaussians.keyframe_indices()))
+    lines = [f"{torch.get_num_threads()} torch threads; {type(dataset).__name__} {timed[0].width}x{timed[0].height}, "
+             f"frames {prefix}-{prefix + frames - 1} after {prefix} mapped ({len(mapper.gaussians.gaussians())} Gaussians, "
+             f"{views} views a frame at the start).", "",
+             "| paths | " + " | ".join(f"{stage} (ms / frame)" for stage in MAPPING_STAGES) + " | total (ms / frame) | frames/s |",
+             "|---|" + "---|" * (len(MAPPING_STAGES) + 2)]
+    seconds = {}
+    with tempfile.TemporaryDirectory() as saved:
+        mapper.save(saved)
+        del mapper
+        for label, paths in (("default", ()), ("torch reference", TORCH_REFERENCE)):
+            run = Mapper.from_overrides([*config, *paths], registry, dataset.class_names)
+            run.restore(saved)
+            before = {stage: len(times) for stage, times in run.timer.per_frame.items()}  # the prefix's, restored
+            start = time.perf_counter()
+            for frame in timed:
+                run.integrate(frame)
+            seconds[label] = time.perf_counter() - start
+            per_frame = run.timer.per_frame
+            stages = [1e3 * sum(per_frame.get(stage, [])[before.get(stage, 0):]) / frames for stage in MAPPING_STAGES]
+            optimiser = run.gaussians
+            cells = f"cells of {optimiser.cells.cell_size:g} m" if getattr(optimiser, "cells", None) else "no culling"
+            row = f"{label}: {run.rasterizer_name}, {getattr(optimiser, 'ssim_impl', '?')} SSIM, {cells}"
+            lines.append(f"| {row} | " + " | ".join(f"{ms:.1f}" for ms in stages)
+                         + f" | {1e3 * seconds[label] / frames:.1f} | {frames / seconds[label]:.2f} |")
+    lines += ["", f"speedup vs torch reference: {seconds['torch reference'] / seconds['default']:.2f}"]
+    return "\n".join(lines)

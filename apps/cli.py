@@ -43,9 +43,12 @@ Commands:
                     -> inria: cameras.json, point_cloud/iteration_N/point_cloud.ply, cfg_args, images/;
                        nerfstudio: transforms.json, images/, depths/ (mm), sparse_pc.ply;
                        colmap: sparse/0/{cameras,images,points3D}.txt, images/
-    bench     time components on random data:
+    bench     time components and the pipeline:
                 omnimap bench rasterizer [sizes=20000x160x120,100000x320x240] [repeats=5]
                     -> Markdown table of forward and forward+backward ms of every available rasterizer
+                omnimap bench mapping [frames=5] [prefix=60] [overrides=[dataset.width=160,...]]
+                    -> frames/s of the main job's pipeline after `prefix` frames, default paths vs the
+                       torch reference on the same frames; last line `speedup vs torch reference: X`
     report    tables and plots of a sweep (Hydra multirun directory) or of several run directories:
                 omnimap report DIR [DIR ...] [out=DIR]
                     -> report.csv, report.md, metrics_vs_<parameter>.png, time_per_frame.png
@@ -438,25 +441,33 @@ def render_command(args: list[str]) -> int:
 
 
 def bench_command(args: list[str]) -> int:
-    from .bench import DEFAULT_SIZES, bench_rasterizer, parse_sizes
+    from .bench import DEFAULT_SIZES, bench_mapping, bench_rasterizer, parse_sizes
 
-    if not args or args[0] != "rasterizer":
-        raise ConfigError("bench: give what to time; available: rasterizer")
+    options_of = {"rasterizer": {"sizes", "repeats"}, "mapping": {"frames", "prefix", "overrides"}}
+    if not args or args[0] not in options_of:
+        raise ConfigError(f"bench: give what to time; available: {', '.join(options_of)}")
     try:
         options = OmegaConf.from_dotlist(args[1:])
     except Exception as exc:
         raise ConfigError(f"bench: cannot parse {args[1:]} as key=value ({exc})") from exc
-    unknown = set(options) - {"sizes", "repeats"}
+    unknown = set(options) - options_of[args[0]]
     if unknown:
-        raise ConfigError(f"bench: unknown option(s) {sorted(unknown)}; options: sizes, repeats")
+        raise ConfigError(f"bench {args[0]}: unknown option(s) {sorted(unknown)}; options: {', '.join(sorted(options_of[args[0]]))}")
+    counts = {key: options.get(key, default) for key, default in (("repeats", 5), ("frames", 5), ("prefix", 60))}
+    for key, value in counts.items():
+        if not isinstance(value, int) or value < (0 if key == "prefix" else 1):
+            raise ConfigError(f"bench: {key} must be a {'non-negative' if key == 'prefix' else 'positive'} integer, got {value!r}")
+    if args[0] == "mapping":
+        overrides = options.get("overrides", [])
+        if not OmegaConf.is_list(overrides) and not isinstance(overrides, list):
+            raise ConfigError(f"bench mapping: overrides must be a list of omnimap run overrides, e.g. '[dataset.width=160]', got {overrides!r}")
+        print(bench_mapping(counts["frames"], counts["prefix"], [str(o) for o in overrides]))
+        return 0
     try:
         sizes = parse_sizes(str(options.sizes)) if "sizes" in options else DEFAULT_SIZES
     except ValueError as exc:
         raise ConfigError(f"bench: {exc}") from None
-    repeats = options.get("repeats", 5)
-    if not isinstance(repeats, int) or repeats < 1:
-        raise ConfigError(f"bench: repeats must be a positive integer, got {repeats!r}")
-    print(bench_rasterizer(sizes, repeats))
+    print(bench_rasterizer(sizes, counts["repeats"]))
     return 0
 
 

@@ -64,7 +64,10 @@ MESH_SOURCES = ("tsdf", "rendered_depth")
 #: not what the map is
 RUN_ONLY_KEYS = ("output_dir", "overwrite", "resume", "eval", "viz", "mapping.num_threads", "mapping.progress_bar",
                  "mapping.retain_freed_memory_mb", "mapping.checkpoint_every", "gaussians.keyframe_memory_mb",
-                 "gaussians.keyframe_spill_dir")
+                 "gaussians.keyframe_spill_dir",
+                 # implementations of one computation (tested against each other): a map saved with
+                 # one continues with another, e.g. a GPU's rasterizer then a CPU's
+                 "gaussians.rasterizer", "gaussians.loss_ssim_impl", "gaussians.cull_cell_size")
 
 
 @dataclass
