@@ -17,10 +17,9 @@ def gt_vertices(truth, instance: int) -> np.ndarray:
 def test_top_down_grasps_of_the_boxes_hold_them_at_their_tops(room_map, room_truth, omnimap_command):
     """Bug caught: the grasp at the box's centre instead of its top (or at the voxel lattice's top,
     up to a voxel off), closing across the longer side, the approach pointing up. The room's two
-    boxes (35 and 30 cm cubes) against their GT: horizontal position within 3 cm of the centre and
-    height within 2 cm of the top (the issue's bounds); width within 3 cm of the side (the issue
-    asks 2 cm: on the TSDF mesh at 3 cm voxels the 30 cm box measures 27.3 cm, RESULTS.md
-    "Applications: measure")."""
+    boxes (35 and 30 cm cubes) against their GT: horizontal position within 3 cm of the centre,
+    height within 2 cm of the top and width within 2 cm of the side (the issue's bounds; measured
+    at commit f35f8db: widths 35.1 and 30.9 cm, tops 0.7 and 1.3 mm off)."""
     code, out, err = omnimap_command("grasp", f"map={room_map}", "object=box")
     assert code == 0, err
     answer = json.loads(out)
@@ -34,7 +33,7 @@ def test_top_down_grasps_of_the_boxes_hold_them_at_their_tops(room_map, room_tru
         lo, hi = points.min(axis=0), points.max(axis=0)
         np.testing.assert_allclose(grasp["position"][:2], (lo + hi)[:2] / 2, atol=0.03, err_msg=f"box {gt}")
         assert grasp["position"][2] == pytest.approx(hi[2], abs=0.02)
-        assert grasp["width_m"] == pytest.approx(min((hi - lo)[:2]), abs=0.03)
+        assert grasp["width_m"] == pytest.approx(min((hi - lo)[:2]), abs=0.02)
         assert grasp["approach"] == pytest.approx([0, 0, -1], abs=1e-9)
         assert abs(np.dot(grasp["closing_axis"], grasp["approach"])) < 1e-9
     assert answer["object"]["instance"] in {obj.instance for obj, _ in boxes}
