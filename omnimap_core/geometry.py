@@ -112,6 +112,34 @@ def resize_intrinsics(K: np.ndarray, scale_x: float, scale_y: float) -> np.ndarr
     return K2
 
 
+#: a block's depths are averaged when they span at most this fraction of the nearest (one
+#: surface); otherwise the nearest is kept, so that no depth lands between two surfaces
+DEPTH_BLOCK_SPREAD = 0.05
+
+
+def downscale_frame(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, factor: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(rgb, depth, K) at 1/``factor`` of the resolution: pixel (i, j) is the factor x factor block
+    of source pixels starting at (factor i, factor j); the rows and columns that fill no whole
+    block are dropped. Colour is the block's mean. Depth is the harmonic mean of the block (exact
+    on a plane: 1/z is affine in pixel coordinates) when every pixel of it is valid and on one
+    surface (spread <= DEPTH_BLOCK_SPREAD), else its nearest valid depth (0 if none). K follows
+    :func:`resize_intrinsics`: the block's centre is the new pixel's centre."""
+    if factor == 1:
+        return rgb, depth, K
+    height, width = depth.shape[0] // factor, depth.shape[1] // factor
+    blocks = lambda image: image[:height * factor, :width * factor].reshape(height, factor, width, factor, *image.shape[2:])
+    small_rgb = blocks(rgb).mean(axis=(1, 3), dtype=np.float64).astype(rgb.dtype)
+    d = blocks(depth).transpose(0, 2, 1, 3).reshape(height, width, factor * factor).astype(np.float64)
+    valid = d > 0
+    nearest = np.where(valid, d, np.inf).min(axis=-1)
+    farthest = np.where(valid, d, 0.0).max(axis=-1)
+    one_surface = valid.all(axis=-1) & (farthest - nearest <= DEPTH_BLOCK_SPREAD * nearest)
+    with np.errstate(divide="ignore"):
+        harmonic = factor * factor / (1.0 / np.where(valid, d, 1.0)).sum(axis=-1)
+    small_depth = np.where(one_surface, harmonic, np.where(np.isfinite(nearest), nearest, 0.0)).astype(depth.dtype)
+    return small_rgb, small_depth, resize_intrinsics(K, 1.0 / factor, 1.0 / factor)
+
+
 def register_depth(depth: np.ndarray, K_depth: np.ndarray, K_color: np.ndarray, T_color_depth: np.ndarray,
                    color_shape: tuple[int, int]) -> np.ndarray:
     """Depth image of an unregistered RGB-D sensor re-expressed in its colour camera.

@@ -36,7 +36,7 @@ from omnimap_core.gaussians.culling import CellIndex
 from omnimap_core.gaussians.fused_ssim import resolve as resolve_ssim
 from omnimap_core.gaussians.keyframe_store import KeyframeStore, TrainingView
 from omnimap_core.gaussians.keyframes import KeyframeSelector
-from omnimap_core.geometry import pixel_voxel_keys
+from omnimap_core.geometry import downscale_frame, pixel_voxel_keys
 from omnimap_core.gaussians.losses import LossWeights, mapping_loss
 from omnimap_core.gaussians.normals import normals_from_depth
 from omnimap_core.interfaces import (
@@ -77,6 +77,10 @@ class IncrementalGaussiansConfig:
     keyframe_max_gap: int = 20
     #: and never sooner than this many frames after the previous keyframe
     keyframe_min_gap: int = 0
+    #: train the field on the frames at 1/train_downscale of their resolution (block-averaged colour
+    #: and depth, intrinsics to match: omnimap_core.geometry.downscale_frame); the field renders at
+    #: any resolution. 2 gives a 640x480 sensor the cost of 320x240 (benchmarks/RESULTS.md)
+    train_downscale: int = 1
     #: pixel stride of the depth samples whose voxels count as observed (for τ and for the
     #: surface voxels checked for a Gaussian)
     keyframe_pixel_stride: int = 2
@@ -130,6 +134,8 @@ class IncrementalGaussians(GaussianOptimizer):
         self.config = config
         if config.post_iters < 0 or config.post_views < 1:
             raise ValueError(f"gaussians.post_iters >= 0 and gaussians.post_views >= 1 required, got {config.post_iters}, {config.post_views}")
+        if not isinstance(config.train_downscale, int) or config.train_downscale < 1:
+            raise ConfigError(f"gaussians.train_downscale: a positive integer (1 = the input's resolution), got {config.train_downscale!r}")
         if config.sh_degree not in (0, 1, 2, 3):
             raise ValueError(f"gaussians.sh_degree: must be 0..3, got {config.sh_degree}")
         if len(config.background) != 3:
@@ -278,9 +284,10 @@ class IncrementalGaussians(GaussianOptimizer):
 
     # --- frames and keyframes -------------------------------------------------------------
     def _training_view(self, frame: Frame) -> TrainingView:
-        camera = RenderCamera.from_numpy(frame.K, frame.T_world_cam, frame.width, frame.height)
-        depth = torch.from_numpy(frame.depth).to(self.device)
-        return TrainingView(frame.index, camera, torch.from_numpy(frame.rgb).to(self.device), depth,
+        rgb, depth, K = downscale_frame(frame.rgb, frame.depth, frame.K, self.config.train_downscale)
+        camera = RenderCamera.from_numpy(K, frame.T_world_cam, depth.shape[1], depth.shape[0])
+        depth = torch.from_numpy(depth).to(self.device)
+        return TrainingView(frame.index, camera, torch.from_numpy(rgb).to(self.device), depth,
                             normals_from_depth(depth, camera.K))
 
     def _observed_keys(self, frame: Frame, update: VoxelUpdate, volume: VolumetricBackend) -> torch.Tensor:
