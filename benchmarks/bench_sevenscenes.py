@@ -49,7 +49,10 @@ def main() -> None:
     row = {"overrides": overrides, "seconds": seconds, "frames": result.metrics["frames"], "commit": commit(), "machine": machine(),
            **{f"{split}_{key}": (r[split] or {}).get(key) for split in ("heldout", "heldout_tsdf_mesh", "train", "train_camera_model")
               for key in ("views", "psnr", "psnr_valid_depth", "ssim", "depth_l1_cm")},
-           "gaussians": result.metrics["gaussians"]["count"], "coverage": result.metrics["gaussians"]["surface_coverage"]}
+           "gaussians": result.metrics["gaussians"]["count"], "coverage": result.metrics["gaussians"]["surface_coverage"],
+           # the per-frame stages' time (the stream's mapping) and the final refinement's, apart
+           "mapping_s": sum(sum(stage["per_frame_s"]) for stage in result.timings["per_frame"].values()),
+           "refinement_s": result.timings["per_run_s"]["gaussian_refinement"]}
     print(json.dumps(row), flush=True)
     if args.out:
         with open(args.out, "a") as f:

@@ -50,13 +50,14 @@ SCALE_SLACK = 1e-3
 def _cells_of(means: torch.Tensor, cell_size: float) -> tuple[torch.Tensor, torch.Tensor]:
     """(order, lengths): the rows of ``means`` grouped by cube (ascending row within a cube), and
     each cube's member count."""
-    codes = pack_keys(torch.floor(means.detach().double() / cell_size).long())
+    codes = pack_keys(torch.floor(means.detach().cpu().double() / cell_size).long())
     _, cell, lengths = torch.unique(codes, return_inverse=True, return_counts=True)
     return torch.argsort(cell, stable=True), lengths
 
 
 class CellIndex:
-    """Cells over N Gaussians (rows 0..N-1 of the optimiser's parameters)."""
+    """Cells over N Gaussians (rows 0..N-1 of the optimiser's parameters). The index lives on the
+    CPU whatever the parameters' device; :meth:`visible` returns CPU rows."""
 
     def __init__(self, cell_size: float):
         if not cell_size > 0:
@@ -123,11 +124,11 @@ class CellIndex:
         """Recompute the cells' boxes and largest standard deviations from the current parameters."""
         if len(means) != len(self):
             raise ValueError(f"cell index over {len(self)} Gaussians refreshed with {len(means)}")
-        cells, cell, means = self.cells, self.cell, means.detach()
+        cells, cell, means, log_scales = self.cells, self.cell, means.detach().cpu(), log_scales.detach().cpu()
         index = cell[:, None].expand(-1, 3)
         self.lower = torch.full((cells, 3), math.inf).scatter_reduce_(0, index, means, "amin").double()
         self.upper = torch.full((cells, 3), -math.inf).scatter_reduce_(0, index, means, "amax").double()
-        largest = torch.full((cells,), -math.inf).scatter_reduce_(0, cell, log_scales.detach().amax(1), "amax")
+        largest = torch.full((cells,), -math.inf).scatter_reduce_(0, cell, log_scales.amax(1), "amax")
         self.sigma = torch.exp(largest.double()) * (1.0 + SCALE_SLACK)
 
     def visible_cells(self, camera: RenderCamera) -> torch.Tensor:

@@ -391,7 +391,7 @@ class IncrementalGaussians(GaussianOptimizer):
                 if self.cells is None:
                     render = self.rasterizer.render(self._as_gaussians(self.params), view.camera, self.background)
                 else:
-                    rows = self.cells.visible(view.camera)
+                    rows = self.cells.visible(view.camera).to(self.device)
                     subset = {name: param.detach()[rows].requires_grad_() for name, param in self.params.items()}
                     render = self.rasterizer.render(self._as_gaussians(subset), view.camera, self.background)
             with record_function("gaussians.camera_model"):
