@@ -157,9 +157,7 @@ def optimiser(cull_cell_size, p: dict, rasterizer_class) -> IncrementalGaussians
     opt.bind(rasterizer, IdentityCamera(IdentityCameraConfig()))
     start = {"means": p["means"], "quats": p["quats"], "log_scales": p["log_scales"], "opacity_logits": p["opacity_logits"],
              "sh_dc": p["sh"][:, :1], "sh_rest": p["sh"][:, 1:]}
-    opt._replace_parameters(lambda name, old, state: start[name].float().clone())
-    if opt.cells is not None:
-        opt.cells.append(opt.params["means"])
+    opt._replace_parameters(lambda name, old, state: start[name].float().clone())  # the cells are grouped on first use
     return opt
 
 

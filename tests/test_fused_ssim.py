@@ -282,7 +282,8 @@ def test_each_training_iteration_uses_the_keyframes_own_cached_statistics(monkey
     from omnimap_plugins.cameras.identity import IdentityCamera, IdentityCameraConfig
     from omnimap_plugins.gaussians import incremental
 
-    optimizer = incremental.IncrementalGaussians(incremental.IncrementalGaussiansConfig(device="cpu"))
+    # no culling: the pattern rasterizer reads means and opacities only, the other parameters stay empty
+    optimizer = incremental.IncrementalGaussians(incremental.IncrementalGaussiansConfig(device="cpu", cull_cell_size=None))
     assert optimizer.ssim_impl == "fused"  # auto, with the kernel built
     optimizer.bind(PatternRasterizer(), IdentityCamera(IdentityCameraConfig()))
     optimizer.params["means"] = torch.nn.Parameter(torch.zeros(4, 3))

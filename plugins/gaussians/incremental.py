@@ -381,6 +381,9 @@ class IncrementalGaussians(GaussianOptimizer):
             return
         self._camera_groups(views)
         if self.cells is not None:
+            if len(self.cells) != len(self.params["means"]):  # parameters set from outside add / prune / load
+                self.cells.regroup(self.params["means"])
+                self._cell_bounds_stale = True
             if self._cell_bounds_stale:
                 self.cells.refresh(self.params["means"], self.params["log_scales"])
                 self._cell_bounds_stale = False
