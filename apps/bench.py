@@ -141,12 +141,15 @@ def bench_mapping(frames: int = 5, prefix: int = 60, overrides: list[str] = (), 
     mapped twice from that state, with the default paths and with :data:`TORCH_REFERENCE`
     (run-only keys: the same map either way). Markdown: frames/s and ms per frame per stage of each;
     the last line is ``speedup vs torch reference: X``, the ratio of their mapping times."""
+    from omnimap_core.interfaces.errors import ConfigError
     from omnimap_core.mapper import Mapper
 
     registry = registry or PluginRegistry()
-    config = [*overrides, f"dataset.num_frames={prefix + frames}", "eval.enabled=false"]
+    config = [*overrides, "eval.enabled=false"]
     mapper = Mapper.from_overrides(config, registry)
     dataset = registry.build("dataset", mapper.cfg.dataset)
+    if len(dataset) < prefix + frames:
+        raise ConfigError(f"bench mapping: the dataset has {len(dataset)} frames, prefix + frames = {prefix + frames}")
     stream = iter(dataset)
     for _ in range(prefix):
         mapper.integrate(next(stream))
