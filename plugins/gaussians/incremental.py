@@ -15,7 +15,9 @@ Per frame (after the TSDF integrated it):
    its cost grows with the map: benchmarks/RESULTS.md);
 3. optimisation: on the first frame ``warmup_iters`` iterations on it; afterwards
    ``frame_iters`` iterations, each over the current frame plus ``window_size`` random
-   keyframes (losses of the views summed, one Adam step), through the camera model.
+   keyframes (losses of the views summed, one Adam step), through the camera model. Each view
+   renders only the Gaussians of the cells that can reach it (``cull_cell_size``), optionally
+   at 1/``train_downscale`` of the frames' resolution.
 
 No densification; optional pruning of transparent Gaussians (``prune_opacity``).
 """
