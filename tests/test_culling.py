@@ -57,9 +57,10 @@ def surrounding_cloud(n: int, seed: int) -> Gaussians:
 
 @pytest.mark.parametrize("seed", range(6))
 def test_the_kept_cells_hold_every_gaussian_the_projection_keeps_and_few_others(seed):
-    """Catches a bound that is not conservative (a splat's extent, the low-pass term or the
-    Jacobian's spread left out, an edge's sign or the principal point wrong): a composited
-    Gaussian in a dropped cell. Also that the test culls: a camera sees ~1/8 of the directions."""
+    """Catches a bound that is not conservative (the splat's extent or the Jacobian's spread left
+    out, the edge margin m dropped, an edge's sign or the principal point wrong): a composited
+    Gaussian in a dropped cell. Dropping only the low-pass part of m passes (the bound's slack
+    covers it; checked). Also that the test culls: a camera sees ~1/8 of the directions."""
     gaussians = surrounding_cloud(20_000, seed)
     width, height = (64, 48) if seed % 2 else (41, 97)
     K = intrinsics(0.8 * width * (1 + seed / 4), 0.9 * width, 0.3 * width + seed, 0.6 * height)  # off-centre
@@ -71,11 +72,12 @@ def test_the_kept_cells_hold_every_gaussian_the_projection_keeps_and_few_others(
     assert len(kept) < 0.6 * len(gaussians)
 
 
-def test_gaussians_just_outside_the_image_are_kept_exactly_when_their_splat_reaches_it():
-    """One Gaussian a cell, placed in a band around all four edges and in front of the near plane,
-    at every depth and size: catches a bound that is too tight at the edges (a margin or the ceil
-    of the radius forgotten), which the random clouds above may miss; and that the test does cull
-    far beyond the edges (a bound that keeps everything fails)."""
+def test_single_gaussian_cells_around_the_image_edges_keep_every_splat_that_reaches_it():
+    """One Gaussian a cell (the tightest boxes), centres in a band around all four edges, some just
+    beyond the near plane: the kept set still holds every composited Gaussian, and the bound culls
+    beyond the edges (a bound that keeps everything fails). The bound has slack (‖J‖_F >= ‖J‖_2,
+    the splat's extent at full opacity), so a margin of only MARGIN_PX passes here (checked); the
+    random clouds above catch that and a missing spread term or box half size."""
     width, height = 48, 36
     K = intrinsics(40.0, 44.0, 23.5, 17.0)
     camera = RenderCamera(K, torch.eye(4, dtype=torch.float64), width, height)
