@@ -10,7 +10,7 @@ the rest of ``omnimap_core``: a plugin needs nothing else.
 from .camera import CameraModel
 from .dataset import DatasetSource
 from .detector import Detector
-from .encoder import TextEncoder
+from .encoder import CachedTextEncoder, TextEncoder
 from .errors import ConfigError, DatasetError, OmniMapError, PluginError, StageInputError
 from .gaussians import GaussianOptimizer
 from .plugin import PluginSpec, hookimpl
@@ -31,6 +31,7 @@ from .vqa import Answer, ObjectView, Question, SceneFacts, VisualQuestionAnswere
 
 __all__ = [
     "Answer",
+    "CachedTextEncoder",
     "ConfigError",
     "DatasetError",
     "OmniMapError",
