@@ -111,7 +111,7 @@ class MapFacts(SceneFacts):
 
     def location(self, text: str) -> dict:
         obj, up, size = self.find(text), self.up, self.saved.voxel_size
-        box = upright_box(obj.surface, up)
+        box = upright_box(obj.surface, up, obj.normals)
         others = []
         for instance in self.saved.instances.instance_ids.tolist():
             if instance == obj.instance:
@@ -122,7 +122,7 @@ class MapFacts(SceneFacts):
                 continue
         support, support_top = None, -np.inf
         for other in others:
-            other_box = upright_box(other.surface, up)
+            other_box = upright_box(other.surface, up, other.normals)
             local = other_box.rotation[:, :2].T @ (box.center - other_box.center)
             above = np.all(np.abs(local) <= other_box.extents[:2] / 2 + size)
             if above and abs(box.bottom - other_box.top) <= SUPPORT_GAP_VOXELS * size and other_box.top > support_top:

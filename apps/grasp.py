@@ -29,7 +29,7 @@ APPROACHES = ("top", "side")
 
 
 def top_down_grasp(obj: MapObject, up: np.ndarray) -> dict:
-    box = upright_box(obj.surface, up)
+    box = upright_box(obj.surface, up, obj.normals)
     shorter = int(np.argmin(box.extents[:2]))
     position = box.center + (box.top - box.center @ up) * up
     return {"position": position.tolist(), "approach": (-up).tolist(), "closing_axis": box.rotation[:, shorter].tolist(),
@@ -37,7 +37,7 @@ def top_down_grasp(obj: MapObject, up: np.ndarray) -> dict:
 
 
 def side_grasp(obj: MapObject, up: np.ndarray, camera_positions: np.ndarray) -> dict:
-    box = upright_box(obj.surface, up)
+    box = upright_box(obj.surface, up, obj.normals)
     toward = box.center - camera_positions[np.argmin(np.linalg.norm(camera_positions - box.center, axis=1))]
     approach = toward - (toward @ up) * up
     if np.linalg.norm(approach) < 1e-9:  # a camera straight above: come along the box's longer side

@@ -25,7 +25,7 @@ SIDEWAYS_COS = 0.1
 
 
 def measure_object(saved: SavedMap, obj: MapObject, up: np.ndarray, floor: float) -> dict:
-    box = upright_box(obj.surface, up)
+    box = upright_box(obj.surface, up, obj.normals)
     resting = saved.resting_height(obj, up)
     bottom = box.bottom if resting is None else resting  # below the surface's lowest point by construction
     facing = obj.normals @ up > -SIDEWAYS_COS

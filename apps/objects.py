@@ -254,21 +254,55 @@ class UprightBox:
         return {"center": self.center.tolist(), "rotation": self.rotation.tolist(), "extents": self.extents.tolist()}
 
 
-def upright_box(points: np.ndarray, up: np.ndarray) -> UprightBox:
-    """The smallest-area gravity-aligned box around ``points`` (OpenCV's rotating calipers on the
-    points seen from above; float64 throughout, OpenCV takes float32 points, so the 2-D
-    coordinates are taken relative to their mean first)."""
+#: sideways normals whose 4x-yaw resultant is at least this long agree on a box's orientation
+#: (1 = every face along one of two perpendicular directions; a cylinder's or a ball's ~0)
+FACE_AGREEMENT = 0.5
+
+
+def face_yaw(normals: np.ndarray, basis: np.ndarray) -> float | None:
+    """The yaw (radians, modulo 90°) of the perpendicular face directions the sideways normals
+    share, or None where they do not agree (a round object): the circular mean of 4·yaw, each
+    normal weighted by its squared horizontal length."""
+    flat = normals @ basis.T
+    weight = (flat ** 2).sum(axis=1)
+    sideways = weight >= 0.5  # within 45° of horizontal
+    if not sideways.any():
+        return None
+    angle = 4.0 * np.arctan2(flat[sideways, 1], flat[sideways, 0])
+    resultant = np.array([np.cos(angle), np.sin(angle)]) @ weight[sideways] / weight[sideways].sum()
+    if np.hypot(*resultant) < FACE_AGREEMENT:
+        return None
+    return float(np.arctan2(resultant[1], resultant[0]) / 4.0)
+
+
+def upright_box(points: np.ndarray, up: np.ndarray, normals: np.ndarray | None = None) -> UprightBox:
+    """The gravity-aligned box around ``points``. With ``normals``, its yaw is the one the object's
+    side faces agree on (:func:`face_yaw`): a box seen from some sides only (its back against a
+    wall, a hole in its top) keeps the orientation of its faces, where the smallest-area box
+    around a partial outline can turn. Otherwise (no normals, or faces that do not agree: round
+    objects) the smallest-area box, by OpenCV's rotating calipers on the points seen from above
+    (float64 throughout; OpenCV takes float32 points, so the 2-D coordinates are taken relative
+    to their mean first)."""
     basis = horizontal_basis(up)
     flat = points @ basis.T
     origin = flat.mean(axis=0)
     hull = cv2.convexHull((flat - origin).astype(np.float32))
-    rect = cv2.minAreaRect(hull)
-    corners = cv2.boxPoints(rect).astype(np.float64)  # consecutive corners: two edges give the axes
-    edges = np.stack([corners[1] - corners[0], corners[2] - corners[1]])
-    width, depth = np.linalg.norm(edges, axis=1)
-    axis_a = (edges[0] / max(width, 1e-12)) @ basis
+    yaw = face_yaw(normals, basis) if normals is not None else None
+    if yaw is None:
+        rect = cv2.minAreaRect(hull)
+        corners = cv2.boxPoints(rect).astype(np.float64)  # consecutive corners: two edges give the axes
+        edges = np.stack([corners[1] - corners[0], corners[2] - corners[1]])
+        width, depth = np.linalg.norm(edges, axis=1)
+        direction = edges[0] / max(width, 1e-12)
+        cx, cy = corners.mean(axis=0)
+    else:
+        direction = np.array([np.cos(yaw), np.sin(yaw)])
+        along = (flat - origin) @ np.stack([direction, [-direction[1], direction[0]]]).T
+        low, high = along.min(axis=0), along.max(axis=0)
+        width, depth = high - low
+        cx, cy = np.stack([direction, [-direction[1], direction[0]]]).T @ (0.5 * (low + high))
+    axis_a = direction @ basis
     axis_b = np.cross(up, axis_a)
-    cx, cy = corners.mean(axis=0)
     heights = points @ up
     bottom, top = float(heights.min()), float(heights.max())
     center = (origin[0] + cx) * basis[0] + (origin[1] + cy) * basis[1] + 0.5 * (bottom + top) * up

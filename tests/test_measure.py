@@ -64,6 +64,48 @@ def test_the_seen_half_of_a_ball_fits_a_turned_box_in_both_box_fits():
     np.testing.assert_allclose(aligned[:2], (1 + 0.5**0.5) * radius, atol=2e-3)
 
 
+def two_faces_of_a_box(yaw_deg: float, rng) -> tuple[np.ndarray, np.ndarray]:
+    """Points and outward normals of the two faces of a 0.9 x 0.5 x 1.0 m box that one side of a
+    room sees (its front and its right side; back and left against walls), turned by ``yaw_deg``."""
+    front = np.column_stack([rng.uniform(0, 0.9, 5000), np.zeros(5000), rng.uniform(0, 1, 5000)])
+    side = np.column_stack([np.full(3000, 0.9), rng.uniform(0, 0.5, 3000), rng.uniform(0, 1, 3000)])
+    normals = np.concatenate([np.tile([0.0, -1.0, 0.0], (5000, 1)), np.tile([1.0, 0.0, 0.0], (3000, 1))])
+    yaw = np.deg2rad(yaw_deg)
+    rotation = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+    return np.concatenate([front, side]) @ rotation.T, normals @ rotation.T
+
+
+@pytest.mark.parametrize("yaw_deg", [0.0, 20.0, 71.0])
+def test_a_box_seen_on_two_sides_keeps_the_orientation_of_its_faces(yaw_deg):
+    """Bug caught: the box turned to the smallest rectangle around a partial outline. Two seen
+    faces form a right-angled triangle from above, whose smallest rectangle is as small along
+    the hypotenuse (here 1.03 x 0.44 m instead of 0.9 x 0.5: what a cabinet against the room's
+    walls measured with a hole in its top); the faces' normals give the box's own axes."""
+    points, normals = two_faces_of_a_box(yaw_deg, np.random.default_rng(3))
+    up = np.array([0.0, 0.0, 1.0])
+    box = upright_box(points, up, normals)
+    np.testing.assert_allclose(np.sort(box.extents[:2])[::-1], [0.9, 0.5], atol=2e-3)
+    long_axis = box.rotation[:, int(np.argmax(box.extents[:2]))]
+    assert abs(long_axis @ [np.cos(np.deg2rad(yaw_deg)), np.sin(np.deg2rad(yaw_deg)), 0]) > 0.99999
+    yaw = np.deg2rad(yaw_deg)
+    expected_centre = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]) @ [0.45, 0.25]
+    np.testing.assert_allclose(box.center[:2], expected_centre, atol=2e-3)
+    np.testing.assert_allclose(box.rotation.T @ box.rotation, np.eye(3), atol=1e-9)
+
+
+def test_round_objects_fall_back_to_the_smallest_box():
+    """Faces that do not agree on two perpendicular directions (a half cylinder's normals point
+    every way across 180°) give no orientation: the smallest box, 2 r x r along the cut, as
+    without normals. Bug caught: the agreement test dropped, so the box turns with whatever
+    direction the normals' noise sums to."""
+    rng = np.random.default_rng(5)
+    angle = rng.uniform(0, np.pi, 20000)
+    half_cylinder = np.column_stack([0.2 * np.cos(angle), 0.2 * np.sin(angle), rng.uniform(0, 0.5, 20000)])
+    normals = np.column_stack([np.cos(angle), np.sin(angle), np.zeros_like(angle)])
+    box = upright_box(half_cylinder, np.array([0.0, 0.0, 1.0]), normals)
+    np.testing.assert_allclose(np.sort(box.extents[:2])[::-1], [0.4, 0.2], atol=2e-3)
+
+
 def test_the_upright_box_follows_a_tilted_gravity_axis():
     """Bug caught: "up" hard-wired to the z axis (a map whose floor is the y = 0 plane, as in
     Replica's frame, measured lying on its side)."""
