@@ -59,11 +59,12 @@ def test_first_observed_voxels_are_reported_once(make_backend):
     assert backend.voxel_centers(shifted)[:, 0].min() > backend.voxel_centers(keys)[:, 0].min()
 
 
-def test_sdf_colour_and_weight_along_the_optical_axis(make_backend):
-    backend = make_backend()
+@pytest.mark.parametrize("multiplier", [4.0, 8.0])
+def test_sdf_colour_and_weight_along_the_optical_axis(make_backend, multiplier):
+    backend = make_backend(trunc_voxel_multiplier=multiplier)
     for i in range(3):
         backend.integrate(plane_frame(index=i))
-    truncation = 8 * VOXEL
+    truncation = multiplier * VOXEL
     k = np.arange(int((PLANE_DEPTH - truncation) / VOXEL) + 1, int((PLANE_DEPTH + truncation) / VOXEL))
     keys = np.stack([np.zeros_like(k), np.zeros_like(k), k], axis=1).astype(np.int64)
     values = backend.lookup_values(keys)
