@@ -3,7 +3,8 @@
     .venv/bin/python benchmarks/bench_measure.py [--extra key=value ...] [--label NAME] [--write]
 
 Maps the room (320x240, 100 frames, oracle masks; ``--extra`` adds overrides, e.g.
-``experiment=sensor_effects`` or ``gaussians=none``), then measures every exported instance of
+``gaussians=none`` or the sensor effects' dataset keys; ``experiment=sensor_effects`` would also
+replace the oracle masks with realistic ones, as the last experiment wins), then measures every exported instance of
 a foreground class and compares its sizes (horizontal sides, larger first, then the height) and
 box centre with the smallest z-up box around its GT surface points that an input camera saw
 (``objects.brute_force_box_sides``; the GT instance is the one most of its surface points lie on). Also: the cosine similarity of the
