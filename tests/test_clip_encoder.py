@@ -77,18 +77,27 @@ def test_embeddings_are_the_models_normalised_text_features(tiny_clip):
     assert abs(float(vectors[0] @ vectors[2])) < 0.999  # different words, different vectors
 
 
-def test_batching_and_caching_do_not_change_an_embedding(tiny_clip):
+def test_batching_caching_and_truncation(tiny_clip):
     """A caption's vector must not depend on the captions it is batched with (padding) nor on when
-    it was first seen: a resumed map re-encodes its captions and must get the same codebook."""
-    folder, _, _ = tiny_clip
-    texts = ["a", "chair", "a very long caption about a wooden chair by the window"]
+    it was first seen: a resumed map re-encodes its captions and must get the same codebook. A
+    caption beyond the 77-token context keeps its end token. Bugs caught: pooling a padding
+    token, truncation that cuts the end token off (the start token pooled instead)."""
+    import torch
+
+    folder, model, vocab = tiny_clip
+    long_caption = " ".join(["chair"] * 200)
+    texts = ["a", "chair", "a very long caption about a wooden chair by the window", long_caption]
     one = encoder(folder).encode(texts)
     batched = encoder(folder, batch_size=3)
     np.testing.assert_allclose(batched.encode(texts), one, atol=1e-6)
-    np.testing.assert_array_equal(batched.encode(["chair"])[0], batched.encode(texts)[1])
+    np.testing.assert_array_equal(encoder(folder).encode(["chair"])[0], one[1])  # a fresh encoder, alone
     assert batched.encode([]).shape == (0, PROJECTION)
-    long_caption = " ".join(["chair"] * 200)  # beyond the 77-token context: truncated, not an error
-    assert np.isfinite(batched.encode([long_caption])).all()
+    start, end, chai, r = (vocab.index(t) for t in ("<|startoftext|>", "<|endoftext|>", "chai", "r</w>"))
+    truncated = [start, *[chai, r] * 37, chai, end]  # 77 tokens: 75 of the caption between start and end
+    with torch.no_grad():
+        features = model.get_text_features(input_ids=torch.tensor([truncated]))
+        features = features if torch.is_tensor(features) else features.pooler_output
+    np.testing.assert_allclose(one[3], (features / features.norm(dim=-1, keepdim=True))[0].numpy(), atol=1e-6)
 
 
 def test_what_is_not_a_local_clip_folder_is_refused_by_name(tiny_clip, tmp_path):
@@ -110,6 +119,20 @@ def test_what_is_not_a_local_clip_folder_is_refused_by_name(tiny_clip, tmp_path)
     (weights_missing / "config.json").write_text((folder / "config.json").read_text())
     with pytest.raises(PluginError, match="could not load"):
         encoder(weights_missing)
+
+
+def test_a_text_tower_without_its_projection_is_refused(tiny_clip, tmp_path):
+    """A folder saved from a CLIPTextModel (no text_projection) would otherwise embed through a
+    randomly initialised projection, silently."""
+    from transformers import CLIPTextModel, CLIPTokenizer
+
+    folder, model, _ = tiny_clip
+    CLIPTextModel(model.config.text_config).save_pretrained(tmp_path)
+    CLIPTokenizer.from_pretrained(folder).save_pretrained(tmp_path)
+    config = json.loads((tmp_path / "config.json").read_text())
+    assert config["model_type"] == "clip_text_model"
+    with pytest.raises(PluginError, match="lacks weights of the text tower.*text_projection"):
+        encoder(tmp_path)
 
 
 @pytest.mark.slow

@@ -93,6 +93,18 @@ def test_a_box_seen_on_two_sides_keeps_the_orientation_of_its_faces(yaw_deg):
     np.testing.assert_allclose(box.rotation.T @ box.rotation, np.eye(3), atol=1e-9)
 
 
+def test_face_yaw_holds_with_noisy_normals():
+    """A TSDF mesh's vertex normals scatter by a few degrees. Bug caught: an agreement threshold
+    too strict for real normals (the two-faces box then falls back to the smallest rectangle,
+    along the hypotenuse): with every normal component perturbed by tan 8° the resultant is 0.85,
+    and the box keeps 0.9 x 0.5 along the faces."""
+    rng = np.random.default_rng(6)
+    points, normals = two_faces_of_a_box(20.0, rng)
+    noisy = normals + rng.normal(scale=np.tan(np.deg2rad(8.0)), size=normals.shape)
+    box = upright_box(points, np.array([0.0, 0.0, 1.0]), noisy / np.linalg.norm(noisy, axis=1, keepdims=True))
+    np.testing.assert_allclose(np.sort(box.extents[:2])[::-1], [0.9, 0.5], atol=5e-3)
+
+
 def test_round_objects_fall_back_to_the_smallest_box():
     """Faces that do not agree on two perpendicular directions (a half cylinder's normals point
     every way across 180°) give no orientation: the smallest box, 2 r x r along the cut, as

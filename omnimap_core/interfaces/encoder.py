@@ -36,7 +36,7 @@ class CachedTextEncoder(TextEncoder):
         cache = self.__dict__.setdefault("_cache", {})  # created here: subclasses need not call __init__
         missing = sorted({t for t in texts if t not in cache})
         if missing:
-            cache.update(zip(missing, np.asarray(self._embed(missing), dtype=np.float32)))
+            cache.update(zip(missing, np.asarray(self._embed(missing), dtype=np.float32), strict=True))
         if not texts:
             return np.zeros((0, self._dim), np.float32)
         return np.stack([cache[t] for t in texts])

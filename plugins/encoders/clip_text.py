@@ -4,9 +4,11 @@ An alternative to SBERT for the captions and the queries, so users can compare e
 (OmniMap uses SBERT; CLIP's text tower is what many open-vocabulary 3-D maps use). The folder is
 a transformers CLIP model as published on the Hugging Face hub (``config.json`` of model type
 ``clip`` or ``clip_text_model``, the weights, the tokenizer files), fetched once by the user, e.g.
-``huggingface-cli download openai/clip-vit-base-patch32 --local-dir DIR``. Nothing is downloaded:
-everything is read with ``local_files_only`` and ``HF_HUB_OFFLINE=1``, and weights through
-transformers' safetensors / ``weights_only`` loaders. Only the text tower is loaded.
+``hf download openai/clip-vit-base-patch32 --include "*.json" "*.txt" model.safetensors --local-dir DIR``.
+Nothing is downloaded: everything is read with ``local_files_only`` (``HF_HUB_OFFLINE=1`` is set
+too, which only takes effect where huggingface_hub is not imported yet), and weights through
+transformers' safetensors / ``weights_only`` loaders, as float32. Only the text tower is loaded;
+a folder that lacks any of its weights is refused (transformers would initialise them randomly).
 
 open_clip checkpoints are not read: open-clip-torch imports torchvision, whose wheels are built
 against CUDA builds of torch, so it cannot be imported beside the CPU torch this project pins.
@@ -71,8 +73,8 @@ class CLIPTextEncoder(CachedTextEncoder):
         from transformers import AutoConfig, AutoTokenizer, CLIPTextModelWithProjection
         from transformers.utils import logging as transformers_logging
 
+        verbosity = transformers_logging.get_verbosity()
         transformers_logging.set_verbosity_error()  # a full CLIP folder's vision weights are "unexpected" here
-        transformers_logging.disable_progress_bar()
         try:
             model_config = AutoConfig.from_pretrained(path, local_files_only=True)
             text_config = model_config
@@ -80,10 +82,15 @@ class CLIPTextEncoder(CachedTextEncoder):
                 # the full model's projection width is authoritative (its text_config may keep the default)
                 text_config = model_config.text_config
                 text_config.projection_dim = model_config.projection_dim
-            model = CLIPTextModelWithProjection.from_pretrained(path, config=text_config, local_files_only=True)
+            model, loading = CLIPTextModelWithProjection.from_pretrained(
+                path, config=text_config, local_files_only=True, dtype=torch.float32, output_loading_info=True)
             self._tokenizer = AutoTokenizer.from_pretrained(path, local_files_only=True)
-        except (OSError, ValueError, RuntimeError, KeyError) as exc:
+        except Exception as exc:  # transformers and safetensors raise many kinds (OSError, SafetensorError, ...)
             raise PluginError(f"{STAGE}: could not load {path}: {exc}") from exc
+        finally:
+            transformers_logging.set_verbosity(verbosity)
+        if loading["missing_keys"]:
+            raise PluginError(f"{STAGE}: {path} lacks weights of the text tower: {sorted(loading['missing_keys'])[:5]}")
         self._torch = torch
         self._model = model.to(config.device).eval()
         self._context = int(text_config.max_position_embeddings)
