@@ -297,10 +297,11 @@ def upright_box(points: np.ndarray, up: np.ndarray, normals: np.ndarray | None =
         cx, cy = corners.mean(axis=0)
     else:
         direction = np.array([np.cos(yaw), np.sin(yaw)])
-        along = (flat - origin) @ np.stack([direction, [-direction[1], direction[0]]]).T
+        box_axes = np.stack([direction, [-direction[1], direction[0]]])  # rows: the box's two sides
+        along = (flat - origin) @ box_axes.T
         low, high = along.min(axis=0), along.max(axis=0)
         width, depth = high - low
-        cx, cy = np.stack([direction, [-direction[1], direction[0]]]).T @ (0.5 * (low + high))
+        cx, cy = box_axes.T @ (0.5 * (low + high))
     axis_a = direction @ basis
     axis_b = np.cross(up, axis_a)
     heights = points @ up

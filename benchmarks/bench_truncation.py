@@ -94,21 +94,22 @@ def run(args) -> None:
                 f.write(json.dumps(row) + "\n")
 
 
-COLUMNS = [("accuracy_cm", "accuracy cm", 1), ("completion_cm", "completion cm", 1), ("completion_ratio", "completion ratio %", 100),
-           ("f_score", "F@5cm %", 100), ("navmap_iou_seen", "navmap free IoU (seen floor)", 1),
-           ("navmap_iou_all", "navmap free IoU (all floor)", 1), ("measure_within_3cm", "measure: objects within 3 cm", 1),
-           ("measure_within_5cm", "within 5 cm", 1), ("measure_max_cm", "largest side error cm", 1)]
+#: (key, title, scale, decimals)
+COLUMNS = [("accuracy_cm", "accuracy cm", 1, 2), ("completion_cm", "completion cm", 1, 2),
+           ("completion_ratio", "completion ratio %", 100, 2), ("f_score", "F@5cm %", 100, 2),
+           ("navmap_iou_seen", "navmap free IoU (seen floor)", 1, 3), ("navmap_iou_all", "navmap free IoU (all floor)", 1, 3),
+           ("measure_within_3cm", "measure: objects within 3 cm", 1, 1), ("measure_within_5cm", "within 5 cm", 1, 1),
+           ("measure_max_cm", "largest side error cm", 1, 2)]
 
 
 def table(args) -> None:
     rows = [json.loads(line) for path in args.files for line in open(path) if line.strip()]
-    lines = ["| scene | seeds | truncation (voxels) | " + " | ".join(t for _, t, _ in COLUMNS) + " |", "|---" * (len(COLUMNS) + 3) + "|"]
+    lines = ["| scene | seeds | truncation (voxels) | " + " | ".join(c[1] for c in COLUMNS) + " |", "|---" * (len(COLUMNS) + 3) + "|"]
     for scene in sorted({r["scene"] for r in rows}):
         for multiplier in sorted({r["multiplier"] for r in rows if r["scene"] == scene}):
             group = [r for r in rows if r["scene"] == scene and r["multiplier"] == multiplier]
             seeds = ", ".join(str(s) for s in sorted(r["seed"] for r in group))
-            cells = [f"{scale * np.mean([r[k] for r in group]):.2f}" if scale != 1 or "cm" in k or "iou" in k
-                     else f"{np.mean([r[k] for r in group]):.1f}" for k, _, scale in COLUMNS]
+            cells = [f"{scale * np.mean([r[k] for r in group]):.{decimals}f}" for k, _, scale, decimals in COLUMNS]
             lines.append(f"| {scene} | {seeds} | {multiplier:g} | " + " | ".join(cells) + " |")
     print("\n".join(lines))
     print(f"\ncommits {sorted({r['commit'] for r in rows})}, {rows[0]['machine']}")

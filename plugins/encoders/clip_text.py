@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Optional
 
 import numpy as np
+import torch
 
 from omnimap_core.interfaces import CachedTextEncoder, PluginSpec, hookimpl
 from omnimap_core.interfaces.errors import PluginError
@@ -69,7 +70,6 @@ class CLIPTextEncoder(CachedTextEncoder):
             raise PluginError(f"{STAGE}: encoder.batch_size must be a positive integer, got {config.batch_size!r}")
         path, model_type = _model_folder(config)
         os.environ["HF_HUB_OFFLINE"] = "1"  # never reach for the network
-        import torch
         from transformers import AutoConfig, AutoTokenizer, CLIPTextModelWithProjection
         from transformers.utils import logging as transformers_logging
 
@@ -91,7 +91,6 @@ class CLIPTextEncoder(CachedTextEncoder):
             transformers_logging.set_verbosity(verbosity)
         if loading["missing_keys"]:
             raise PluginError(f"{STAGE}: {path} lacks weights of the text tower: {sorted(loading['missing_keys'])[:5]}")
-        self._torch = torch
         self._model = model.to(config.device).eval()
         self._context = int(text_config.max_position_embeddings)
         self._dim = int(text_config.projection_dim)
@@ -102,9 +101,9 @@ class CLIPTextEncoder(CachedTextEncoder):
         for start in range(0, len(texts), self.config.batch_size):
             tokens = self._tokenizer(texts[start:start + self.config.batch_size], padding=True, truncation=True,
                                      max_length=self._context, return_tensors="pt")
-            with self._torch.no_grad():
+            with torch.no_grad():
                 embeds = self._model(**tokens.to(self.config.device)).text_embeds.float()
-                vectors.append(self._torch.nn.functional.normalize(embeds, dim=-1).cpu().numpy())
+                vectors.append(torch.nn.functional.normalize(embeds, dim=-1).cpu().numpy())
         return np.concatenate(vectors)
 
 
