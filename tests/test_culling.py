@@ -163,12 +163,25 @@ def optimiser(cull_cell_size, p: dict, rasterizer_class) -> IncrementalGaussians
     return opt
 
 
+def synchronise(target: IncrementalGaussians, source: IncrementalGaussians) -> None:
+    """Give ``target`` the parameters and Adam moments of ``source`` (in place: the optimiser
+    keeps its tensors, and ``target`` its cells)."""
+    with torch.no_grad():
+        for name, param in source.params.items():
+            target.params[name].copy_(param)
+            for key, value in source.optimizer.state[param].items():
+                target.optimizer.state[target.params[name]][key].copy_(value)
+
+
 @pytest.mark.parametrize("rasterizer_class", RASTERIZERS)
 def test_an_optimiser_that_culls_trains_as_one_that_renders_everything(rasterizer_class):
-    """Eight iterations over four views (each seeing part of the scene) with and without culling
-    end at the same parameters. Catches gradients of the subset not scattered back to their rows
-    (or to the wrong rows), a parameter left out, and cell boxes not refreshed after a step (the
-    Gaussians, 7-18 mm wide, move up to 20 cm (~4 px) a step across 5 cm cells)."""
+    """Eight iterations over four views (each seeing part of the scene) with and without culling:
+    each step, from the same parameters, ends at the same parameters. Catches gradients of the
+    subset not scattered back to their rows (or to the wrong rows), a parameter left out, and cell
+    boxes not refreshed after a step (the Gaussians, 7-18 mm wide, move up to 20 cm (~4 px) a step
+    across 5 cm cells). The two are brought back together after every step: rendering a subset
+    rounds differently from rendering everything (by 1e-7 after one step), and with the means'
+    learning rate this high eight free-running steps amplify that to centimetres."""
     width, height = 40, 32
     K = intrinsics(36.0, 36.0, 19.5, 15.5)
     T = pose(3)
@@ -183,10 +196,11 @@ def test_an_optimiser_that_culls_trains_as_one_that_renders_everything(rasterize
             target = TorchRasterizer().render(truth, camera, BLACK)
         views.append(TrainingView(i, camera, target.rgb.clamp(0, 1), target.depth, normals_from_depth(target.depth, K)))
     reference, culling = optimiser(None, p, rasterizer_class), optimiser(0.05, p, rasterizer_class)
-    for _ in range(8):
+    for step in range(8):
         reference._iterate(views)
         culling._iterate(views)
+        for name in reference.params:
+            torch.testing.assert_close(culling.params[name], reference.params[name], rtol=1e-5, atol=1e-5, msg=f"{name}, step {step}")
+        synchronise(culling, reference)
     moved = (culling.params["means"] - torch.as_tensor(p["means"]).float()).norm(dim=1)
     assert moved.max() > 0.5
-    for name in reference.params:
-        torch.testing.assert_close(culling.params[name], reference.params[name], rtol=1e-5, atol=1e-5, msg=name)
