@@ -9,8 +9,11 @@ the cameras, the floor from the upward-facing surface), with axes e1 = the world
 onto that plane (the y axis where x is vertical) and e2 = up x e1, so that in a z-up map they are
 x and y. A cell is
 
-* occupied where the map's surface (mesh vertices and triangle centres) lies between
-  ``floor_clearance`` above the floor and ``robot_height``: what the robot would hit;
+* occupied where the map's surface lies between ``floor_clearance`` above the floor and
+  ``robot_height``: what the robot would hit. The surface is the mesh's vertices and triangle
+  centres and the TSDF's surface voxels observed at least once (``state/volume.npz``): the mesh
+  keeps only surface seen often enough (``mapping.mesh_weight_threshold``), and a table top seen
+  a few times at a grazing angle is a hole in it, but not something to drive under;
 * free where the observed floor (upward-facing surface within ``floor_clearance`` of the floor)
   lies and nothing occupies it;
 * unknown elsewhere (never observed).
@@ -105,14 +108,15 @@ def build_grid(saved: SavedMap, options: NavOptions, up=None) -> NavGrid:
     up_axis = saved.up_axis(up)
     floor = saved.floor_height(up_axis)
     mesh = saved.mesh
-    points = np.concatenate([mesh.vertices, mesh.triangles_center])
-    normals = np.concatenate([mesh.vertex_normals, mesh.face_normals])
     axes = plane_axes(up_axis)
+    surface = np.concatenate([mesh.vertices, mesh.triangles_center])
+    normals = np.concatenate([mesh.vertex_normals, mesh.face_normals])
+    on_floor = (np.abs(surface @ up_axis - floor) <= options.floor_clearance) & (normals @ up_axis > UP_FACING_COS)
+    floor_plane = surface[on_floor] @ axes.T
+    points = np.concatenate([surface, saved.observed_surface_voxels()])
     height = points @ up_axis - floor
-    plane = points @ axes.T
-    obstacle = (height > options.floor_clearance) & (height <= options.robot_height)
-    floor_points = (np.abs(height) <= options.floor_clearance) & (normals @ up_axis > UP_FACING_COS)
-    used = plane[obstacle | floor_points]
+    obstacle_plane = points[(height > options.floor_clearance) & (height <= options.robot_height)] @ axes.T
+    used = np.concatenate([obstacle_plane, floor_plane])
     if len(used) == 0:
         raise OmniMapError(f"{saved.directory / 'mesh.ply'}: no floor and no obstacle within robot_height of the floor")
     r = options.resolution
@@ -120,9 +124,9 @@ def build_grid(saved: SavedMap, options: NavOptions, up=None) -> NavGrid:
     shape = (np.floor((used.max(axis=0) - origin) / r).astype(np.int64) + 2)[::-1]
     cells = np.full(shape, UNKNOWN, np.uint8)
     grid = NavGrid(cells, origin, r, up_axis, axes, floor)
-    free_ij = grid.to_cell(plane[floor_points])
+    free_ij = grid.to_cell(floor_plane)
     cells[free_ij[:, 0], free_ij[:, 1]] = FREE
-    occupied_ij = grid.to_cell(plane[obstacle])
+    occupied_ij = grid.to_cell(obstacle_plane)
     cells[occupied_ij[:, 0], occupied_ij[:, 1]] = OCCUPIED
     return grid
 

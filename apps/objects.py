@@ -25,7 +25,9 @@ from omegaconf import OmegaConf
 from scipy.spatial import cKDTree
 
 from omnimap_core.interfaces.errors import OmniMapError
+from omnimap_core.interfaces.volumetric import VolumetricBackend
 from omnimap_core.registry import PluginRegistry
+from omnimap_core.state import StateError, find_state, read_component
 from omnimap_core.trajectory import TRAJECTORY_FILE, read_trajectory
 
 from .query import InstanceMap, build_encoder, cosine_similarity, load_instance_map
@@ -101,6 +103,30 @@ class SavedMap:
         if len(mesh.vertices) == 0 or len(mesh.faces) == 0 or not np.isfinite(mesh.vertices).all():
             raise OmniMapError(f"{path}: the mesh is empty or has non-finite vertices")
         return mesh
+
+    @cached_property
+    def volume(self) -> VolumetricBackend:
+        """The map's TSDF as saved in ``state/volume.npz``, in the backend it was built with."""
+        state_dir = find_state(self.directory)
+        path = state_dir / "config.yaml"
+        try:
+            section = OmegaConf.load(path).volumetric
+        except Exception as exc:  # YAML and OmegaConf errors
+            raise OmniMapError(f"{path}: not a readable run config ({type(exc).__name__}: {exc})") from None
+        volume = (self.registry or PluginRegistry()).build("volumetric", section)
+        try:
+            volume.load_state_dict(read_component(state_dir, "volume"))
+        except (KeyError, IndexError, ValueError, TypeError, RuntimeError) as exc:
+            raise StateError(f"{state_dir / 'volume.npz'}: cannot restore the TSDF ({type(exc).__name__}: {exc})") from None
+        return volume
+
+    def observed_surface_voxels(self) -> np.ndarray:
+        """float64 [M, 3] centres of the TSDF's voxels within a voxel of the surface (|sdf| <= one
+        voxel; the projective sdf overstates the distance on surfaces seen obliquely, so half a voxel
+        leaves gaps) that any frame observed, however few times: also surface the mesh leaves out
+        below ``mapping.mesh_weight_threshold``."""
+        volume = self.volume
+        return np.asarray(volume.voxel_centers(volume.surface_voxel_keys(volume.voxel_size, 1.0)), np.float64)
 
     @cached_property
     def vertex_instances(self) -> np.ndarray:

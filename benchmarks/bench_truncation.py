@@ -2,15 +2,23 @@
 
     .venv/bin/python benchmarks/bench_truncation.py run --multipliers 4 8 --seeds 2 3 [--extra key=value ...] --out runs.jsonl
     .venv/bin/python benchmarks/bench_truncation.py table runs.jsonl [...]
+    .venv/bin/python benchmarks/bench_truncation.py real --multipliers 4 8
 
 ``run`` maps the synthetic room (320x240, 100 frames, oracle masks, geometry + instances, no
 Gaussian field: ``mesh.ply`` is the TSDF mesh) once per seed and ``volumetric.trunc_voxel_multiplier``
 and records: the mesh's accuracy / completion / F-score at 5 cm against the GT surface the cameras
 saw; the free-cell IoU of ``omnimap navmap``'s grid (5 cm) with the GT free floor the cameras saw
 (floor cells minus cells of GT surface between the floor clearance and the robot height, as
-tests/test_navigation.py scores it; "all": against the whole GT floor); and how many objects
+tests/test_navigation.py scores it; "all": against the whole GT floor), the share of seen GT
+obstacle cells it marks occupied and its free cells inside GT obstacles; and how many objects
 ``omnimap measure`` gets within 3 / 5 cm of GT on every side (bench_measure's rows). One JSON line
 a run. ``table`` prints the mean over seeds per multiplier and scene.
+
+``real`` maps the even frames of the real 7-Scenes sequence (redkitchen 0-399, ../shared/data,
+320x240, geometry only) and renders the TSDF mesh at every 10th odd frame (5, 15, ...; never
+integrated) against that frame's Kinect depth, where it has depth: the median absolute depth
+difference, the share of pixels within 5 cm, and the share of the sensor's depth pixels the mesh
+covers (there is no GT mesh: the held-out frames' own depth is the reference, noise included).
 """
 
 from __future__ import annotations
@@ -21,18 +29,26 @@ import tempfile
 import time
 
 import numpy as np
+from scipy import ndimage
+from pathlib import Path
+
 from bench_measure import BASE, object_rows
-from results import commit, machine
+from results import commit, machine, run_pipeline
 
 from omnimap_core.config import register_configs
 from omnimap_core.registry import PluginRegistry
 
 FLOOR_CLASS = "floor"
+SEVEN_SCENES = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "7scenes-redkitchen-0-399"
 
 
-def free_floor_iou(grid, truth, options) -> dict:
-    """IoU of the grid's free cells with the GT free floor (seen by the cameras, and all of it)."""
-    from omnimap_apps.navigation import FREE
+def navmap_scores(grid, truth, options, voxel: float) -> dict:
+    """The grid against the GT floor plan: IoU of its free cells with the GT free floor (seen by
+    the cameras, and all of it); the share of the seen GT obstacle cells it marks occupied (GT
+    surface more than a ``voxel`` inside the obstacle band: nearer its edges the map rounds
+    either way); and its free cells inside GT obstacles' footprints (eroded by a cell: their
+    border cells are rounding), the error that would send a robot into something."""
+    from omnimap_apps.navigation import FREE, OCCUPIED
 
     def cells_holding(mask):
         ij = grid.to_cell(grid.plane_coordinates(truth.surface_points[mask]))
@@ -44,12 +60,15 @@ def free_floor_iou(grid, truth, options) -> dict:
     floor_id = next(i for i, name in truth.class_names.items() if name == FLOOR_CLASS)
     floor = truth.point_class_ids == floor_id
     height = truth.surface_points @ grid.up - grid.floor
-    blocked = cells_holding(~floor & (height > options.floor_clearance) & (height <= options.robot_height))
+    obstacle = ~floor & (height > options.floor_clearance) & (height <= options.robot_height)
+    blocked = cells_holding(obstacle)
     free = grid.cells == FREE
-    result = {}
+    inside_band = (height > options.floor_clearance + voxel) & (height <= options.robot_height - voxel)
+    result = {"occupied_recall_seen": float((grid.cells[cells_holding(obstacle & inside_band & truth.visible)] == OCCUPIED).mean()),
+              "free_in_obstacles": int((free & ndimage.binary_erosion(blocked)).sum())}
     for name, mask in (("seen", floor & truth.visible), ("all", floor)):
         truth_free = cells_holding(mask) & ~blocked
-        result[name] = float((free & truth_free).sum() / (free | truth_free).sum())
+        result[f"iou_{name}"] = float((free & truth_free).sum() / (free | truth_free).sum())
     return result
 
 
@@ -80,12 +99,12 @@ def run(args) -> None:
                 options = NavOptions()
                 # 4000 points per m²: ten per 5 cm cell, so every cell a surface crosses holds some
                 dense = SyntheticSource(SyntheticConfig(**{**pipeline.dataset.config.__dict__, "gt_point_density": 4000}))
-                iou = free_floor_iou(build_grid(SavedMap(out), options), dense.ground_truth(), options)
+                nav = navmap_scores(build_grid(SavedMap(out), options), dense.ground_truth(), options, cfg.volumetric.voxel_size)
             mesh = result.metrics["mesh"]
             row = {"seed": seed, "multiplier": multiplier, "extra": args.extra, "scene": " ".join(args.extra) or "clean room",
                    "commit": commit(), "machine": machine(), "seconds": seconds,
                    **{k: mesh[k] for k in ("accuracy_cm", "completion_cm", "completion_ratio", "f_score")},
-                   "navmap_iou_seen": iou["seen"], "navmap_iou_all": iou["all"],
+                   **{f"navmap_{key}": value for key, value in nav.items()},
                    "measure_within_3cm": int((np.abs(errors) <= 3).all(axis=1).sum()),
                    "measure_within_5cm": int((np.abs(errors) <= 5).all(axis=1).sum()), "measure_objects": len(errors),
                    "measure_max_cm": float(np.abs(errors).max())}
@@ -98,6 +117,8 @@ def run(args) -> None:
 COLUMNS = [("accuracy_cm", "accuracy cm", 1, 2), ("completion_cm", "completion cm", 1, 2),
            ("completion_ratio", "completion ratio %", 100, 2), ("f_score", "F@5cm %", 100, 2),
            ("navmap_iou_seen", "navmap free IoU (seen floor)", 1, 3), ("navmap_iou_all", "navmap free IoU (all floor)", 1, 3),
+           ("navmap_occupied_recall_seen", "seen GT obstacle cells occupied %", 100, 1),
+           ("navmap_free_in_obstacles", "free cells inside GT obstacles", 1, 1),
            ("measure_within_3cm", "measure: objects within 3 cm", 1, 1), ("measure_within_5cm", "within 5 cm", 1, 1),
            ("measure_max_cm", "largest side error cm", 1, 2)]
 
@@ -115,6 +136,41 @@ def table(args) -> None:
     print(f"\ncommits {sorted({r['commit'] for r in rows})}, {rows[0]['machine']}")
 
 
+def real(args) -> None:
+    from omegaconf import OmegaConf
+
+    from omnimap_apps.objects import SavedMap
+    from omnimap_core.mesh_render import MeshRenderer
+
+    if not SEVEN_SCENES.is_dir():
+        raise SystemExit(f"{SEVEN_SCENES} is not present (the shared real data lives in ../shared/data beside the checkout)")
+    registry = PluginRegistry()
+    register_configs(registry)
+    for multiplier in args.multipliers:
+        overrides = ["dataset=sevenscenes", f"dataset.root={SEVEN_SCENES}", "dataset.stride=2", "dataset.resize=[320,240]",
+                     "gaussians=none", "eval.enabled=false", f"volumetric.trunc_voxel_multiplier={multiplier}"]
+        with tempfile.TemporaryDirectory() as out:
+            run_pipeline(registry, overrides, out)
+            cfg = OmegaConf.load(f"{out}/config.yaml")
+            cfg.dataset.stride = 1
+            renderer = MeshRenderer(SavedMap(out).mesh)
+            median, within, covered = [], [], []
+            for frame in registry.build("dataset", cfg.dataset):
+                if frame.index % 10 != 5:
+                    continue
+                depth = renderer.depth(frame.K, frame.T_world_cam, frame.depth.shape[1], frame.depth.shape[0])
+                sensed = frame.depth > 0
+                both = sensed & (depth > 0)
+                error = np.abs(depth[both] - frame.depth[both])
+                median.append(np.median(error))
+                within.append((error < 0.05).mean())
+                covered.append(both.sum() / sensed.sum())
+        row = {"multiplier": multiplier, "held_out_frames": len(median), "median_depth_error_cm": 100 * float(np.mean(median)),
+               "within_5cm": float(np.mean(within)), "sensor_pixels_covered": float(np.mean(covered)), "commit": commit(),
+               "machine": machine()}
+        print(json.dumps(row), flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -125,8 +181,10 @@ def main() -> None:
     r.add_argument("--out", required=True)
     t = sub.add_parser("table")
     t.add_argument("files", nargs="+")
+    q = sub.add_parser("real")
+    q.add_argument("--multipliers", type=float, nargs="+", default=[4.0, 8.0])
     args = parser.parse_args()
-    run(args) if args.command == "run" else table(args)
+    {"run": run, "table": table, "real": real}[args.command](args)
 
 
 if __name__ == "__main__":

@@ -4,10 +4,12 @@ planned paths that keep clear of obstacles."""
 from __future__ import annotations
 
 import json
+import shutil
 
 import cv2
 import numpy as np
 import pytest
+import trimesh
 import yaml
 from scipy import ndimage
 
@@ -37,15 +39,29 @@ def gt_cells(truth, meta, shape, mask) -> np.ndarray:
     return grid
 
 
+#: the room map's voxel (volumetric.voxel_size): GT surface within one of the obstacle band's
+#: edges (a cabinet exactly robot_height tall) is the map's to round either way
+VOXEL = 0.03
+
+
+def seen_obstacle_cells(truth, meta, shape) -> np.ndarray:
+    """bool grid: cells of GT obstacle surface a camera saw, more than a voxel inside the band
+    between floor_clearance and robot_height."""
+    options = NavOptions()
+    height = truth.surface_points[:, 2]
+    return gt_cells(truth, meta, shape, (truth.point_class_ids != 2) & (height > options.floor_clearance + VOXEL)
+                    & (height <= options.robot_height - VOXEL) & truth.visible)
+
+
 def test_the_navmap_matches_the_rooms_floor_plan(room_map, dense_truth, tmp_path, omnimap_command):
     """Bug caught: the floor or the gravity axis wrong, the ceiling or the floor counted as
     obstacles, objects left out of the occupied cells, the image written upside down or with
-    the wrong origin. Against the GT floor plan at 5 cm (floor cells minus the cells of GT surface
-    between floor_clearance and robot_height): at least 90 % of the cells of GT obstacle surface a
-    camera saw occupied (measured 95 %), no free cell inside a GT obstacle, and the free cells' IoU
-    with the GT free floor the cameras saw >= 0.85 (a regression bound: the issue asks 0.9 against
-    the whole floor plan; measured 0.87 on the seen floor and 0.76 on all of it, RESULTS.md
-    "Applications: navigation")."""
+    the wrong origin; the TSDF's false surface beside thin parts back (Open3D's truncation of 8
+    voxels: IoU 0.87). Against the GT floor plan at 5 cm (floor cells minus the cells of GT surface
+    between floor_clearance and robot_height): at least 95 % of the cells of GT obstacle surface a
+    camera saw occupied (measured 98.7 %), no free cell inside a GT obstacle, and the free cells'
+    IoU with the GT free floor the cameras saw >= 0.88 (the issue asks 0.9; measured 0.91 on the
+    seen floor, RESULTS.md "Applications: navigation")."""
     out = tmp_path / "nav"
     code, stdout, err = omnimap_command("navmap", f"map={room_map}", f"out={out}")
     assert code == 0, err
@@ -58,16 +74,34 @@ def test_the_navmap_matches_the_rooms_floor_plan(room_map, dense_truth, tmp_path
     floor = truth.point_class_ids == 2
     blocked = gt_cells(truth, meta, cells.shape, ~floor & (height > options.floor_clearance) & (height <= options.robot_height))
     seen_free = gt_cells(truth, meta, cells.shape, floor & truth.visible) & ~blocked
-    seen_blocked = gt_cells(truth, meta, cells.shape, ~floor & (height > options.floor_clearance)
-                            & (height <= options.robot_height) & truth.visible)
-    assert (cells[seen_blocked] == OCCUPIED).mean() >= 0.9
+    assert (cells[seen_obstacle_cells(truth, meta, cells.shape)] == OCCUPIED).mean() >= 0.95
     free = cells == FREE
     iou = (free & seen_free).sum() / (free | seen_free).sum()
-    assert iou >= 0.85, iou
+    assert iou >= 0.88, iou
     # no free cell inside an obstacle's footprint (its border cells are rounding)
     assert (free & ndimage.binary_erosion(blocked)).sum() <= 0.005 * free.sum()
     summary = json.loads(stdout)
     assert summary["cells"]["free"] == int(free.sum())
+
+
+def test_surface_the_mesh_leaves_out_still_blocks_the_robot(room_map, dense_truth, tmp_path, omnimap_command):
+    """Bug caught: obstacles taken from the mesh alone, so that a surface the mesh drops (a table
+    top seen a few times at a grazing angle: weight below mapping.mesh_weight_threshold) is a
+    free cell to drive under. The room's map with its mesh cut down to the floor: the TSDF's
+    observed surface voxels alone must occupy >= 85 % of the seen GT obstacle cells (measured
+    94.5 %; ~0 from the floor-only mesh)."""
+    floor_only = tmp_path / "map"
+    shutil.copytree(room_map, floor_only)
+    mesh = trimesh.load(floor_only / "mesh.ply", process=False, force="mesh")
+    low = np.abs(mesh.vertices[:, 2]) <= NavOptions().floor_clearance  # the room's floor is z = 0
+    mesh.update_faces(low[mesh.faces].all(axis=1))
+    mesh.remove_unreferenced_vertices()
+    mesh.export(floor_only / "mesh.ply")
+    out = tmp_path / "nav"
+    code, _, err = omnimap_command("navmap", f"map={floor_only}", f"out={out}")
+    assert code == 0, err
+    meta, cells = read_grid(out)
+    assert (cells[seen_obstacle_cells(dense_truth, meta, cells.shape)] == OCCUPIED).mean() >= 0.85
 
 
 def test_a_planned_path_keeps_the_robot_radius_from_every_obstacle(room_map, tmp_path, omnimap_command):
@@ -97,7 +131,8 @@ def test_a_planned_path_keeps_the_robot_radius_from_every_obstacle(room_map, tmp
 
 def test_navigation_errors(room_map, tmp_path, omnimap_command):
     """Bug caught: a start inside an obstacle or in unknown space planned from anyway, output
-    mixed into a directory of other files, a bad number accepted."""
+    mixed into a directory of other files, a bad number accepted, a map without its TSDF (or
+    with a broken one) mapped from its mesh alone."""
     def fails(*args: str) -> str:
         code, _, err = omnimap_command(*args)
         assert code == 1, err
@@ -111,3 +146,10 @@ def test_navigation_errors(room_map, tmp_path, omnimap_command):
     assert (taken / "notes.txt").read_text() == "mine"
     assert "resolution must be a number > 0" in fails("navmap", f"map={room_map}", f"out={tmp_path / 'b'}", "resolution=0")
     assert "missing start=, goal=" in fails("navigate", f"map={room_map}", f"out={tmp_path / 'c'}")
+    stateless = tmp_path / "stateless"
+    shutil.copytree(room_map, stateless, ignore=shutil.ignore_patterns("state"))
+    assert "no saved map state" in fails("navmap", f"map={stateless}", f"out={tmp_path / 'd'}")
+    broken = tmp_path / "broken"
+    shutil.copytree(room_map, broken)
+    np.savez(broken / "state" / "volume.npz", voxel_size=np.array(0.03))
+    assert "volume.npz: cannot restore the TSDF" in fails("navmap", f"map={broken}", f"out={tmp_path / 'e'}")

@@ -42,8 +42,11 @@ class Open3DTSDFConfig:
     block_resolution: int = 8
     #: initial hashmap capacity in blocks; it grows on demand (10k blocks of 3 attributes ≈ 100 MB)
     block_count: int = 10000
-    #: truncation distance in voxels (Open3D VoxelBlockGrid.integrate's default, 8)
-    trunc_voxel_multiplier: float = 8.0
+    #: truncation distance in voxels. 4, not Open3D VoxelBlockGrid.integrate's default 8: a projective
+    #: TSDF grows false surface up to the truncation distance beside thin parts seen from one side,
+    #: and 4 voxels was more accurate on held-out synthetic and real (7-Scenes) frames at a small
+    #: loss of completeness (benchmarks/RESULTS.md "TSDF truncation")
+    trunc_voxel_multiplier: float = 4.0
     #: depth beyond this (m) is not integrated; 5 m covers indoor rooms (project choice;
     #: Open3D's default of 3 m cuts Replica's larger rooms)
     depth_max: float = 5.0

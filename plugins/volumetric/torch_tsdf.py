@@ -32,8 +32,8 @@ class TorchTSDFConfig:
     voxel_size: float = 0.03
     #: voxels per block edge; 8 in the paper
     block_resolution: int = 8
-    #: truncation distance in voxels (the same default as open3d_tsdf, Open3D's 8)
-    trunc_voxel_multiplier: float = 8.0
+    #: truncation distance in voxels (open3d_tsdf's default, and why)
+    trunc_voxel_multiplier: float = 4.0
     #: depth beyond this (m) is not integrated (same as open3d_tsdf)
     depth_max: float = 5.0
     #: initial block capacity; doubles on demand
