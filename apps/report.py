@@ -33,6 +33,8 @@ from omegaconf import OmegaConf
 
 from omnimap_core.interfaces.errors import ConfigError
 from omnimap_core.io import atomic_write, read_json, write_text
+from omnimap_core.semantics.cadence import SemanticCadence
+from omnimap_core.trajectory import read_trajectory
 
 from .rundir import MARKER, describe, warn_if_unfinished
 
@@ -222,15 +224,30 @@ def plot_metric_sweeps(rows: list[dict], parameters: list[str], out: Path) -> di
     return plotted
 
 
+def semantic_frame_positions(run: Run, frames: int) -> np.ndarray:
+    """Stream positions of the frames the semantic stages ran on: the run's cadence replayed
+    over its cameras (``trajectory.json``; runs from before ``fusion.cadence`` used frames)."""
+    config = run.config
+    skip = int(config.get("fusion.instance_skip") or 1)
+    mode = config.get("fusion.cadence", "frames")
+    trajectory = read_trajectory(run.directory)
+    if trajectory is None:
+        if mode != "frames":
+            raise ConfigError(f"{run.directory}: no trajectory.json to replay the {mode} cadence's semantic frames")
+        return np.arange(0, frames, skip)
+    cadence = SemanticCadence(mode, skip, float(config.get("fusion.semantic_translation_m", 0.2)),
+                              float(config.get("fusion.semantic_rotation_deg", 15.0)))
+    return np.flatnonzero([cadence.due(int(index), pose) for index, pose in trajectory.frames.items()])
+
+
 def frame_times(run: Run) -> np.ndarray | None:
     """Seconds each frame took, all stages together (None without timings): stages timed on every
-    frame add up directly, the semantic front end's (every ``fusion.instance_skip``-th frame, by
-    stream index) add to the frames it ran on."""
+    frame add up directly, the semantic front end's add to the frames it ran on."""
     frames = run.timings.get("frames")
     if not frames:
         return None
     total = np.zeros(frames)
-    semantic_frames = np.arange(0, frames, int(run.config.get("fusion.instance_skip") or 1))
+    semantic_frames = semantic_frame_positions(run, frames)
     for stage, timing in run.timings.get("per_frame", {}).items():
         seconds = np.asarray(timing["per_frame_s"], np.float64)
         if len(seconds) == frames:

@@ -26,7 +26,7 @@ from scipy.spatial import cKDTree
 from omnimap_core.config import register_configs
 from omnimap_core.registry import PluginRegistry
 
-BASE = ["experiment=clean_masks", "fusion.instance_skip=1", "eval.enabled=false", "gaussians=none"]
+BASE = ["experiment=clean_masks", "fusion.cadence=frames", "fusion.instance_skip=1", "eval.enabled=false", "gaussians=none"]
 FOREGROUND = ("table", "chair", "cabinet", "ball", "lamp", "box")
 
 

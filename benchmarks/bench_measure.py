@@ -24,7 +24,7 @@ from results import HERE, commit, machine
 from omnimap_core.config import register_configs
 from omnimap_core.registry import PluginRegistry
 
-BASE = ["experiment=clean_masks", "fusion.instance_skip=1", "eval.enabled=false"]
+BASE = ["experiment=clean_masks", "fusion.cadence=frames", "fusion.instance_skip=1", "eval.enabled=false"]
 WORDS = {"paraphrases": ["the red chair", "a wooden table", "orange ball", "small box", "tall lamp"],
          "unrelated": ["banana", "car", "river", "guitar", "sky"]}
 

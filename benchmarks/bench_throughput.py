@@ -69,7 +69,7 @@ class Recorder:
 
 def stage_means(timings, skip: set[int]) -> dict[str, float]:
     """Mean ms per frame of each stage over the frames after the first, without ``skip``; semantic
-    stages run every instance_skip-th frame, so their per-frame mean is amortised over all frames."""
+    stages run on the semantic frames only, so their per-frame mean is amortised over all frames."""
     per_frame = timings["per_frame"]
     n = len(per_frame["gaussians"]["per_frame_s"])
     frames = [i for i in range(1, n) if i not in skip]

@@ -60,14 +60,17 @@ class MappingConfig:
 class FusionSettings(FusionConfig):
     """Instance fusion (the paper's probabilistic voxel reconstructor) and its cadence."""
 
-    #: run the 2-D front end and the fusion every N-th frame. The official implementation uses
-    #: 20 on Replica's 2000-frame sequences; 5 gives every object of the 100-frame synthetic turn
-    #: several looks.
+    #: with cadence=frames, run the 2-D front end and the fusion every N-th frame. The official
+    #: implementation uses 20 on Replica's 2000-frame sequences; 5 gives every object of the
+    #: 100-frame synthetic turn several looks.
     instance_skip: int = 5
-    #: which frames are semantic (semantics/cadence.py): frames (every instance_skip-th, the
-    #: official cadence) | motion (a frame whose camera moved semantic_translation_m or turned
-    #: semantic_rotation_deg since the last semantic frame)
-    cadence: str = "frames"
+    #: which frames are semantic (semantics/cadence.py): motion (a frame whose camera moved
+    #: semantic_translation_m or turned semantic_rotation_deg since the last semantic frame) |
+    #: frames (every instance_skip-th, the official cadence; the paper presets use it). Motion by
+    #: default: the same settings hold on sparser, denser and subsampled sequences of a scene,
+    #: where a fixed frame cadence fuses as many more or fewer views (benchmarks/RESULTS.md
+    #: "Semantic cadence: the default is now motion")
+    cadence: str = "motion"
     #: the motion cadence's thresholds: about what instance_skip=5 gives on the synthetic room's
     #: 100-frame turn (23 cm and 18 degrees per five frames)
     semantic_translation_m: float = 0.2

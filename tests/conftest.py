@@ -87,7 +87,7 @@ def room_map(registry, tmp_path_factory):
 
     GlobalHydra.instance().clear()
     with initialize_config_module(config_module="omnimap_configs", version_base="1.3"):
-        cfg = compose(config_name="config", overrides=["gaussians=none", "experiment=clean_masks", "fusion.instance_skip=1",
+        cfg = compose(config_name="config", overrides=["gaussians=none", "experiment=clean_masks", "fusion.cadence=frames", "fusion.instance_skip=1",
                                                        "eval.enabled=false", "mapping.progress_bar=false"])
     GlobalHydra.instance().clear()
     out = tmp_path_factory.mktemp("room") / "map"
@@ -108,7 +108,7 @@ def gaussian_map(registry, tmp_path_factory):
         cfg = compose(config_name="config", overrides=[
             "experiment=tiny", "segmenter=dataset_masks", "encoder=sbert", "segmenter.miss_prob=0", "segmenter.split_prob=0",
             "segmenter.merge_prob=0", "segmenter.boundary_jitter_px=0", "segmenter.wrong_caption_prob=0", "segmenter.captions=class_names",
-            "fusion.instance_skip=1", "gaussians=incremental",
+            "fusion.cadence=frames", "fusion.instance_skip=1", "gaussians=incremental",
             "gaussians.rasterizer=cpu_kernel", "gaussians.warmup_iters=100", "gaussians.window_size=4", "gaussians.post_iters=200",
             "eval.enabled=false", "mapping.render_mesh_voxel_size=0.03"])
     GlobalHydra.instance().clear()

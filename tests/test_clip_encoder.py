@@ -146,7 +146,7 @@ def test_a_map_built_with_clip_is_queried_with_clip(tiny_clip, registry, compose
 
     folder, _, _ = tiny_clip
     cfg = compose_config(["experiment=clean_masks", "gaussians=none", "dataset.width=160", "dataset.height=120",
-                          "dataset.focal=130", "dataset.num_frames=30", "fusion.instance_skip=1", "eval.enabled=false",
+                          "dataset.focal=130", "dataset.num_frames=30", "fusion.cadence=frames", "fusion.instance_skip=1", "eval.enabled=false",
                           "mapping.progress_bar=false", "encoder=clip", f"encoder.model_path={folder}"])
     pipeline = MappingPipeline(cfg, registry)
     pipeline.run(tmp_path)

@@ -16,7 +16,7 @@ from tests.test_evaluation_metrics import tiny_lpips_state
 
 
 def test_eval_reproduces_the_run_metrics_from_the_saved_files(compose_config, registry, tmp_path):
-    cfg = compose_config(["experiment=tiny", "segmenter=dataset_masks", "encoder=sbert", "fusion.instance_skip=3"])
+    cfg = compose_config(["experiment=tiny", "segmenter=dataset_masks", "encoder=sbert", "fusion.cadence=frames", "fusion.instance_skip=3"])
     run = MappingPipeline(cfg, registry).run(tmp_path)
     recomputed = evaluate_map(tmp_path, registry=registry)
     assert recomputed["mesh"] == pytest.approx(run.metrics["mesh"], rel=1e-6)

@@ -486,7 +486,7 @@ def test_the_semantic_metrics_run_on_replica_semantic_as_on_the_same_frames_of_t
     _, frames = tiny_frames
     K = frames[0].K
     root = write_replica_semantic(tmp_path / "room_0", frames, dict(CLASS_NAMES))
-    common = ["experiment=clean_masks", "gaussians=none", "fusion.instance_skip=1", "eval.mesh_samples=20000"]
+    common = ["experiment=clean_masks", "gaussians=none", "fusion.cadence=frames", "fusion.instance_skip=1", "eval.mesh_samples=20000"]
     runs = {"replica_semantic": ["dataset=replica_semantic", f"dataset.root={root}", f"dataset.fx={K[0, 0]}", f"dataset.fy={K[1, 1]}",
                                  f"dataset.cx={K[0, 2]}", f"dataset.cy={K[1, 2]}"],
             "synthetic": ["dataset.width=160", "dataset.height=120", "dataset.focal=130", "dataset.num_frames=40",

@@ -30,7 +30,7 @@ from omnimap_core.trajectory import LEGACY_TRAJECTORY_FILE, TRAJECTORY_FILE, rea
 from .test_cli import omnimap
 
 FRAMES = 10
-MAP = ["experiment=tiny", f"dataset.num_frames={FRAMES}", "segmenter=dataset_masks", "encoder=sbert", "fusion.instance_skip=2",
+MAP = ["experiment=tiny", f"dataset.num_frames={FRAMES}", "segmenter=dataset_masks", "encoder=sbert", "fusion.cadence=frames", "fusion.instance_skip=2",
        "gaussians=incremental", "gaussians.rasterizer=cpu_kernel", "gaussians.warmup_iters=20", "gaussians.window_size=1",
        "gaussians.post_iters=10", "camera=blur_exposure", "mapping.num_threads=1", "mapping.render_mesh_voxel_size=0.03",
        "eval.enabled=false"]
@@ -313,7 +313,7 @@ def test_a_frame_is_back_projected_once_and_its_keys_reach_the_fusion_and_the_ke
     from omnimap_core.geometry import pixel_voxel_keys
 
     source, frames = tiny_frames
-    mapper = Mapper.from_overrides(["experiment=tiny", "segmenter=dataset_masks", "encoder=sbert", "fusion.instance_skip=1",
+    mapper = Mapper.from_overrides(["experiment=tiny", "segmenter=dataset_masks", "encoder=sbert", "fusion.cadence=frames", "fusion.instance_skip=1",
                                     "gaussians=incremental", "gaussians.warmup_iters=1", "gaussians.window_size=1",
                                     "gaussians.post_iters=0"], registry, source.class_names)
     calls = []

@@ -90,7 +90,7 @@ def test_semantic_mapping_meets_the_acceptance_targets(compose_config, registry,
 
 
 def test_instance_map_files(compose_config, registry, tmp_path):
-    cfg = compose_config(["experiment=tiny", "segmenter=dataset_masks", "encoder=sbert", "fusion.instance_skip=3"])
+    cfg = compose_config(["experiment=tiny", "segmenter=dataset_masks", "encoder=sbert", "fusion.cadence=frames", "fusion.instance_skip=3"])
     result = MappingPipeline(cfg, registry).run(tmp_path)
     fusion = result.map.instances
     cloud = trimesh.load(tmp_path / "instances.ply")
@@ -116,7 +116,7 @@ def test_gaussian_stage_outputs(compose_config, registry, tmp_path):
     from omnimap_core.gaussians.ply import read_gaussians_ply
 
     cfg = compose_config(["experiment=tiny", "dataset.num_frames=12", "segmenter=dataset_masks", "encoder=sbert",
-                          "fusion.instance_skip=2", "fusion.min_observations=2", "gaussians=incremental",
+                          "fusion.cadence=frames", "fusion.instance_skip=2", "fusion.min_observations=2", "gaussians=incremental",
                           "gaussians.rasterizer=torch", "gaussians.warmup_iters=15", "gaussians.window_size=1", "gaussians.post_iters=0",
                           "camera=blur_exposure", "mapping.render_mesh_voxel_size=0.03"])
     result = MappingPipeline(cfg, registry).run(tmp_path)

@@ -9,13 +9,14 @@ import shutil
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 from omegaconf import OmegaConf
 
 from omnimap_apps.cli import main
 from omnimap_core.interfaces.errors import ConfigError
 from omnimap_apps.run import MappingPipeline
-from omnimap_apps.report import write_report
+from omnimap_apps.report import find_runs, frame_times, semantic_frame_positions, write_report
 
 #: a seconds-long geometry-only scene: the first 6 frames of the tiny turn at 80x60
 TINY = ["experiment=tiny", "dataset.max_frames=6", "dataset.width=80", "dataset.height=60", "dataset.focal=65"]
@@ -108,6 +109,28 @@ def test_report_of_run_directories_compares_their_configs(compose_config, regist
     assert (out / "metrics_vs_volumetric.voxel_size.png").stat().st_size > 0
     assert "no metrics.json" in (out / "report.md").read_text()
     assert write_report([sweep])["skipped"] == [f"{sweep / '2'}: no metrics.json (the job failed or has not finished)"]
+
+
+@pytest.mark.parametrize("cadence", ["motion", "frames"])
+def test_the_report_puts_each_semantic_frames_time_on_the_frame_it_ran_on(cadence, compose_config, registry, tmp_path):
+    """Bug caught: the semantic stages' times spread over every instance_skip-th frame whatever
+    the cadence (with the motion cadence they ran on other frames, and as many as the camera's
+    moves, so the per-frame times were misplaced or left out). The report replays the run's
+    cadence over its cameras: the frames it finds are as many as the run fused, and each frame's
+    time is the sum of its stages'."""
+    run_dir = tmp_path / "run"
+    MappingPipeline(compose_config(["experiment=tiny", "dataset.num_frames=20", "segmenter=dataset_masks", "encoder=sbert",
+                                    f"fusion.cadence={cadence}", "fusion.instance_skip=4", "fusion.semantic_translation_m=0.5",
+                                    "fusion.semantic_rotation_deg=40", "eval.enabled=false"]), registry).run(run_dir)
+    (run,), _ = find_runs([run_dir])
+    per_frame = run.timings["per_frame"]
+    positions = semantic_frame_positions(run, 20)
+    assert len(positions) == run.timings["semantic_frames"]["frames"] == len(per_frame["segmenter"]["per_frame_s"])
+    every_fourth = [0, 4, 8, 12, 16]
+    assert (positions.tolist() == every_fourth) == (cadence == "frames")  # the motion cadence took other frames
+    expected = sum(np.asarray(t["per_frame_s"]) for t in per_frame.values() if len(t["per_frame_s"]) == 20)
+    np.add.at(expected, positions, sum(np.asarray(t["per_frame_s"]) for t in per_frame.values() if len(t["per_frame_s"]) != 20))
+    np.testing.assert_allclose(frame_times(run), expected, rtol=1e-12)
 
 
 def test_report_errors(tmp_path):

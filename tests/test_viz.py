@@ -37,7 +37,7 @@ def rows(path, entity: str) -> dict[int, dict]:
 def recorded(tmp_path_factory):
     out = tmp_path_factory.mktemp("viz") / "map"
     done = omnimap("run", "experiment=tiny", f"dataset.num_frames={FRAMES}", "segmenter=dataset_masks", "encoder=sbert",
-                   "fusion.instance_skip=1", "viz=rerun", f"viz.map_every={MAP_EVERY}", "viz.spawn=false", "viz.budget=null",
+                   "fusion.cadence=frames", "fusion.instance_skip=1", "viz=rerun", f"viz.map_every={MAP_EVERY}", "viz.spawn=false", "viz.budget=null",
                    "eval.enabled=false", f"output_dir={out}", cwd=out.parent)
     assert done.returncode == 0, done.stderr[-3000:]
     return out

@@ -27,4 +27,5 @@ volumetric:
   voxel_size: 0.03          # paper
 fusion:
   threshold: 0.4            # official xi on Replica
+  cadence: frames           # official: every instance_skip-th frame
   instance_skip: 20         # official

@@ -27,4 +27,5 @@ volumetric:
   voxel_size: 0.03          # paper
 fusion:
   threshold: 0.2            # official xi on ScanNet
+  cadence: frames           # official: every instance_skip-th frame
   instance_skip: 20         # official
