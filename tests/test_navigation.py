@@ -61,7 +61,7 @@ def test_the_navmap_matches_the_rooms_floor_plan(room_map, dense_truth, tmp_path
     between floor_clearance and robot_height): at least 95 % of the cells of GT obstacle surface a
     camera saw occupied (measured 98.7 %), no free cell inside a GT obstacle, and the free cells'
     IoU with the GT free floor the cameras saw >= 0.88 (the issue asks 0.9; measured 0.91 on the
-    seen floor, RESULTS.md "Applications: navigation")."""
+    seen floor, RESULTS.md "TSDF truncation: the default is now 4 voxels")."""
     out = tmp_path / "nav"
     code, stdout, err = omnimap_command("navmap", f"map={room_map}", f"out={out}")
     assert code == 0, err
