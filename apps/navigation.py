@@ -113,8 +113,10 @@ def build_grid(saved: SavedMap, options: NavOptions, up=None) -> NavGrid:
     normals = np.concatenate([mesh.vertex_normals, mesh.face_normals])
     on_floor = (np.abs(surface @ up_axis - floor) <= options.floor_clearance) & (normals @ up_axis > UP_FACING_COS)
     floor_plane = surface[on_floor] @ axes.T
-    points = np.concatenate([surface, saved.observed_surface_voxels()])
-    height = points @ up_axis - floor
+    voxels, offset = saved.observed_surface_voxels()
+    points = np.concatenate([surface, voxels])
+    # a voxel's surface may lie |sdf| below its centre: the floor's voxels are not obstacles at any voxel size
+    height = points @ up_axis - floor - np.concatenate([np.zeros(len(surface)), offset])
     obstacle_plane = points[(height > options.floor_clearance) & (height <= options.robot_height)] @ axes.T
     used = np.concatenate([obstacle_plane, floor_plane])
     if len(used) == 0:

@@ -113,20 +113,22 @@ class SavedMap:
             section = OmegaConf.load(path).volumetric
         except Exception as exc:  # YAML and OmegaConf errors
             raise OmniMapError(f"{path}: not a readable run config ({type(exc).__name__}: {exc})") from None
-        volume = (self.registry or PluginRegistry()).build("volumetric", section)
-        try:
+        try:  # a backend built for a device this machine lacks fails here (Open3D: RuntimeError)
+            volume = (self.registry or PluginRegistry()).build("volumetric", section)
             volume.load_state_dict(read_component(state_dir, "volume"))
-        except (KeyError, IndexError, ValueError, TypeError, RuntimeError) as exc:
+        except (KeyError, IndexError, ValueError, TypeError, AttributeError, RuntimeError) as exc:
             raise StateError(f"{state_dir / 'volume.npz'}: cannot restore the TSDF ({type(exc).__name__}: {exc})") from None
         return volume
 
-    def observed_surface_voxels(self) -> np.ndarray:
-        """float64 [M, 3] centres of the TSDF's voxels within a voxel of the surface (|sdf| <= one
-        voxel; the projective sdf overstates the distance on surfaces seen obliquely, so half a voxel
-        leaves gaps) that any frame observed, however few times: also surface the mesh leaves out
-        below ``mapping.mesh_weight_threshold``."""
+    def observed_surface_voxels(self) -> tuple[np.ndarray, np.ndarray]:
+        """Centres float64 [M, 3] and |sdf| float64 [M] of the TSDF's voxels within a voxel of the
+        surface (|sdf| <= one voxel; the projective sdf overstates the distance on surfaces seen
+        obliquely, so half a voxel leaves gaps) that any frame observed, however few times: also
+        surface the mesh leaves out below ``mapping.mesh_weight_threshold``. The surface lies
+        within |sdf| of a voxel's centre."""
         volume = self.volume
-        return np.asarray(volume.voxel_centers(volume.surface_voxel_keys(volume.voxel_size, 1.0)), np.float64)
+        keys = volume.surface_voxel_keys(volume.voxel_size, 1.0)
+        return np.asarray(volume.voxel_centers(keys), np.float64), np.abs(volume.lookup_values(keys).sdf).astype(np.float64)
 
     @cached_property
     def vertex_instances(self) -> np.ndarray:

@@ -31,6 +31,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from omegaconf import OmegaConf
 
+from omnimap_core.config import FusionSettings
 from omnimap_core.interfaces.errors import ConfigError
 from omnimap_core.io import atomic_write, read_json, write_text
 from omnimap_core.semantics.cadence import SemanticCadence
@@ -226,17 +227,19 @@ def plot_metric_sweeps(rows: list[dict], parameters: list[str], out: Path) -> di
 
 def semantic_frame_positions(run: Run, frames: int) -> np.ndarray:
     """Stream positions of the frames the semantic stages ran on: the run's cadence replayed
-    over its cameras (``trajectory.json``; runs from before ``fusion.cadence`` used frames)."""
+    over its cameras (``trajectory.json``, in frame-index order: the stream's order for the
+    datasets' increasing indices; runs from before ``fusion.cadence`` used frames)."""
     config = run.config
     skip = int(config.get("fusion.instance_skip") or 1)
     mode = config.get("fusion.cadence", "frames")
+    translation = float(config.get("fusion.semantic_translation_m", FusionSettings.semantic_translation_m))
+    rotation = float(config.get("fusion.semantic_rotation_deg", FusionSettings.semantic_rotation_deg))
     trajectory = read_trajectory(run.directory)
     if trajectory is None:
         if mode != "frames":
             raise ConfigError(f"{run.directory}: no trajectory.json to replay the {mode} cadence's semantic frames")
         return np.arange(0, frames, skip)
-    cadence = SemanticCadence(mode, skip, float(config.get("fusion.semantic_translation_m", 0.2)),
-                              float(config.get("fusion.semantic_rotation_deg", 15.0)))
+    cadence = SemanticCadence(mode, skip, translation, rotation)
     return np.flatnonzero([cadence.due(int(index), pose) for index, pose in trajectory.frames.items()])
 
 

@@ -67,9 +67,9 @@ class FusionSettings(FusionConfig):
     #: which frames are semantic (semantics/cadence.py): motion (a frame whose camera moved
     #: semantic_translation_m or turned semantic_rotation_deg since the last semantic frame) |
     #: frames (every instance_skip-th, the official cadence; the paper presets use it). Motion by
-    #: default: the same settings hold on sparser, denser and subsampled sequences of a scene,
-    #: where a fixed frame cadence fuses as many more or fewer views (benchmarks/RESULTS.md
-    #: "Semantic cadence: the default is now motion")
+    #: default: a fixed frame cadence fuses as many more or fewer views as a sequence of the scene
+    #: has more or fewer frames, and its quality follows (benchmarks/RESULTS.md "Semantic cadence:
+    #: the default is now motion")
     cadence: str = "motion"
     #: the motion cadence's thresholds: about what instance_skip=5 gives on the synthetic room's
     #: 100-frame turn (23 cm and 18 degrees per five frames)

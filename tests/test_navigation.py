@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -13,7 +14,7 @@ import trimesh
 import yaml
 from scipy import ndimage
 
-from omnimap_apps.navigation import FREE, OCCUPIED, UNKNOWN, NavOptions
+from omnimap_apps.navigation import FREE, OCCUPIED, UNKNOWN, NavOptions, build_grid
 
 
 @pytest.fixture(scope="module")
@@ -102,6 +103,41 @@ def test_surface_the_mesh_leaves_out_still_blocks_the_robot(room_map, dense_trut
     assert code == 0, err
     meta, cells = read_grid(out)
     assert (cells[seen_obstacle_cells(dense_truth, meta, cells.shape)] == OCCUPIED).mean() >= 0.85
+
+
+class FloorWithVoxels:
+    """A stand-in for SavedMap: a 1 m² floor mesh at height 0 and, above it, the TSDF surface
+    voxels a coarse lattice gives a floor: centres 5.5 cm up (over the 5 cm clearance) with the
+    surface |sdf| = 5.5 cm below them, plus one real obstacle voxel 0.5 m up."""
+
+    directory = Path("floor")
+
+    def __init__(self):
+        box = trimesh.creation.box(extents=[1.0, 1.0, 0.01])
+        box.apply_translation([0.5, 0.5, -0.005])
+        self.mesh = trimesh.Trimesh(*trimesh.remesh.subdivide_to_size(box.vertices, box.faces, max_edge=0.02), process=False)
+        xy = np.stack(np.meshgrid(np.arange(0.05, 1.0, 0.1), np.arange(0.05, 1.0, 0.1)), axis=-1).reshape(-1, 2)
+        self.voxels = np.concatenate([np.c_[xy, np.full(len(xy), 0.055)], [[0.55, 0.55, 0.5]]])
+        self.offsets = np.r_[np.full(len(xy), 0.055), 0.0]
+
+    def up_axis(self, given=None):
+        return np.array([0.0, 0.0, 1.0])
+
+    def floor_height(self, up):
+        return 0.0
+
+    def observed_surface_voxels(self):
+        return self.voxels, self.offsets
+
+
+def test_surface_voxels_count_where_their_surface_is_not_where_their_centre_is():
+    """Bug caught: the TSDF's surface voxels placed at their centres, which lie up to a voxel from
+    the surface: on a lattice coarser than the floor clearance every floor voxel would be an
+    obstacle. Only the real obstacle's cell is occupied."""
+    grid = build_grid(FloorWithVoxels(), NavOptions())
+    occupied = np.argwhere(grid.cells == OCCUPIED)
+    assert occupied.tolist() == grid.to_cell(np.array([[0.55, 0.55]])).tolist()
+    assert (grid.cells == FREE).sum() > 300  # the floor: 20 x 20 cells of 5 cm, less the obstacle
 
 
 def test_a_planned_path_keeps_the_robot_radius_from_every_obstacle(room_map, tmp_path, omnimap_command):

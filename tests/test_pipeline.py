@@ -80,7 +80,7 @@ def test_real_sevenscenes_subset_maps_into_a_mesh(compose_config, registry, tmp_
 def test_semantic_mapping_meets_the_acceptance_targets(compose_config, registry, tmp_path, preset, target):
     """Foreground zero-shot segmentation on the synthetic scene with GT masks, clean and noisy, with
     the class names as captions (the targets were set for those; the realistic caption model's
-    spread over seeds, 53-86 % mIoU, is measured in benchmarks/bench_semantics.py, not floored here)."""
+    spread over seeds, 68.5-86.0 % mIoU with the default motion cadence, is measured in benchmarks/bench_semantics.py, not floored here)."""
     cfg = compose_config([f"experiment={preset}", "gaussians=none", "mapping.progress_bar=false", "segmenter.captions=class_names"])
     result = MappingPipeline(cfg, registry).run(tmp_path)
     semantics = result.metrics["semantics"]

@@ -111,25 +111,44 @@ def test_report_of_run_directories_compares_their_configs(compose_config, regist
     assert write_report([sweep])["skipped"] == [f"{sweep / '2'}: no metrics.json (the job failed or has not finished)"]
 
 
+def fused_positions(trajectory: dict, cadence: str) -> list[int]:
+    """The stream positions the cadence fuses, worked out from the cameras by hand: the frame
+    cadence on the frames' own indices (every 4th), the motion cadence on 0.5 m or 40 degrees
+    since the last semantic frame."""
+    indices = [int(i) for i in trajectory["frames"]]
+    poses = [np.array(T) for T in trajectory["frames"].values()]
+    if cadence == "frames":
+        return [p for p, index in enumerate(indices) if index % 4 == 0]
+    chosen = [0]
+    for p, T in enumerate(poses[1:], start=1):
+        last = poses[chosen[-1]]
+        angle = np.degrees(np.arccos(np.clip((np.trace(last[:3, :3].T @ T[:3, :3]) - 1) / 2, -1, 1)))
+        if np.linalg.norm(T[:3, 3] - last[:3, 3]) >= 0.5 or angle >= 40:
+            chosen.append(p)
+    return chosen
+
+
 @pytest.mark.parametrize("cadence", ["motion", "frames"])
 def test_the_report_puts_each_semantic_frames_time_on_the_frame_it_ran_on(cadence, compose_config, registry, tmp_path):
-    """Bug caught: the semantic stages' times spread over every instance_skip-th frame whatever
-    the cadence (with the motion cadence they ran on other frames, and as many as the camera's
-    moves, so the per-frame times were misplaced or left out). The report replays the run's
-    cadence over its cameras: the frames it finds are as many as the run fused, and each frame's
-    time is the sum of its stages'."""
+    """Bug caught: the semantic stages' times spread over every instance_skip-th stream position
+    whatever the cadence (with the motion cadence they ran on other frames, and as many as the
+    camera's moves; with frames withheld from mapping, stream positions are not frame indices).
+    The report's semantic frames are those worked out by hand from the run's cameras, and each
+    frame's time is the sum of its stages'."""
     run_dir = tmp_path / "run"
     MappingPipeline(compose_config(["experiment=tiny", "dataset.num_frames=20", "segmenter=dataset_masks", "encoder=sbert",
-                                    f"fusion.cadence={cadence}", "fusion.instance_skip=4", "fusion.semantic_translation_m=0.5",
-                                    "fusion.semantic_rotation_deg=40", "eval.enabled=false"]), registry).run(run_dir)
+                                    "mapping.holdout_every=3", f"fusion.cadence={cadence}", "fusion.instance_skip=4",
+                                    "fusion.semantic_translation_m=0.5", "fusion.semantic_rotation_deg=40", "eval.enabled=false"]),
+                    registry).run(run_dir)
     (run,), _ = find_runs([run_dir])
-    per_frame = run.timings["per_frame"]
-    positions = semantic_frame_positions(run, 20)
-    assert len(positions) == run.timings["semantic_frames"]["frames"] == len(per_frame["segmenter"]["per_frame_s"])
-    every_fourth = [0, 4, 8, 12, 16]
-    assert (positions.tolist() == every_fourth) == (cadence == "frames")  # the motion cadence took other frames
-    expected = sum(np.asarray(t["per_frame_s"]) for t in per_frame.values() if len(t["per_frame_s"]) == 20)
-    np.add.at(expected, positions, sum(np.asarray(t["per_frame_s"]) for t in per_frame.values() if len(t["per_frame_s"]) != 20))
+    frames, per_frame = run.timings["frames"], run.timings["per_frame"]
+    positions = semantic_frame_positions(run, frames)
+    expected_positions = fused_positions(json.loads((run_dir / "trajectory.json").read_text()), cadence)
+    assert positions.tolist() == expected_positions
+    assert len(positions) == run.timings["semantic_frames"]["frames"] == len(per_frame["segmenter"]["per_frame_s"]) < frames
+    expected = np.asarray(per_frame["volumetric"]["per_frame_s"]).copy()  # the dataset stage also times the withheld frames
+    for stage in ("segmenter", "encoder", "fusion"):
+        np.add.at(expected, expected_positions, per_frame[stage]["per_frame_s"])
     np.testing.assert_allclose(frame_times(run), expected, rtol=1e-12)
 
 
