@@ -15,6 +15,7 @@ import yaml
 from scipy import ndimage
 
 from omnimap_apps.navigation import FREE, OCCUPIED, UNKNOWN, NavOptions, build_grid
+from omnimap_apps.objects import SavedMap
 
 
 @pytest.fixture(scope="module")
@@ -90,7 +91,8 @@ def test_surface_the_mesh_leaves_out_still_blocks_the_robot(room_map, dense_trut
     top seen a few times at a grazing angle: weight below mapping.mesh_weight_threshold) is a
     free cell to drive under. The room's map with its mesh cut down to the floor: the TSDF's
     observed surface voxels alone must occupy >= 85 % of the seen GT obstacle cells (measured
-    94.5 %; ~0 from the floor-only mesh)."""
+    94.5 %; ~0 from the floor-only mesh), and every cell whose surface voxels were all seen fewer
+    times than the mesh keeps (12 cells) is occupied."""
     floor_only = tmp_path / "map"
     shutil.copytree(room_map, floor_only)
     mesh = trimesh.load(floor_only / "mesh.ply", process=False, force="mesh")
@@ -103,6 +105,20 @@ def test_surface_the_mesh_leaves_out_still_blocks_the_robot(room_map, dense_trut
     assert code == 0, err
     meta, cells = read_grid(out)
     assert (cells[seen_obstacle_cells(dense_truth, meta, cells.shape)] == OCCUPIED).mean() >= 0.85
+    # cells whose only surface voxels were seen 1-3 times (below the mesh's weight threshold) are occupied too
+    volume = SavedMap(floor_only).volume
+    keys = volume.surface_voxel_keys(volume.voxel_size, 1.0)
+    values = volume.lookup_values(keys)
+    centres = volume.voxel_centers(keys)
+    height = centres[:, 2] - np.abs(values.sdf)
+    options = NavOptions()
+    in_band = (height > options.floor_clearance) & (height <= options.robot_height)
+    ij = np.floor((centres[:, :2] - meta["origin"][:2]) / meta["resolution"]).astype(int)
+    def holding(mask):
+        return {tuple(c) for c in ij[mask].tolist()}
+    rare_only = holding(in_band & (values.weight <= 3)) - holding(in_band & (values.weight > 3))
+    assert len(rare_only) >= 5  # measured 12
+    assert all(cells[row, col] == OCCUPIED for col, row in rare_only)
 
 
 class FloorWithVoxels:
