@@ -27,11 +27,10 @@ import argparse
 import json
 import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 from scipy import ndimage
-from pathlib import Path
-
 from bench_measure import BASE, object_rows
 from results import commit, machine, run_pipeline
 

@@ -25,7 +25,7 @@ gaussians:
   loss_normal: 0.05
 volumetric:
   voxel_size: 0.03          # paper
-  trunc_voxel_multiplier: 8 # Open3D's default (VoxelBlockGrid.integrate), which the paper's backend is
+  trunc_voxel_multiplier: 8 # Open3D's default (VoxelBlockGrid.integrate): these presets' recorded rows used it
 fusion:
   threshold: 0.2            # official xi on ScanNet
   cadence: frames           # official: every instance_skip-th frame

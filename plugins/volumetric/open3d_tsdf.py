@@ -45,7 +45,7 @@ class Open3DTSDFConfig:
     #: truncation distance in voxels. 4, not Open3D VoxelBlockGrid.integrate's default 8: a projective
     #: TSDF grows false surface up to the truncation distance beside thin parts seen from one side,
     #: and 4 voxels was more accurate on held-out synthetic and real (7-Scenes) frames at a small
-    #: loss of completeness (benchmarks/RESULTS.md "TSDF truncation")
+    #: loss of completeness (benchmarks/RESULTS.md "TSDF truncation: the default is now 4 voxels")
     trunc_voxel_multiplier: float = 4.0
     #: depth beyond this (m) is not integrated; 5 m covers indoor rooms (project choice;
     #: Open3D's default of 3 m cuts Replica's larger rooms)
