@@ -77,6 +77,14 @@ class FusionSettings(FusionConfig):
     semantic_rotation_deg: float = 15.0
     #: instances kept at export: at least this many observations (official 3) ...
     min_observations: int = 3
+    #: ... or, visibility-normalised, observations in at least this share of the semantic frames
+    #: that viewed the instance (fusion.view_fraction), so an object that few frames could see
+    #: needs fewer than min_observations; null: the official fixed count alone. About a third:
+    #: chosen on noise seeds 10-12 of the room's four sequences (benchmarks/RESULTS.md "Instance
+    #: export: fixed count vs visibility-normalised")
+    min_observed_share: Optional[float] = 0.34
+    #: ... and never fewer than this many observations (2: an instance seen once is never confirmed)
+    min_observations_floor: int = 2
     #: ... and at least this many voxels (official 15)
     min_voxels: int = 15
     #: edge erosion of masks, as a radius in units of the image width, and the smallest mask kept,

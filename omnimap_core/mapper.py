@@ -33,7 +33,7 @@ import trimesh
 from omegaconf import DictConfig, OmegaConf
 
 from . import OPENMP_LOADED_BEFORE, OPENMP_WAIT_POLICY
-from .config import validate
+from .config import FusionSettings, validate
 from .geometry import pixel_voxel_keys
 from .interfaces.errors import ConfigError
 from .gaussians.labels import gaussian_instance_labels
@@ -45,7 +45,7 @@ from .io import atomic_write, write_json
 from .keytable import KeyTable, unique_keys
 from .registry import AUTO, STAGES, PluginRegistry
 from .runtime import release_freed_memory, retain_freed_memory
-from .semantics.export import exported_instances, write_instance_map
+from .semantics.export import check_export_settings, exported_instances, write_instance_map
 from .semantics.fusion import InstanceFusion
 from .semantics.cadence import SemanticCadence
 from .semantics.masks import mask_filter_pixels, postprocess_masks
@@ -119,6 +119,13 @@ def _saved_config(state_dir: Path) -> DictConfig:
                          "(fusion.mask_erosion_px / min_mask_area); this one filters them relative to the image "
                          "(fusion.mask_erosion_radius, fusion.min_mask_area): continue the map with the version that wrote it, "
                          "or map it anew")
+    fusion = cfg.get("fusion")
+    if isinstance(fusion, DictConfig) and "min_observed_share" not in fusion:
+        # saved before the visibility-normalised export: it exported by the fixed count, and its
+        # instances' views restore as their observed frames (Codebook.load_state_dict)
+        fusion.min_observed_share = None
+        fusion.min_observations_floor = FusionSettings.min_observations_floor
+        fusion.view_fraction = FusionSettings.view_fraction
     return cfg
 
 
@@ -190,6 +197,7 @@ class Mapper:
             self.cadence = SemanticCadence(cfg.fusion.cadence, cfg.fusion.instance_skip, cfg.fusion.semantic_translation_m,
                                            cfg.fusion.semantic_rotation_deg)
             mask_filter_pixels(cfg.fusion.mask_erosion_radius, cfg.fusion.min_mask_area, 1, 1)  # their range, before any frame
+            check_export_settings(cfg.fusion.min_observations, cfg.fusion.min_observed_share, cfg.fusion.min_observations_floor)
             self.segmenter.bind_dataset(self.class_names)
             self.fusion = InstanceFusion(cfg.fusion, self.encoder.dim)
         elif self.detector is not None:
@@ -306,7 +314,7 @@ class Mapper:
         write_mesh(directory / ("mesh.ply" if self.gaussians is None else "mesh_tsdf.ply"), tsdf_mesh)
         keep = None
         if self.fusion is not None:
-            keep = exported_instances(self.fusion, self.cfg.fusion.min_observations, self.cfg.fusion.min_voxels)
+            keep = exported_instances(self.fusion, self.cfg.fusion)
             write_instance_map(directory, self.fusion, self.volume.voxel_size, keep)
             log.info("instances: %d fused, %d exported", len(self.fusion.codebook), len(keep))
         if self.cameras:

@@ -70,6 +70,12 @@ def canonical_mesh(path) -> tuple[bytes, bytes]:
     return vertices[order].tobytes(), faces[np.lexsort(faces.T[::-1])].tobytes()
 
 
+def copy_of_state(directory, copy):
+    """``copy`` holding a copy of ``directory``'s saved state, to be altered."""
+    shutil.copytree(directory / STATE_DIR, copy / STATE_DIR)
+    return copy
+
+
 def mapper_after(cfg, registry, count: int):
     """A Mapper fed the first ``count`` frames of the config's dataset from a Python loop, and the rest of the stream."""
     dataset = registry.build("dataset", cfg.dataset)
@@ -234,10 +240,7 @@ def test_a_state_of_another_version_or_configuration_is_refused(uninterrupted, r
     other = compose_config([*MAP, "volumetric.voxel_size=0.05"])
     with pytest.raises(StateError, match=r"another configuration: volumetric.voxel_size: saved 0.03, now 0.05"):
         Mapper(other, registry, MappingPipeline(other, registry).dataset.class_names).restore(reference)
-    copy = tmp_path / "copy"
-    (copy / STATE_DIR).mkdir(parents=True)
-    for path in (reference / STATE_DIR).iterdir():
-        (copy / STATE_DIR / path.name).write_bytes(path.read_bytes())
+    copy = copy_of_state(reference, tmp_path / "copy")
     meta = json.loads((copy / STATE_DIR / "state.json").read_text())
     (copy / STATE_DIR / "state.json").write_text(json.dumps({**meta, "version": 99}))
     with pytest.raises(StateError, match="state format version 99; this omnimap .* reads version 1 only"):
@@ -258,16 +261,40 @@ def test_a_saved_config_without_a_parameter_at_its_default_still_matches(uninter
     """Bug caught: comparing the saved config.yaml as written, so that a map saved before a
     parameter was listed (the same value, by its default) is refused as another configuration."""
     cfg, reference = uninterrupted
-    copy = tmp_path / "copy"
-    (copy / STATE_DIR).mkdir(parents=True)
-    for path in (reference / STATE_DIR).iterdir():
-        (copy / STATE_DIR / path.name).write_bytes(path.read_bytes())
+    copy = copy_of_state(reference, tmp_path / "copy")
     saved = OmegaConf.load(copy / STATE_DIR / "config.yaml")
     del saved.volumetric["block_resolution"]  # 8, the default
     OmegaConf.save(saved, copy / STATE_DIR / "config.yaml")
     resumed = Mapper(cfg, registry, MappingPipeline(cfg, registry).dataset.class_names)  # as resume=DIR builds it
     resumed.restore(copy)
     assert resumed.frames_integrated == FRAMES
+
+
+def test_a_map_saved_before_views_were_counted_resumes_with_the_fixed_export_rule(uninterrupted, registry, tmp_path):
+    """A state written before the visibility-normalised export (its config has no
+    fusion.min_observed_share, its codebook no views) exported by the official fixed count.
+    Bugs caught: such a map resumed under the share rule with views it never counted (its
+    export would change silently), or refused whatever the user sets; its views not restored
+    as its observed frames."""
+    from omnimap_core.state import read_component
+
+    cfg, reference = uninterrupted
+    copy = copy_of_state(reference, tmp_path / "copy")
+    saved = OmegaConf.load(copy / STATE_DIR / "config.yaml")
+    for key in ("min_observed_share", "min_observations_floor", "view_fraction"):
+        del saved.fusion[key]
+    OmegaConf.save(saved, copy / STATE_DIR / "config.yaml")
+    instances = read_component(copy / STATE_DIR, "instances")
+    del instances["codebook.views"]
+    np.savez(copy / STATE_DIR / "instances.npz", **instances)
+    class_names = MappingPipeline(cfg, registry).dataset.class_names
+    with pytest.raises(StateError, match="fusion.min_observed_share: saved None, now 0.34"):
+        Mapper(cfg, registry, class_names).restore(copy)
+    fixed = OmegaConf.merge(cfg, {"fusion": {"min_observed_share": None}})
+    resumed = Mapper(fixed, registry, class_names)
+    resumed.restore(copy)
+    assert resumed.fusion.codebook.views == resumed.fusion.codebook.observations
+    assert len(resumed.fusion.codebook) > 0
 
 
 BLOCK_OPEN3D = """

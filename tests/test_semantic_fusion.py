@@ -20,6 +20,8 @@ from omnimap_core.semantics.equations import (
     geometric_similarity,
     visibility_ratio,
 )
+from omnimap_core.interfaces.errors import ConfigError
+from omnimap_core.semantics.export import check_export_settings, exported_instances, required_observations
 from omnimap_core.semantics.fusion import FusionConfig, InstanceFusion
 from omnimap_core.semantics.instance_voxels import InstanceVoxelMap
 
@@ -185,6 +187,10 @@ def test_compiled_loops_equal_their_numpy_reference(registry):
         compiled, reference = (InstanceFusion(FusionConfig(compiled=c), embedding_dim=3).mask_regions(frame, instance_masks, volume)
                                for c in (True, False))
         assert all(np.array_equal(a, b) for a, b in zip(compiled, reference))
+        compiled, reference = (InstanceFusion(FusionConfig(compiled=c), embedding_dim=3).frame_voxels(frame, volume).voxels
+                               for c in (True, False))
+        linear = InstanceFusion(FusionConfig(), embedding_dim=3).pixel_voxels(frame, volume)[0]
+        assert np.array_equal(compiled, reference) and np.array_equal(reference, np.unique(linear[linear >= 0]))
     for compiled in (True, False):
         codes, owner = InstanceFusion(FusionConfig(compiled=compiled), embedding_dim=3).mask_regions(plane, [], volume)
         assert len(codes) == len(owner) == 0
@@ -461,3 +467,83 @@ def test_a_resumed_map_keeps_the_motion_cadence(registry, tmp_path):
         resumed.integrate(frame)
     assert resumed.masks_per_semantic_frame == whole.masks_per_semantic_frame
     assert len(whole.masks_per_semantic_frame) == 20
+
+
+# --- views and the visibility-normalised export ---------------------------------------------------
+
+def test_required_observations_by_hand():
+    views = np.array([1, 2, 3, 4, 5, 6, 40])
+    # ceil(0.5 v) = 1, 1, 2, 2, 3, 3, 20 -> at least 2, at most 3
+    assert required_observations(views, 3, 0.5, 2).tolist() == [2, 2, 2, 2, 3, 3, 3]
+    assert required_observations(views, 3, None, 2).tolist() == [3] * 7  # the official fixed count
+    assert required_observations(np.array([10]), 5, 0.3, 1).tolist() == [3]  # 0.3 * 10 is 3, not 3.0000000000000004
+    with pytest.raises(ConfigError, match=r"fusion.min_observations_floor: must be in \[1, fusion.min_observations=3\], got 4"):
+        check_export_settings(3, 0.5, 4)
+    with pytest.raises(ConfigError, match=r"fusion.min_observed_share: must be in \(0, 1\] or null, got 0"):
+        check_export_settings(3, 0, 2)
+
+
+class Settings:
+    """The export keys of a run's ``fusion`` section."""
+
+    def __init__(self, min_observed_share=0.5, min_observations=3, min_observations_floor=2, min_voxels=15):
+        self.min_observed_share, self.min_observations = min_observed_share, min_observations
+        self.min_observations_floor, self.min_voxels = min_observations_floor, min_voxels
+
+
+def half(side: str) -> np.ndarray:
+    mask = np.zeros((60, 80), bool)
+    mask[:, :40] = True
+    return mask if side == "left" else ~mask
+
+
+def test_views_count_the_semantic_frames_that_could_see_an_instance_and_decide_its_export(registry):
+    """A plane seen by a camera that pans away (plane_frame: 2.67 m of the plane in view).
+    Frames 0-1 at x = 0: A (left half) masked in both, B (right half) in frame 0 only. Frames
+    2-7 at x = 2.7, which sees neither: C (left half there) masked in frames 2-3 but visible in
+    all six (frame 4 has no mask at all), E (right half) masked in frames 5-7. So A has 2
+    observations of 2 views (exported by the share rule, not by the fixed 3), B 1 of 2 (never:
+    the floor), C 2 of 6 (not: it was missed where it could be seen), E 3 of 3.
+
+    Bugs caught: views not counted on a frame without masks, or without a mask that associates
+    (C's views), a view counted for every instance of the map (A's), the rule's cap or floor
+    dropped, the share ignored (A not exported)."""
+    volume = registry.build("volumetric", {"name": "open3d_tsdf"})
+    fusion = InstanceFusion(FusionConfig(), embedding_dim=3)
+    a, b, c, e = unit([1, 0, 0]), unit([0, 1, 0]), unit([0, 0, 1]), unit([1, 1, 0])
+    schedule = [(0.0, [("left", a), ("right", b)]), (0.0, [("left", a)]),
+                (2.7, [("left", c)]), (2.7, [("left", c)]), (2.7, []), (2.7, [("right", e)]), (2.7, [("right", e)]), (2.7, [("right", e)])]
+    for index, (x, masks) in enumerate(schedule):
+        frame = plane_frame(x, index)
+        volume.integrate(frame)
+        fusion.integrate(frame, [InstanceMask(half(side), "x", embedding=f) for side, f in masks], volume)
+    assert len(fusion.codebook) == 4  # A, B, C, E: ids 1-4
+    assert fusion.codebook.observations == [2, 1, 2, 3]
+    assert fusion.codebook.views == [2, 2, 6, 3]
+    assert exported_instances(fusion, Settings()).tolist() == [1, 4]
+    assert exported_instances(fusion, Settings(min_observed_share=None)).tolist() == [4]  # official: 3 observations
+    assert exported_instances(fusion, Settings(min_observed_share=None, min_observations=2,
+                                               min_observations_floor=2)).tolist() == [1, 3, 4]
+    state = fusion.codebook.state_dict()
+    restored = Codebook(3)
+    restored.load_state_dict(state)
+    assert restored.views == [2, 2, 6, 3]
+    del state["views"]  # saved before views were counted: its observed frames are the views known
+    restored.load_state_dict(state)
+    assert restored.views == [2, 1, 2, 3]
+
+
+@pytest.mark.parametrize("fraction, viewed", [(0.25, []), (0.1, [1])])
+def test_a_frame_views_an_instance_when_its_depth_lands_in_enough_of_its_voxels(registry, fraction, viewed):
+    """Instance 1 is the left half of the plane seen from x = 0 (x in [-1.33, 0]); the camera at
+    x = 1.1 sees x in [-0.23, 2.43]: about 17 % of it. Bugs caught: the fraction's comparison
+    turned round, the frame's voxels counted whatever their instance."""
+    volume = registry.build("volumetric", {"name": "open3d_tsdf"})
+    fusion = InstanceFusion(FusionConfig(view_fraction=fraction), embedding_dim=3)
+    first = plane_frame(0.0, 0)
+    volume.integrate(first)
+    fusion.integrate(first, [InstanceMask(half("left"), "x", embedding=unit([1, 0, 0]))], volume)
+    moved = plane_frame(1.1, 1)
+    volume.integrate(moved)
+    assert fusion.instances_in_view(fusion.frame_voxels(moved, volume)).tolist() == viewed
+    assert fusion.instances_in_view(fusion.frame_voxels(first, volume)).tolist() == [1]

@@ -29,4 +29,5 @@ volumetric:
 fusion:
   threshold: 0.2            # official xi on ScanNet
   cadence: frames           # official: every instance_skip-th frame
+  min_observed_share: null  # official export: min_observations (3) whatever the views
   instance_skip: 20         # official

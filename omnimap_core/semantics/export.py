@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..interfaces.errors import ConfigError
 from ..io import write_npz, write_ply_vertices
 from .fusion import InstanceFusion
 
@@ -20,12 +21,35 @@ def instance_colors(ids: np.ndarray) -> np.ndarray:
     return colors
 
 
-def exported_instances(fusion: InstanceFusion, min_observations: int, min_voxels: int) -> np.ndarray:
-    """Ids of the instances kept at export: observed often enough and large enough."""
+def required_observations(views: np.ndarray, min_observations: int, min_observed_share: float | None,
+                          floor: int) -> np.ndarray:
+    """Observations each instance needs to be exported, int64 [G], from the semantic frames that
+    viewed it [G]: ``min_observations`` (the official fixed count), or with ``min_observed_share``
+    that share of its views where that is fewer, but at least ``floor``."""
+    views = np.asarray(views, np.int64)
+    if min_observed_share is None:
+        return np.full(len(views), min_observations, np.int64)
+    return np.clip(np.ceil(min_observed_share * views - 1e-9).astype(np.int64), floor, min_observations)
+
+
+def check_export_settings(min_observations: int, min_observed_share: float | None, floor: int) -> None:
+    if min_observations < 1:
+        raise ConfigError(f"fusion.min_observations: must be >= 1, got {min_observations}")
+    if min_observed_share is not None and not 0 < min_observed_share <= 1:
+        raise ConfigError(f"fusion.min_observed_share: must be in (0, 1] or null, got {min_observed_share}")
+    if not 1 <= floor <= min_observations:
+        raise ConfigError(f"fusion.min_observations_floor: must be in [1, fusion.min_observations={min_observations}], got {floor}")
+
+
+def exported_instances(fusion: InstanceFusion, settings) -> np.ndarray:
+    """Ids of the instances kept at export: observed often enough (:func:`required_observations`;
+    ``settings``: the run's ``fusion`` section) and at least ``min_voxels`` large."""
     sizes = fusion.voxels.voxels_per_instance(len(fusion.codebook)).numpy()
-    observations = np.asarray(fusion.codebook.observations)
+    observations = np.asarray(fusion.codebook.observations, np.int64)
+    needed = required_observations(fusion.codebook.views, settings.min_observations, settings.min_observed_share,
+                                   settings.min_observations_floor)
     ids = np.arange(1, len(fusion.codebook) + 1)
-    return ids[(observations >= min_observations) & (sizes[1:] >= min_voxels)]
+    return ids[(observations >= needed) & (sizes[1:] >= settings.min_voxels)]
 
 
 def labelled_voxels(fusion: InstanceFusion, voxel_size: float, keep: np.ndarray):

@@ -47,6 +47,10 @@ class FusionConfig:
     outlier_min_m: float = 0.05
     #: masks whose region has fewer voxels are ignored
     min_region_voxels: int = 5
+    #: a semantic frame is a view of an instance (``Codebook.views``, for the visibility-normalised
+    #: export) when the frame's depth lands in at least this share of the instance's voxels (and in
+    #: min_region_voxels of them): about what one side of an object is of its surface
+    view_fraction: float = 0.25
     #: run the per-frame loops (mask regions, counting update) compiled when a C++ compiler is
     #: there (fusion_kernel.py); false, or no compiler: their numpy reference, same results
     compiled: bool = True
@@ -97,6 +101,9 @@ class HardLabelVoxelMap:
     def labels(self):
         return self.table.keys, self.ids, (self.ids >= 0).double()
 
+    def row_labels(self, rows: torch.Tensor) -> np.ndarray:
+        return self.ids[rows].numpy()
+
     def voxels_per_instance(self, num_instances: int) -> torch.Tensor:
         return torch.bincount(self.ids[self.ids >= 0], minlength=num_instances + 1)[: num_instances + 1]
 
@@ -120,12 +127,24 @@ def _median(values: np.ndarray) -> float:
     return (float(lower) + float(upper)) / 2
 
 
+@dataclass
+class FrameVoxels:
+    """The voxels a frame's depth lands in (:meth:`InstanceFusion.frame_voxels`)."""
+
+    linear: np.ndarray  # int64 [H * W]: each pixel's voxel as an index into the frame's voxel box, -1 without depth
+    box_size: int
+    voxels: np.ndarray  # int64 [V]: the sorted unique box indices of the pixels with depth
+    codes: torch.Tensor  # int64 [V]: their packed voxel keys
+
+
 class InstanceFusion:
     def __init__(self, config: FusionConfig, embedding_dim: int):
         if config.strategy not in ("probabilistic", "iou"):
             raise ConfigError(f"fusion.strategy: must be 'probabilistic' or 'iou', got '{config.strategy}'")
         if config.slots < 1:
             raise ConfigError(f"fusion.slots: must be >= 1, got {config.slots}")
+        if not 0 < config.view_fraction <= 1:
+            raise ConfigError(f"fusion.view_fraction: must be in (0, 1], got {config.view_fraction}")
         # a plain dataclass: attribute access on an OmegaConf node costs ~40 µs, ~2 ms a frame here
         self.config = FusionConfig(**{f.name: getattr(config, f.name) for f in fields(FusionConfig)})
         self.codebook = Codebook(embedding_dim)
@@ -160,6 +179,17 @@ class InstanceFusion:
         linear = ((columns[0] - low[0]) * extent[1] + columns[1] - low[1]) * extent[2] + columns[2] - low[2]
         return np.where(valid, linear, -1), low, extent
 
+    def frame_voxels(self, frame: Frame, volume: VolumetricBackend, pixel_keys: np.ndarray | None = None) -> FrameVoxels:
+        """The voxels the frame's depth lands in, from its :meth:`pixel_voxels`."""
+        linear, low, extent = self.pixel_voxels(frame, volume, pixel_keys)
+        if self.kernel is not None:
+            voxels = fusion_kernel.frame_voxels(self.kernel, linear, frame.width)
+        else:
+            hit = linear[linear >= 0]
+            voxels = np.unique(hit[np.r_[True, hit[1:] != hit[:-1]]] if len(hit) else hit)  # neighbours in a row mostly share a voxel
+        keys = np.stack(np.unravel_index(voxels, tuple(extent)), axis=1) + low
+        return FrameVoxels(linear, int(np.prod(extent)), voxels, pack_keys(torch.from_numpy(keys)))
+
     def mask_regions(self, frame: Frame, masks: list[InstanceMask], volume: VolumetricBackend,
                      pixel_keys: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """V_m of every mask at once: packed voxel codes int64 [N] and the mask index of each int64 [N],
@@ -169,18 +199,36 @@ class InstanceFusion:
         robust standard deviations, 1.4826 MAD, from the mask's median depth, and further than
         ``outlier_min_m``), back-projected into voxels. Masks may overlap.
         """
+        voxels = self.frame_voxels(frame, volume, pixel_keys)
+        position, owner = self._mask_regions(masks, frame.depth, voxels)
+        return voxels.codes[position].numpy(), owner
+
+    def _mask_regions(self, masks: list[InstanceMask], depth: np.ndarray, voxels: FrameVoxels) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`mask_regions` as positions in ``voxels.voxels`` (a mask's voxels are some of the frame's)."""
         if not masks:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        linear, low, extent = self.pixel_voxels(frame, volume, pixel_keys)
-        box_size = int(np.prod(extent))
         if self.kernel is not None:
-            pairs = fusion_kernel.mask_regions(self.kernel, [m.mask for m in masks], frame.depth, linear, box_size,
+            pairs = fusion_kernel.mask_regions(self.kernel, [m.mask for m in masks], depth, voxels.linear, voxels.box_size,
                                                self.config.outlier_sigmas, self.config.outlier_min_m)
         else:
-            pairs = self._mask_pairs(masks, frame.depth.ravel(), linear, box_size)
-        owner, voxel = np.divmod(pairs, box_size)
-        keys = np.stack(np.unravel_index(voxel, tuple(extent)), axis=1) + low
-        return pack_keys(torch.from_numpy(keys)).numpy(), owner
+            pairs = self._mask_pairs(masks, depth.ravel(), voxels.linear, voxels.box_size)
+        owner, voxel = np.divmod(pairs, voxels.box_size)
+        return np.searchsorted(voxels.voxels, voxel), owner
+
+    def instances_in_view(self, voxels: FrameVoxels, rows: torch.Tensor | None = None) -> np.ndarray:
+        """Ids of the map's instances a frame views: its depth lands in at least ``view_fraction``
+        of an instance's voxels, and in at least ``min_region_voxels`` (a mask covering the
+        instance would have about that many). A surface behind another surface gets no pixel, so
+        occluded parts do not count. ``rows``: the frame's voxels' rows in the map, where known."""
+        n_instances = len(self.codebook)
+        if n_instances == 0:
+            return np.zeros(0, np.int64)
+        rows = self.voxels.table.find_codes(voxels.codes) if rows is None else rows
+        ids = self.voxels.row_labels(rows[rows >= 0])
+        in_view = np.bincount(ids[ids >= 0], minlength=n_instances + 1)[: n_instances + 1]
+        sizes = self.voxels.voxels_per_instance(n_instances).numpy()
+        needed = np.maximum(self.config.min_region_voxels, self.config.view_fraction * sizes)
+        return np.flatnonzero((sizes > 0) & (in_view >= needed))
 
     def _mask_pairs(self, masks: list[InstanceMask], depth: np.ndarray, linear: np.ndarray, box_size: int) -> np.ndarray:
         """The numpy reference of fusion_kernel.mask_regions: sorted unique mask * box_size + voxel keys."""
@@ -215,20 +263,22 @@ class InstanceFusion:
 
     def _integrate(self, frame: Frame, masks: list[InstanceMask], volume: VolumetricBackend,
                    pixel_keys: np.ndarray | None) -> list[Association]:
-        if not masks:
-            return []
-        codes, owner = self.mask_regions(frame, masks, volume, pixel_keys)
+        voxels = self.frame_voxels(frame, volume, pixel_keys)
+        frame_rows = self.voxels.table.find_codes(voxels.codes)  # rows in M_{t-1}; -1 = voxel not yet in the map
+        in_view = self.instances_in_view(voxels, frame_rows)  # of M_{t-1}, as the association
+        position, owner = self._mask_regions(masks, frame.depth, voxels)
         region_voxels = np.bincount(owner, minlength=len(masks))
         large = region_voxels >= self.config.min_region_voxels
         used = np.flatnonzero(large)
         if len(used) == 0:
+            self.codebook.count_views(in_view)
             return []
         keep = large[owner]
-        position = np.cumsum(large) - 1  # mask index -> row among the used
-        codes, owner = torch.from_numpy(codes[keep]), torch.from_numpy(position[owner[keep]])
+        used_row = np.cumsum(large) - 1  # mask index -> row among the used
+        position, owner = torch.from_numpy(position[keep]), torch.from_numpy(used_row[owner[keep]])
+        codes, rows = voxels.codes[position], frame_rows[position]
         n_instances = len(self.codebook)
         sizes = self.voxels.voxels_per_instance(n_instances)  # of M_{t-1}, for R and IoU
-        rows = self.voxels.table.find_codes(codes)  # rows in M_{t-1}; -1 = voxel not yet in the map
         s_geo = self.voxels.region_scores(rows, owner, len(used), n_instances, sizes)
         embeddings = torch.from_numpy(np.stack([masks[k].embedding for k in used]))
         s_emb = torch.zeros_like(s_geo)
@@ -250,6 +300,8 @@ class InstanceFusion:
                 instance_id, score = self.codebook.add(embeddings[i], mask.caption), 1.0
             assigned.append(instance_id)
             associations.append(Association(instance_id, score, not known, voxels))
+        # a new instance's first view is counted when it is created
+        self.codebook.count_views(np.union1d(in_view, [a.instance_id for a in associations if not a.is_new]))
         missing = rows < 0
         if missing.any():  # one index update per frame, for the voxels the map does not have yet
             new_codes = torch.unique(codes[missing])

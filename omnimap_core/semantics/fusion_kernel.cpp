@@ -1,5 +1,5 @@
 // The per-frame hot loops of the instance fusion, compiled (omnimap_core/semantics/fusion_kernel.py):
-// the voxel regions of a frame's masks with their depth outliers removed, and the counting
+// the voxels of a frame's depth, the voxel regions of its masks with their depth outliers removed, and the counting
 // update of the instance counting sensor model. Each function computes exactly what its numpy
 // reference in fusion.py / instance_voxels.py computes (tested against it); the numpy path runs
 // where this cannot be compiled. Plain C++ called through ctypes (no torch headers).
@@ -77,6 +77,23 @@ int64_t omnimap_mask_regions(int64_t n_masks, const uint8_t* masks, int64_t pixe
     for (auto it = region.begin(); it != end; ++it) out[written++] = k * box_size + *it;
   }
   return written;
+}
+
+// The sorted unique voxel indices of every pixel with depth (``voxels`` [pixels], -1: none) of an
+// image ``width`` wide: the voxels the frame's depth lands in. Writes at most ``pixels``; returns
+// how many.
+int64_t omnimap_frame_voxels(int64_t pixels, int64_t width, const int64_t* voxels, int64_t* out) {
+  int64_t written = 0;
+  for (int64_t p = 0; p < pixels; ++p) {
+    const int64_t voxel = voxels[p];
+    if (voxel < 0) continue;
+    // raster order: a left or upper neighbour in the same voxel has already put it in
+    if (p % width != 0 && voxels[p - 1] == voxel) continue;
+    if (p >= width && voxels[p - width] == voxel) continue;
+    out[written++] = voxel;
+  }
+  std::sort(out, out + written);
+  return std::unique(out, out + written) - out;
 }
 
 // One observation per (row, id) pair, in order (Eq. count with the slot policy of

@@ -18,6 +18,7 @@ from ..native import DOUBLE, INT, INT64, POINTER, cached_loader
 SOURCE = Path(__file__).with_name("fusion_kernel.cpp")
 SIGNATURES = {
     "omnimap_mask_regions": (INT64, [INT64, POINTER, INT64, INT64, POINTER, POINTER, INT64, DOUBLE, DOUBLE, POINTER]),
+    "omnimap_frame_voxels": (INT64, [INT64, INT64, POINTER, POINTER]),
     "omnimap_observe": (None, [INT64, POINTER, POINTER, INT, POINTER, POINTER, POINTER, POINTER]),
 }
 
@@ -43,6 +44,13 @@ def mask_regions(kernel: ctypes.CDLL, masks: list[np.ndarray], depth: np.ndarray
     written = kernel.omnimap_mask_regions(len(masks), _address(stacked), len(depth), width, _address(depth), _address(voxels),
                                           box_size, sigmas, min_spread, _address(out))
     return out[:written]
+
+
+def frame_voxels(kernel: ctypes.CDLL, voxels: np.ndarray, width: int) -> np.ndarray:
+    """Sorted unique voxel indices of the pixels with depth (``voxels`` [H * W], -1: none)."""
+    voxels = np.ascontiguousarray(voxels, dtype=np.int64)
+    out = np.empty(len(voxels), np.int64)
+    return out[:kernel.omnimap_frame_voxels(len(voxels), width, _address(voxels), _address(out))]
 
 
 def observe(kernel: ctypes.CDLL, rows: np.ndarray, ids: np.ndarray, slot_ids: np.ndarray, slot_counts: np.ndarray,

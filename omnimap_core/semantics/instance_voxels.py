@@ -157,6 +157,11 @@ class InstanceVoxelMap:
         ids = torch.where(confidence > 0, ids, torch.full_like(ids, -1))
         return self.table.keys, ids, confidence
 
+    def row_labels(self, rows: torch.Tensor) -> np.ndarray:
+        """argmax_γ θ^j of table rows [N] (-1 where a voxel has no count), as :meth:`labels`."""
+        rows = rows.numpy()
+        return _argmax(self.ids.numpy()[rows], self.counts.numpy()[rows])
+
     def voxels_per_instance(self, num_instances: int) -> torch.Tensor:
         """|{j : argmax θ^j = γ}| for γ = 0..G (index 0 unused), int64 [G + 1]."""
         sizes = torch.zeros(num_instances + 1, dtype=torch.long)
