@@ -181,7 +181,11 @@ def test_compiled_loops_equal_their_numpy_reference(registry):
     plane.depth[:, 70:] = 0.0
     blocks = [np.zeros((60, 80), bool) for _ in range(4)]
     blocks[0][:30, :40] = blocks[1][20:, :] = blocks[2][:, 65:] = blocks[3][0, :] = True
-    cases = [noisy_frame_and_masks(seed) for seed in range(4)] + [(plane, blocks)]
+    # the kernel marks the voxels of a box up to 16x the image in a byte map (the whole plane in
+    # view: a thin box) and sorts those of larger boxes (the others, whose pixels without depth
+    # sit at the camera centre)
+    cases = [noisy_frame_and_masks(seed) for seed in range(4)] + [(plane, blocks), (plane_frame(), blocks)]
+    byte_map = []
     for frame, masks in cases:
         instance_masks = [InstanceMask(m, "x", embedding=unit([1, 0, 0])) for m in masks]
         compiled, reference = (InstanceFusion(FusionConfig(compiled=c), embedding_dim=3).mask_regions(frame, instance_masks, volume)
@@ -189,8 +193,10 @@ def test_compiled_loops_equal_their_numpy_reference(registry):
         assert all(np.array_equal(a, b) for a, b in zip(compiled, reference))
         compiled, reference = (InstanceFusion(FusionConfig(compiled=c), embedding_dim=3).frame_voxels(frame, volume).voxels
                                for c in (True, False))
-        linear = InstanceFusion(FusionConfig(), embedding_dim=3).pixel_voxels(frame, volume)[0]
+        linear, _, extent = InstanceFusion(FusionConfig(), embedding_dim=3).pixel_voxels(frame, volume)
+        byte_map.append(bool(np.prod(extent) <= 16 * linear.size))
         assert np.array_equal(compiled, reference) and np.array_equal(reference, np.unique(linear[linear >= 0]))
+    assert byte_map == [False] * 5 + [True]
     for compiled in (True, False):
         codes, owner = InstanceFusion(FusionConfig(compiled=compiled), embedding_dim=3).mask_regions(plane, [], volume)
         assert len(codes) == len(owner) == 0
@@ -209,6 +215,10 @@ def test_compiled_loops_equal_their_numpy_reference(registry):
         assert torch.equal(a.ids, b.ids) and torch.equal(a.counts, b.counts) and torch.equal(a.overflow, b.overflow)
         assert torch.equal(a.voxels_per_instance(6), b.voxels_per_instance(6))
         assert int(a.overflow.sum()) > 0  # the overflow branches ran
+        some_rows = torch.tensor([-1, 0, 3, 3, 29, -1, 7])
+        _, labels, _ = b.labels()
+        by_hand = np.bincount(labels[some_rows[some_rows >= 0]].numpy(), minlength=7)
+        assert a.label_counts(some_rows, 6).tolist() == b.label_counts(some_rows, 6).tolist() == by_hand.tolist()
 
 
 def test_without_a_compiler_the_fusion_runs_its_numpy_reference(monkeypatch, registry, caplog):

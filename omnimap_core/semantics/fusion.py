@@ -101,8 +101,9 @@ class HardLabelVoxelMap:
     def labels(self):
         return self.table.keys, self.ids, (self.ids >= 0).double()
 
-    def row_labels(self, rows: torch.Tensor) -> np.ndarray:
-        return self.ids[rows].numpy()
+    def label_counts(self, rows: torch.Tensor, num_instances: int) -> np.ndarray:
+        ids = self.ids[rows[rows >= 0]].numpy()
+        return np.bincount(ids[ids >= 0], minlength=num_instances + 1)
 
     def voxels_per_instance(self, num_instances: int) -> torch.Tensor:
         return torch.bincount(self.ids[self.ids >= 0], minlength=num_instances + 1)[: num_instances + 1]
@@ -182,13 +183,14 @@ class InstanceFusion:
     def frame_voxels(self, frame: Frame, volume: VolumetricBackend, pixel_keys: np.ndarray | None = None) -> FrameVoxels:
         """The voxels the frame's depth lands in, from its :meth:`pixel_voxels`."""
         linear, low, extent = self.pixel_voxels(frame, volume, pixel_keys)
+        box_size = int(np.prod(extent))
         if self.kernel is not None:
-            voxels = fusion_kernel.frame_voxels(self.kernel, linear, frame.width)
+            voxels = fusion_kernel.frame_voxels(self.kernel, linear, frame.width, box_size)
         else:
             hit = linear[linear >= 0]
             voxels = np.unique(hit[np.r_[True, hit[1:] != hit[:-1]]] if len(hit) else hit)  # neighbours in a row mostly share a voxel
         keys = np.stack(np.unravel_index(voxels, tuple(extent)), axis=1) + low
-        return FrameVoxels(linear, int(np.prod(extent)), voxels, pack_keys(torch.from_numpy(keys)))
+        return FrameVoxels(linear, box_size, voxels, pack_keys(torch.from_numpy(keys)))
 
     def mask_regions(self, frame: Frame, masks: list[InstanceMask], volume: VolumetricBackend,
                      pixel_keys: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -224,8 +226,7 @@ class InstanceFusion:
         if n_instances == 0:
             return np.zeros(0, np.int64)
         rows = self.voxels.table.find_codes(voxels.codes) if rows is None else rows
-        ids = self.voxels.row_labels(rows[rows >= 0])
-        in_view = np.bincount(ids[ids >= 0], minlength=n_instances + 1)[: n_instances + 1]
+        in_view = self.voxels.label_counts(rows, n_instances)
         sizes = self.voxels.voxels_per_instance(n_instances).numpy()
         needed = np.maximum(self.config.min_region_voxels, self.config.view_fraction * sizes)
         return np.flatnonzero((sizes > 0) & (in_view >= needed))

@@ -79,11 +79,20 @@ int64_t omnimap_mask_regions(int64_t n_masks, const uint8_t* masks, int64_t pixe
   return written;
 }
 
-// The sorted unique voxel indices of every pixel with depth (``voxels`` [pixels], -1: none) of an
-// image ``width`` wide: the voxels the frame's depth lands in. Writes at most ``pixels``; returns
-// how many.
-int64_t omnimap_frame_voxels(int64_t pixels, int64_t width, const int64_t* voxels, int64_t* out) {
+// The sorted unique voxel indices of every pixel with depth (``voxels`` [pixels], -1: none; each
+// < box_size) of an image ``width`` wide: the voxels the frame's depth lands in. A box at most a
+// few times the image is marked in a byte map and read in order, a larger one sorted. Writes at
+// most ``pixels``; returns how many.
+int64_t omnimap_frame_voxels(int64_t pixels, int64_t width, const int64_t* voxels, int64_t box_size, int64_t* out) {
   int64_t written = 0;
+  if (box_size <= 16 * pixels) {
+    std::vector<uint8_t> hit(box_size, 0);
+    for (int64_t p = 0; p < pixels; ++p)
+      if (voxels[p] >= 0) hit[voxels[p]] = 1;
+    for (int64_t v = 0; v < box_size; ++v)
+      if (hit[v]) out[written++] = v;
+    return written;
+  }
   for (int64_t p = 0; p < pixels; ++p) {
     const int64_t voxel = voxels[p];
     if (voxel < 0) continue;
@@ -94,6 +103,17 @@ int64_t omnimap_frame_voxels(int64_t pixels, int64_t width, const int64_t* voxel
   }
   std::sort(out, out + written);
   return std::unique(out, out + written) - out;
+}
+
+// hits[γ] += 1 for each of ``n`` table rows (-1: skipped) whose argmax id (first maximum slot
+// count) is γ; ``hits`` is long enough for every id.
+void omnimap_count_labels(int64_t n, const int64_t* rows, int slots, const int64_t* slot_ids, const int64_t* slot_counts,
+                          int64_t* hits) {
+  for (int64_t i = 0; i < n; ++i) {
+    if (rows[i] < 0) continue;
+    const int64_t id = slot_argmax(slot_ids + rows[i] * slots, slot_counts + rows[i] * slots, slots);
+    if (id >= 0) hits[id] += 1;
+  }
 }
 
 // One observation per (row, id) pair, in order (Eq. count with the slot policy of

@@ -18,7 +18,8 @@ from ..native import DOUBLE, INT, INT64, POINTER, cached_loader
 SOURCE = Path(__file__).with_name("fusion_kernel.cpp")
 SIGNATURES = {
     "omnimap_mask_regions": (INT64, [INT64, POINTER, INT64, INT64, POINTER, POINTER, INT64, DOUBLE, DOUBLE, POINTER]),
-    "omnimap_frame_voxels": (INT64, [INT64, INT64, POINTER, POINTER]),
+    "omnimap_frame_voxels": (INT64, [INT64, INT64, POINTER, INT64, POINTER]),
+    "omnimap_count_labels": (None, [INT64, POINTER, INT, POINTER, POINTER, POINTER]),
     "omnimap_observe": (None, [INT64, POINTER, POINTER, INT, POINTER, POINTER, POINTER, POINTER]),
 }
 
@@ -46,11 +47,19 @@ def mask_regions(kernel: ctypes.CDLL, masks: list[np.ndarray], depth: np.ndarray
     return out[:written]
 
 
-def frame_voxels(kernel: ctypes.CDLL, voxels: np.ndarray, width: int) -> np.ndarray:
-    """Sorted unique voxel indices of the pixels with depth (``voxels`` [H * W], -1: none)."""
+def frame_voxels(kernel: ctypes.CDLL, voxels: np.ndarray, width: int, box_size: int) -> np.ndarray:
+    """Sorted unique voxel indices (< ``box_size``) of the pixels with depth (``voxels`` [H * W], -1: none)."""
     voxels = np.ascontiguousarray(voxels, dtype=np.int64)
     out = np.empty(len(voxels), np.int64)
-    return out[:kernel.omnimap_frame_voxels(len(voxels), width, _address(voxels), _address(out))]
+    return out[:kernel.omnimap_frame_voxels(len(voxels), width, _address(voxels), box_size, _address(out))]
+
+
+def count_labels(kernel: ctypes.CDLL, rows: np.ndarray, slot_ids: np.ndarray, slot_counts: np.ndarray, num_ids: int) -> np.ndarray:
+    """int64 [num_ids]: how many of the table ``rows`` (-1: skipped) have each argmax id (InstanceVoxelMap.row_labels)."""
+    rows = np.ascontiguousarray(rows, dtype=np.int64)
+    hits = np.zeros(num_ids, np.int64)
+    kernel.omnimap_count_labels(len(rows), _address(rows), slot_ids.shape[1], _address(slot_ids), _address(slot_counts), _address(hits))
+    return hits
 
 
 def observe(kernel: ctypes.CDLL, rows: np.ndarray, ids: np.ndarray, slot_ids: np.ndarray, slot_counts: np.ndarray,

@@ -157,10 +157,14 @@ class InstanceVoxelMap:
         ids = torch.where(confidence > 0, ids, torch.full_like(ids, -1))
         return self.table.keys, ids, confidence
 
-    def row_labels(self, rows: torch.Tensor) -> np.ndarray:
-        """argmax_γ θ^j of table rows [N] (-1 where a voxel has no count), as :meth:`labels`."""
+    def label_counts(self, rows: torch.Tensor, num_instances: int) -> np.ndarray:
+        """How many of the table rows [N] (-1: not in the map) have argmax_γ θ^j = γ, for γ = 0..G, int64 [G + 1]."""
         rows = rows.numpy()
-        return _argmax(self.ids.numpy()[rows], self.counts.numpy()[rows])
+        if self.kernel is not None:
+            return fusion_kernel.count_labels(self.kernel, rows, self.ids.numpy(), self.counts.numpy(), num_instances + 1)
+        rows = rows[rows >= 0]
+        labels = _argmax(self.ids.numpy()[rows], self.counts.numpy()[rows])
+        return np.bincount(labels[labels >= 0], minlength=num_instances + 1)
 
     def voxels_per_instance(self, num_instances: int) -> torch.Tensor:
         """|{j : argmax θ^j = γ}| for γ = 0..G (index 0 unused), int64 [G + 1]."""
