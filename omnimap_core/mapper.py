@@ -121,10 +121,12 @@ def _saved_config(state_dir: Path) -> DictConfig:
                          "or map it anew")
     fusion = cfg.get("fusion")
     if isinstance(fusion, DictConfig) and "min_observed_share" not in fusion:
-        # saved before the visibility-normalised export: it exported by the fixed count, and its
-        # instances' views restore as their observed frames (Codebook.load_state_dict)
-        fusion.min_observed_share = None
-        fusion.min_observations_floor = FusionSettings.min_observations_floor
+        # saved before the visibility-normalised export. A map with instances exported them by
+        # the fixed count (its views restore as their observed frames: Codebook.load_state_dict);
+        # one without has no use for the keys
+        with_instances = OmegaConf.select(cfg, "segmenter.name") not in (None, "none")
+        fusion.min_observed_share = None if with_instances else FusionSettings.min_observed_share
+        fusion.min_observations_floor = min(FusionSettings.min_observations_floor, fusion.get("min_observations", 3))
         fusion.view_fraction = FusionSettings.view_fraction
     return cfg
 

@@ -23,6 +23,7 @@ import trimesh
 from omegaconf import OmegaConf
 
 from omnimap_core.mapper import Mapper
+from omnimap_core.semantics.export import exported_instances
 from omnimap_apps.run import MappingPipeline
 from omnimap_core.state import PREVIOUS_DIR, STATE_DIR, StateError, find_state
 from omnimap_core.trajectory import LEGACY_TRAJECTORY_FILE, TRAJECTORY_FILE, read_trajectory
@@ -293,8 +294,26 @@ def test_a_map_saved_before_views_were_counted_resumes_with_the_fixed_export_rul
     fixed = OmegaConf.merge(cfg, {"fusion": {"min_observed_share": None}})
     resumed = Mapper(fixed, registry, class_names)
     resumed.restore(copy)
-    assert resumed.fusion.codebook.views == resumed.fusion.codebook.observations
-    assert len(resumed.fusion.codebook) > 0
+    book = resumed.fusion.codebook
+    assert book.views == book.observations and len(book) > 0
+    sizes = resumed.fusion.voxels.voxels_per_instance(len(book)).numpy()[1:]
+    fixed_three = [i + 1 for i in range(len(book)) if book.observations[i] >= 3 and sizes[i] >= 15]
+    assert exported_instances(resumed.fusion, resumed.cfg.fusion).tolist() == fixed_three
+    assert any(o == 2 for o in book.observations)  # instances the share rule would have kept
+
+
+@pytest.mark.parametrize("segmenter, min_observations, share, floor", [("dataset_masks", 3, None, 2), ("dataset_masks", 1, None, 1),
+                                                                       ("none", 3, 0.34, 2)])
+def test_an_old_saved_config_gets_the_export_keys_its_map_was_built_with(tmp_path, segmenter, min_observations, share, floor):
+    """Bugs caught: an old map with instances given the share rule; one with min_observations=1
+    given a floor above it (refused whatever is set); one without instances refused for keys it
+    has no use for."""
+    from omnimap_core.mapper import _saved_config
+
+    (tmp_path / "config.yaml").write_text(OmegaConf.to_yaml({"segmenter": {"name": segmenter},
+                                                             "fusion": {"min_observations": min_observations, "min_voxels": 15}}))
+    fusion = _saved_config(tmp_path).fusion
+    assert (fusion.min_observed_share, fusion.min_observations_floor, fusion.view_fraction) == (share, floor, 0.25)
 
 
 BLOCK_OPEN3D = """

@@ -22,7 +22,7 @@ from omnimap_core.semantics.equations import (
 )
 from omnimap_core.interfaces.errors import ConfigError
 from omnimap_core.semantics.export import check_export_settings, exported_instances, required_observations
-from omnimap_core.semantics.fusion import FusionConfig, InstanceFusion
+from omnimap_core.semantics.fusion import FusionConfig, FrameVoxels, InstanceFusion
 from omnimap_core.semantics.instance_voxels import InstanceVoxelMap
 
 from .test_volumetric_backends import plane_frame
@@ -197,6 +197,11 @@ def test_compiled_loops_equal_their_numpy_reference(registry):
         byte_map.append(bool(np.prod(extent) <= 16 * linear.size))
         assert np.array_equal(compiled, reference) and np.array_equal(reference, np.unique(linear[linear >= 0]))
     assert byte_map == [False] * 5 + [True]
+    # either side of the kernel's byte-map bound, with repeats far apart in raster order
+    kernel = fusion_kernel.library()[0]
+    pixels = np.array([7, -1, 3, 7, 0, 3, 11, -1, 7, 0, 11, 5], np.int64)
+    for box_size in (16 * len(pixels), 16 * len(pixels) + 1):
+        assert fusion_kernel.frame_voxels(kernel, pixels, 4, box_size).tolist() == [0, 3, 5, 7, 11]
     for compiled in (True, False):
         codes, owner = InstanceFusion(FusionConfig(compiled=compiled), embedding_dim=3).mask_regions(plane, [], volume)
         assert len(codes) == len(owner) == 0
@@ -215,10 +220,10 @@ def test_compiled_loops_equal_their_numpy_reference(registry):
         assert torch.equal(a.ids, b.ids) and torch.equal(a.counts, b.counts) and torch.equal(a.overflow, b.overflow)
         assert torch.equal(a.voxels_per_instance(6), b.voxels_per_instance(6))
         assert int(a.overflow.sum()) > 0  # the overflow branches ran
-        some_rows = torch.tensor([-1, 0, 3, 3, 29, -1, 7])
+        rows_and_absent = torch.cat([torch.arange(30), torch.tensor([-1, 3, -1])])
         _, labels, _ = b.labels()
-        by_hand = np.bincount(labels[some_rows[some_rows >= 0]].numpy(), minlength=7)
-        assert a.label_counts(some_rows, 6).tolist() == b.label_counts(some_rows, 6).tolist() == by_hand.tolist()
+        by_hand = np.bincount(labels[rows_and_absent[rows_and_absent >= 0]].numpy(), minlength=7)
+        assert a.label_counts(rows_and_absent, 6).tolist() == b.label_counts(rows_and_absent, 6).tolist() == by_hand.tolist()
 
 
 def test_without_a_compiler_the_fusion_runs_its_numpy_reference(monkeypatch, registry, caplog):
@@ -507,7 +512,8 @@ def half(side: str) -> np.ndarray:
     return mask if side == "left" else ~mask
 
 
-def test_views_count_the_semantic_frames_that_could_see_an_instance_and_decide_its_export(registry):
+@pytest.mark.parametrize("strategy, compiled", [("probabilistic", True), ("probabilistic", False), ("iou", True)])
+def test_views_count_the_semantic_frames_that_could_see_an_instance_and_decide_its_export(registry, strategy, compiled):
     """A plane seen by a camera that pans away (plane_frame: 2.67 m of the plane in view).
     Frames 0-1 at x = 0: A (left half) masked in both, B (right half) in frame 0 only. Frames
     2-7 at x = 2.7, which sees neither: C (left half there) masked in frames 2-3 but visible in
@@ -517,9 +523,10 @@ def test_views_count_the_semantic_frames_that_could_see_an_instance_and_decide_i
 
     Bugs caught: views not counted on a frame without masks, or without a mask that associates
     (C's views), a view counted for every instance of the map (A's), the rule's cap or floor
-    dropped, the share ignored (A not exported)."""
+    dropped, the share ignored (A not exported); the same for the numpy loops and the IoU
+    baseline's hard labels."""
     volume = registry.build("volumetric", {"name": "open3d_tsdf"})
-    fusion = InstanceFusion(FusionConfig(), embedding_dim=3)
+    fusion = InstanceFusion(FusionConfig(strategy=strategy, compiled=compiled), embedding_dim=3)
     a, b, c, e = unit([1, 0, 0]), unit([0, 1, 0]), unit([0, 0, 1]), unit([1, 1, 0])
     schedule = [(0.0, [("left", a), ("right", b)]), (0.0, [("left", a)]),
                 (2.7, [("left", c)]), (2.7, [("left", c)]), (2.7, []), (2.7, [("right", e)]), (2.7, [("right", e)]), (2.7, [("right", e)])]
@@ -547,7 +554,10 @@ def test_views_count_the_semantic_frames_that_could_see_an_instance_and_decide_i
 def test_a_frame_views_an_instance_when_its_depth_lands_in_enough_of_its_voxels(registry, fraction, viewed):
     """Instance 1 is the left half of the plane seen from x = 0 (x in [-1.33, 0]); the camera at
     x = 1.1 sees x in [-0.23, 2.43]: about 17 % of it. Bugs caught: the fraction's comparison
-    turned round, the frame's voxels counted whatever their instance."""
+    turned round, the frame's voxels counted whatever their instance. Then a mask of the
+    image's first six columns (x < 0 there: instance 1's part in view) is associated with it:
+    that frame is a view whatever the fraction, and only one (a view not counted for an
+    associated instance the depth covers too little of, or counted twice where it does)."""
     volume = registry.build("volumetric", {"name": "open3d_tsdf"})
     fusion = InstanceFusion(FusionConfig(view_fraction=fraction), embedding_dim=3)
     first = plane_frame(0.0, 0)
@@ -557,3 +567,26 @@ def test_a_frame_views_an_instance_when_its_depth_lands_in_enough_of_its_voxels(
     volume.integrate(moved)
     assert fusion.instances_in_view(fusion.frame_voxels(moved, volume)).tolist() == viewed
     assert fusion.instances_in_view(fusion.frame_voxels(first, volume)).tolist() == [1]
+    edge = np.zeros((60, 80), bool)
+    edge[:, :6] = True
+    (association,) = fusion.integrate(moved, [InstanceMask(edge, "x", embedding=unit([1, 0, 0]))], volume)
+    assert association.instance_id == 1 and not association.is_new
+    assert fusion.codebook.observations == [2] and fusion.codebook.views == [2]
+
+
+@pytest.mark.parametrize("strategy, compiled", [("probabilistic", True), ("probabilistic", False), ("iou", True)])
+def test_a_view_needs_the_fraction_of_an_instance_and_min_region_voxels(strategy, compiled):
+    """Hand-labelled voxels: instance 1 has 20, 2 has 8, 3 has 40; the frame's voxels are 5 of
+    1's (exactly a quarter: a view), 4 of 2's (half of it, but below min_region_voxels = 5),
+    9 of 3's (0.225) and 6 the map does not have. Bugs caught: > for >=, min_region_voxels
+    left out, unknown voxels counted, labels of the IoU baseline's map misread."""
+    fusion = InstanceFusion(FusionConfig(strategy=strategy, compiled=compiled, view_fraction=0.25, min_region_voxels=5),
+                            embedding_dim=3)
+    codes = pack_keys(torch.stack([torch.arange(80), torch.zeros(80, dtype=torch.long), torch.zeros(80, dtype=torch.long)], 1))
+    owners = torch.tensor([1] * 20 + [2] * 8 + [3] * 40)
+    for _ in range(3):
+        fusion.codebook.add(torch.zeros(3), "x")
+    fusion.voxels.observe_rows(fusion.voxels.append(codes[:68]), owners)
+    seen = torch.cat([codes[:5], codes[20:24], codes[28:37], codes[70:76]])
+    frame = FrameVoxels(np.zeros(0, np.int64), 0, np.zeros(0, np.int64), seen)
+    assert fusion.instances_in_view(frame).tolist() == [1]

@@ -2,8 +2,8 @@
 
 ``frames`` is the official implementation's: every ``instance_skip``-th frame. Its share of views
 depends on the trajectory and the frame rate: a sparser sequence of the same room gets fewer looks
-at each object, and objects seen in fewer than ``min_observations`` semantic frames are never
-exported. ``motion`` takes a frame whenever the camera has moved ``semantic_translation_m`` or
+at each object, and objects seen in few semantic frames are not exported (fusion.min_observations,
+and its visibility-normalised relaxation, semantics/export.py). ``motion`` takes a frame whenever the camera has moved ``semantic_translation_m`` or
 turned ``semantic_rotation_deg`` since the last semantic frame, so that the views fused depend on
 what the camera did, not on how often it was sampled.
 """

@@ -23,7 +23,7 @@ class Codebook:
         self.weights: list[float] = []
         self.captions: list[Counter] = []
         self.observations: list[int] = []
-        #: semantic frames that viewed each instance (InstanceFusion.instances_in_view), its first included
+        #: semantic frames that viewed each instance (InstanceFusion.instances_in_view) or observed it, its first included
         self.views: list[int] = []
 
     def __len__(self) -> int:

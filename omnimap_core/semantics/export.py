@@ -37,7 +37,7 @@ def check_export_settings(min_observations: int, min_observed_share: float | Non
         raise ConfigError(f"fusion.min_observations: must be >= 1, got {min_observations}")
     if min_observed_share is not None and not 0 < min_observed_share <= 1:
         raise ConfigError(f"fusion.min_observed_share: must be in (0, 1] or null, got {min_observed_share}")
-    if not 1 <= floor <= min_observations:
+    if min_observed_share is not None and not 1 <= floor <= min_observations:
         raise ConfigError(f"fusion.min_observations_floor: must be in [1, fusion.min_observations={min_observations}], got {floor}")
 
 

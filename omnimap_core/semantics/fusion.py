@@ -48,10 +48,12 @@ class FusionConfig:
     #: masks whose region has fewer voxels are ignored
     min_region_voxels: int = 5
     #: a semantic frame is a view of an instance (``Codebook.views``, for the visibility-normalised
-    #: export) when the frame's depth lands in at least this share of the instance's voxels (and in
-    #: min_region_voxels of them): about what one side of an object is of its surface
+    #: export) when a mask is associated with it or the frame's depth lands in at least this share
+    #: of the instance's voxels (and in min_region_voxels of them): about what one side of an object
+    #: is of its surface (project choice). An instance larger than any one view (a floor, a long
+    #: counter) is then viewed only where it is observed
     view_fraction: float = 0.25
-    #: run the per-frame loops (mask regions, counting update) compiled when a C++ compiler is
+    #: run the per-frame loops (the frame's voxels, mask regions, label counts, counting update) compiled when a C++ compiler is
     #: there (fusion_kernel.py); false, or no compiler: their numpy reference, same results
     compiled: bool = True
 
@@ -103,7 +105,7 @@ class HardLabelVoxelMap:
 
     def label_counts(self, rows: torch.Tensor, num_instances: int) -> np.ndarray:
         ids = self.ids[rows[rows >= 0]].numpy()
-        return np.bincount(ids[ids >= 0], minlength=num_instances + 1)
+        return np.bincount(ids[ids >= 0], minlength=num_instances + 1)[: num_instances + 1]
 
     def voxels_per_instance(self, num_instances: int) -> torch.Tensor:
         return torch.bincount(self.ids[self.ids >= 0], minlength=num_instances + 1)[: num_instances + 1]

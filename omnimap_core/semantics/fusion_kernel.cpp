@@ -106,13 +106,13 @@ int64_t omnimap_frame_voxels(int64_t pixels, int64_t width, const int64_t* voxel
 }
 
 // hits[γ] += 1 for each of ``n`` table rows (-1: skipped) whose argmax id (first maximum slot
-// count) is γ; ``hits`` is long enough for every id.
+// count) is γ < num_ids.
 void omnimap_count_labels(int64_t n, const int64_t* rows, int slots, const int64_t* slot_ids, const int64_t* slot_counts,
-                          int64_t* hits) {
+                          int64_t num_ids, int64_t* hits) {
   for (int64_t i = 0; i < n; ++i) {
     if (rows[i] < 0) continue;
     const int64_t id = slot_argmax(slot_ids + rows[i] * slots, slot_counts + rows[i] * slots, slots);
-    if (id >= 0) hits[id] += 1;
+    if (id >= 0 && id < num_ids) hits[id] += 1;
   }
 }
 

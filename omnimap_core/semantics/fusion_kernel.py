@@ -19,7 +19,7 @@ SOURCE = Path(__file__).with_name("fusion_kernel.cpp")
 SIGNATURES = {
     "omnimap_mask_regions": (INT64, [INT64, POINTER, INT64, INT64, POINTER, POINTER, INT64, DOUBLE, DOUBLE, POINTER]),
     "omnimap_frame_voxels": (INT64, [INT64, INT64, POINTER, INT64, POINTER]),
-    "omnimap_count_labels": (None, [INT64, POINTER, INT, POINTER, POINTER, POINTER]),
+    "omnimap_count_labels": (None, [INT64, POINTER, INT, POINTER, POINTER, INT64, POINTER]),
     "omnimap_observe": (None, [INT64, POINTER, POINTER, INT, POINTER, POINTER, POINTER, POINTER]),
 }
 
@@ -55,10 +55,12 @@ def frame_voxels(kernel: ctypes.CDLL, voxels: np.ndarray, width: int, box_size: 
 
 
 def count_labels(kernel: ctypes.CDLL, rows: np.ndarray, slot_ids: np.ndarray, slot_counts: np.ndarray, num_ids: int) -> np.ndarray:
-    """int64 [num_ids]: how many of the table ``rows`` (-1: skipped) have each argmax id (InstanceVoxelMap.row_labels)."""
+    """int64 [num_ids]: how many of the table ``rows`` (-1: skipped) have each argmax id below
+    ``num_ids`` (InstanceVoxelMap.label_counts)."""
     rows = np.ascontiguousarray(rows, dtype=np.int64)
     hits = np.zeros(num_ids, np.int64)
-    kernel.omnimap_count_labels(len(rows), _address(rows), slot_ids.shape[1], _address(slot_ids), _address(slot_counts), _address(hits))
+    kernel.omnimap_count_labels(len(rows), _address(rows), slot_ids.shape[1], _address(slot_ids), _address(slot_counts),
+                                num_ids, _address(hits))
     return hits
 
 

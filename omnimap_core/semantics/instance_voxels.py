@@ -164,7 +164,7 @@ class InstanceVoxelMap:
             return fusion_kernel.count_labels(self.kernel, rows, self.ids.numpy(), self.counts.numpy(), num_instances + 1)
         rows = rows[rows >= 0]
         labels = _argmax(self.ids.numpy()[rows], self.counts.numpy()[rows])
-        return np.bincount(labels[labels >= 0], minlength=num_instances + 1)
+        return np.bincount(labels[labels >= 0], minlength=num_instances + 1)[: num_instances + 1]
 
     def voxels_per_instance(self, num_instances: int) -> torch.Tensor:
         """|{j : argmax θ^j = γ}| for γ = 0..G (index 0 unused), int64 [G + 1]."""
