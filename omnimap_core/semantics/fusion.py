@@ -53,8 +53,9 @@ class FusionConfig:
     #: is of its surface (project choice). An instance larger than any one view (a floor, a long
     #: counter) is then viewed only where it is observed
     view_fraction: float = 0.25
-    #: run the per-frame loops (the frame's voxels, mask regions, label counts, counting update) compiled when a C++ compiler is
-    #: there (fusion_kernel.py); false, or no compiler: their numpy reference, same results
+    #: run the per-frame loops (the frame's voxels, mask regions, label counts, counting update)
+    #: compiled when a C++ compiler is there (fusion_kernel.py); false, or no compiler: their numpy
+    #: reference, same results
     compiled: bool = True
 
 
@@ -266,10 +267,10 @@ class InstanceFusion:
 
     def _integrate(self, frame: Frame, masks: list[InstanceMask], volume: VolumetricBackend,
                    pixel_keys: np.ndarray | None) -> list[Association]:
-        voxels = self.frame_voxels(frame, volume, pixel_keys)
-        frame_rows = self.voxels.table.find_codes(voxels.codes)  # rows in M_{t-1}; -1 = voxel not yet in the map
-        in_view = self.instances_in_view(voxels, frame_rows)  # of M_{t-1}, as the association
-        position, owner = self._mask_regions(masks, frame.depth, voxels)
+        depth_voxels = self.frame_voxels(frame, volume, pixel_keys)
+        frame_rows = self.voxels.table.find_codes(depth_voxels.codes)  # rows in M_{t-1}; -1 = voxel not yet in the map
+        in_view = self.instances_in_view(depth_voxels, frame_rows)  # of M_{t-1}, as the association
+        position, owner = self._mask_regions(masks, frame.depth, depth_voxels)
         region_voxels = np.bincount(owner, minlength=len(masks))
         large = region_voxels >= self.config.min_region_voxels
         used = np.flatnonzero(large)
@@ -279,7 +280,7 @@ class InstanceFusion:
         keep = large[owner]
         used_row = np.cumsum(large) - 1  # mask index -> row among the used
         position, owner = torch.from_numpy(position[keep]), torch.from_numpy(used_row[owner[keep]])
-        codes, rows = voxels.codes[position], frame_rows[position]
+        codes, rows = depth_voxels.codes[position], frame_rows[position]
         n_instances = len(self.codebook)
         sizes = self.voxels.voxels_per_instance(n_instances)  # of M_{t-1}, for R and IoU
         s_geo = self.voxels.region_scores(rows, owner, len(used), n_instances, sizes)
