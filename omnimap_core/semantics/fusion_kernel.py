@@ -2,8 +2,8 @@
 
 Optional: :func:`library` says why it is unavailable (no compiler, build error), and the fusion
 then runs its numpy reference of the same computations (``fusion.compiled=false`` forces that).
-Measured here with 14 masks a 320x240 frame: ~12 ms a frame in numpy, mostly the per-mask
-median / MAD / unique and the counting update (benchmarks/RESULTS.md).
+In numpy the per-mask median / MAD / unique and the counting update are most of the fusion's
+time (benchmarks/RESULTS.md "Zero-shot segmentation and fusion cost" times both).
 """
 
 from __future__ import annotations
