@@ -124,9 +124,14 @@ def _saved_config(state_dir: Path) -> DictConfig:
         # saved before the visibility-normalised export. A map with instances exported them by
         # the fixed count (its views restore as their observed frames: Codebook.load_state_dict);
         # one without has no use for the keys
-        with_instances = OmegaConf.select(cfg, "segmenter.name") not in (None, "none")
+        try:
+            with_instances = OmegaConf.select(cfg, "segmenter.name") not in (None, "none")
+            observations = fusion.get("min_observations")
+        except Exception as exc:  # OmegaConf's interpolation errors
+            raise StateError(f"{state_dir / 'config.yaml'}: not a readable run config ({type(exc).__name__}: {exc})") from None
         fusion.min_observed_share = None if with_instances else FusionSettings.min_observed_share
-        fusion.min_observations_floor = min(FusionSettings.min_observations_floor, fusion.get("min_observations", 3))
+        floor = FusionSettings.min_observations_floor
+        fusion.min_observations_floor = min(floor, observations) if isinstance(observations, int) else floor
         fusion.view_fraction = FusionSettings.view_fraction
     return cfg
 
