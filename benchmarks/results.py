@@ -18,11 +18,26 @@ def machine() -> str:
     return f"{cpu}, {torch.get_num_threads()} torch threads, Python {platform.python_version()}, torch {torch.__version__}"
 
 
-def commit() -> str:
+def _git(*args: str) -> str:
+    return subprocess.run(["git", *args], cwd=HERE, capture_output=True, text=True).stdout.strip()
+
+
+def _commit_at_start() -> str:
     try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=HERE, capture_output=True, text=True).stdout.strip()
+        head = _git("rev-parse", "--short", "HEAD")
+        return f"{head} + uncommitted changes" if _git("status", "--porcelain", "--untracked-files=no") else head
     except OSError:
         return "unknown"
+
+
+#: read when a benchmark starts: the code it runs is the checkout's then, whatever is committed
+#: while it runs
+COMMIT_AT_START = _commit_at_start()
+
+
+def commit() -> str:
+    """The commit whose code the benchmark runs (HEAD when it started; tracked files changed since are said)."""
+    return COMMIT_AT_START
 
 
 def run_pipeline(registry, overrides: list[str], out=None):
