@@ -92,9 +92,7 @@ def load_instance_map(directory: str | Path) -> InstanceMap:
     except Exception as exc:  # YAML and OmegaConf errors
         raise OmniMapError(f"{config_path}: not a readable run config ({type(exc).__name__}: {exc})") from None
     _check(isinstance(encoder_config, dict), config_path, "has no 'encoder' section")
-    best = np.argmax(slot_counts, axis=1)
-    voxel_ids = np.take_along_axis(slot_ids, best[:, None], axis=1)[:, 0]
-    voxel_ids = np.where(np.take_along_axis(slot_counts, best[:, None], axis=1)[:, 0] > 0, voxel_ids, -1)
+    voxel_ids = voxel_instances(slot_ids, slot_counts)
     return InstanceMap(
         centers=centers.astype(np.float64),
         voxel_ids=np.where(np.isin(voxel_ids, exported), voxel_ids, -1),
@@ -104,6 +102,12 @@ def load_instance_map(directory: str | Path) -> InstanceMap:
         encoder_config=encoder_config,
         credibility=book["weights"][rows].astype(np.float64) if "weights" in book else None,
     )
+
+
+def voxel_instances(slot_ids: np.ndarray, slot_counts: np.ndarray) -> np.ndarray:
+    """int64 [M]: the argmax instance of each voxel of ``instances.npz``'s slots [M, S] (-1: no count)."""
+    best = np.argmax(slot_counts, axis=1)[:, None]
+    return np.where(np.take_along_axis(slot_counts, best, axis=1)[:, 0] > 0, np.take_along_axis(slot_ids, best, axis=1)[:, 0], -1)
 
 
 def cosine_similarity(a: np.ndarray, b: np.ndarray) -> np.ndarray:

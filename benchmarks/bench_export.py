@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 from omegaconf import OmegaConf
 
-from omnimap_apps.query import build_encoder, load_instance_map
-from omnimap_core.config import register_configs
+from omnimap_apps.query import build_encoder, load_instance_map, voxel_instances
+from omnimap_core.config import FusionSettings, register_configs
 from omnimap_core.registry import PluginRegistry
 from omnimap_core.semantics.evaluation import semantic_metrics
 from omnimap_core.semantics.export import required_observations
@@ -32,13 +32,14 @@ from results import commit, machine, run_pipeline, write_section
 
 SEQUENCES = {"50 frames": ["dataset.num_frames=50"], "100 frames": [], "300 frames": ["dataset.num_frames=300"],
              "every 3rd of 100": ["dataset.stride=3"]}
+DEFAULT = FusionSettings()
 #: (label, min_observations, min_observed_share, min_observations_floor)
 RULES = [("fixed 3 (official)", 3, None, 3),
-         ("share 0.34, floor 2, at most 3 (default)", 3, 0.34, 2),
+         (f"share {DEFAULT.min_observed_share}, floor {DEFAULT.min_observations_floor}, at most {DEFAULT.min_observations} (default)",
+          DEFAULT.min_observations, DEFAULT.min_observed_share, DEFAULT.min_observations_floor),
          ("share 0.5, floor 2, at most 3", 3, 0.5, 2),
          ("share 0.5, floor 2, no cap", 10**6, 0.5, 2),
          ("fixed 2", 2, None, 2)]
-MIN_VOXELS = 15  # fusion.min_voxels' default
 
 
 def rule_metrics(directory: Path, gt, encode, exclude, k) -> dict[str, dict]:
@@ -46,15 +47,13 @@ def rule_metrics(directory: Path, gt, encode, exclude, k) -> dict[str, dict]:
     book = np.load(directory / "codebook.npz")
     voxels = np.load(directory / "instances.npz")
     instances = load_instance_map(directory)
-    best = np.argmax(voxels["slot_counts"], axis=1)
-    labels = np.take_along_axis(voxels["slot_ids"], best[:, None], axis=1)[:, 0]
-    labels = np.where(voxels["slot_counts"].max(axis=1) > 0, labels, -1)
+    labels = voxel_instances(voxels["slot_ids"], voxels["slot_counts"])
     ids = book["instance_ids"]
     sizes = np.bincount(labels[labels >= 0], minlength=int(ids.max(initial=0)) + 1)[ids]
     out = {}
     for label, min_observations, share, floor in RULES:
         needed = required_observations(book["views"], min_observations, share, floor)
-        keep = ids[(book["observations"] >= needed) & (sizes >= MIN_VOXELS)]
+        keep = ids[(book["observations"] >= needed) & (sizes >= DEFAULT.min_voxels)]
         rows = keep - 1
         m = semantic_metrics(instances.centers, np.where(np.isin(labels, keep), labels, -1), keep, book["embeddings"][rows],
                              gt, encode, exclude, k, book["weights"][rows])
@@ -77,14 +76,13 @@ def main() -> None:
     for sequence in args.sequences:
         for seed in args.seeds:
             with tempfile.TemporaryDirectory() as out:
-                result = run_pipeline(registry, ["gaussians=none", f"segmenter.seed={seed}", *SEQUENCES[sequence], *args.extra], out)
+                run_pipeline(registry, ["gaussians=none", f"segmenter.seed={seed}", *SEQUENCES[sequence], *args.extra], out)
                 cfg = OmegaConf.load(Path(out) / "config.yaml")
                 gt = registry.build("dataset", cfg.dataset).ground_truth()
                 encoder = build_encoder(load_instance_map(out), registry)
                 per_rule = rule_metrics(Path(out), gt, encoder.encode, list(cfg.eval.semantic_exclude), cfg.eval.label_transfer_k)
-            semantic_frames = result.timings["semantic_frames"]["frames"]
             for rule, values in per_rule.items():
-                scores.setdefault((sequence, rule), []).append({**values, "semantic_frames": semantic_frames})
+                scores.setdefault((sequence, rule), []).append(values)
             print(sequence, seed, json.dumps(per_rule), flush=True)
             if args.log:
                 with args.log.open("a") as log:
