@@ -20,6 +20,7 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <memory>
 #include <vector>
 
 namespace {
@@ -94,6 +95,93 @@ void radix_sort(std::vector<uint32_t>& keys, std::vector<int32_t>& order) {
   }
 }
 
+// The compositing loops' per-Gaussian constants.
+struct Splat {
+  float mx, my, ca, cb, cc, o, z, red, green, blue;
+  int32_t id, position;
+};
+
+inline Splat load_splat(const Scene& s, int32_t g, int32_t position) {
+  return {s.means2d[2 * g], s.means2d[2 * g + 1], s.conics[3 * g], s.conics[3 * g + 1], s.conics[3 * g + 2],
+          s.opacities[g], s.depths[g], s.colors[3 * g], s.colors[3 * g + 1], s.colors[3 * g + 2], g, position};
+}
+
+// A Gaussian's pixel box clipped to the tile: rows and columns relative to the tile's corner.
+struct Span {
+  int row0, row1, col0, col1;
+};
+
+inline Span tile_span(const Scene& s, int32_t g, int u0, int v0, int ts) {
+  const int32_t* box = s.boxes + 4 * g;
+  return {std::max(box[2], v0) - v0, std::min(box[3], v0 + ts - 1) - v0,
+          std::max(box[0], u0) - u0, std::min(box[1], u0 + ts - 1) - u0};
+}
+
+// 16-pixel tile rows are composited in halves of 8 where a Gaussian's columns lie within one:
+// the pixels outside its box are ones where it cannot count (alpha < 1/255), as the rows outside
+// it are, so leaving them out changes nothing, and it halves the work for the small Gaussians
+// most tiles are made of. Forward and backward pick the same lanes for the same Gaussian.
+constexpr int kHalf = 8;
+
+// Half 0 or 1 for a span within one half of a 16-wide row; -1 for one across both.
+inline int half_of(const Span& span) {
+  return span.col1 < kHalf ? 0 : (span.col0 >= kHalf ? 1 : -1);
+}
+
+// Forward per-pixel state of one tile, row-major with stride ts.
+struct ForwardTile {
+  float *T, *done, *R, *G, *B, *D, *best_w;
+  int32_t *best, *last;
+};
+
+// Composites Gaussian ``s`` into lanes [lo, lo + W) (W = 0: all ``ts``) of the tile rows whose
+// ``live`` flag is set among [row0, row1].
+template <int W>
+inline void forward_rows(const Splat& s, const ForwardTile& t, int ts, int lo, int row0, int row1, int u0, int v0,
+                         const uint8_t* live) {
+  const int lanes = W > 0 ? W : ts;
+  for (int row = row0; row <= row1; ++row) {
+    if (!live[row]) continue;  // every pixel of the row has stopped
+    const float dy = static_cast<float>(v0 + row) - s.my;
+    const int at = row * ts + lo;
+    float* __restrict Tr = t.T + at;
+    float* __restrict doner = t.done + at;
+    float* __restrict Rr = t.R + at;
+    float* __restrict Gr = t.G + at;
+    float* __restrict Br = t.B + at;
+    float* __restrict Dr = t.D + at;
+    float* __restrict bwr = t.best_w + at;
+    int32_t* __restrict bestr = t.best + at;
+    int32_t* __restrict lastr = t.last + at;
+#pragma omp simd
+    for (int col = 0; col < lanes; ++col) {
+      const float dx = static_cast<float>(u0 + lo + col) - s.mx;
+      const float power = gauss_power(s.ca, s.cb, s.cc, dx, dy);
+      const float oG = s.o * exp_approx(power);
+      const float alpha = oG > kMaxAlpha ? kMaxAlpha : oG;
+      // masks as 0/1 floats, and alpha >= 1/255 tested as oG >= 1/255 (the same, as
+      // 0.99 > 1/255): GCC 12 does not vectorise this loop with bool selects mixed in
+      const float counted = (doner[col] == 0.0f) & (power <= 0.0f) & (oG >= kAlphaThreshold) ? 1.0f : 0.0f;
+      const float T_here = Tr[col];
+      const float test_T = T_here * (1.0f - alpha);
+      // the first Gaussian that would take T below the stop ends the pixel, uncomposited
+      const float stop = test_T < kTransmittanceStop ? counted : 0.0f;
+      const float contributes = counted - stop;
+      const float w = contributes * (alpha * T_here);
+      Rr[col] += w * s.red;
+      Gr[col] += w * s.green;
+      Br[col] += w * s.blue;
+      Dr[col] += w * s.z;
+      const bool better = w > bwr[col];  // strict: ties go to the nearer Gaussian
+      bwr[col] = better ? w : bwr[col];
+      bestr[col] = better ? s.id : bestr[col];
+      Tr[col] = contributes != 0.0f ? test_T : T_here;
+      doner[col] += stop;
+      lastr[col] = contributes != 0.0f ? s.position : lastr[col];
+    }
+  }
+}
+
 template <int TS>
 void forward_tiles(const Scene& s, int threads, float* rgb, float* depth_out, float* T_out,
                    int32_t* best_out, int32_t* last_out) {
@@ -104,6 +192,26 @@ void forward_tiles(const Scene& s, int threads, float* rgb, float* depth_out, fl
     const int P = ts * ts;
     std::vector<float> T(P), done(P), R(P), G(P), B(P), D(P), best_w(P);
     std::vector<int32_t> best(P), last(P);
+    const ForwardTile t{T.data(), done.data(), R.data(), G.data(), B.data(), D.data(), best_w.data(),
+                        best.data(), last.data()};
+    // some pixel of the row's left half (live_half[0][row]), right half (live_half[1][row]) or
+    // anywhere in it (live_row[row]) is still compositing; refreshed every 32 Gaussians
+    std::vector<uint8_t> live(3 * ts);
+    uint8_t* live_half[2] = {live.data(), live.data() + ts};
+    uint8_t* live_row = live.data() + 2 * ts;
+    const auto refresh = [&]() {
+      bool any = false;
+      for (int row = 0; row < ts; ++row) {
+        const float* d = done.data() + row * ts;  // each 0 or 1
+        float left = 1.0f, right = 1.0f;
+        for (int col = 0; col < std::min(kHalf, ts); ++col) left = std::min(left, d[col]);
+        for (int col = kHalf; col < ts; ++col) right = std::min(right, d[col]);
+        live_half[0][row] = left == 0.0f, live_half[1][row] = right == 0.0f;
+        live_row[row] = live_half[0][row] | live_half[1][row];
+        any = any || live_row[row];
+      }
+      return any;
+    };
 #pragma omp for schedule(dynamic, 1)
     for (int tile = 0; tile < n_tiles; ++tile) {
       const int u0 = tile % s.tiles_x * ts, v0 = tile / s.tiles_x * ts;
@@ -117,53 +225,15 @@ void forward_tiles(const Scene& s, int threads, float* rgb, float* depth_out, fl
       }
       const int64_t begin = s.offsets[tile], end = s.offsets[tile + 1];
       for (int64_t k = begin; k < end; ++k) {
-        if ((k - begin) % 32 == 0 && std::all_of(done.begin(), done.end(), [](float d) { return d != 0.0f; })) break;
+        if ((k - begin) % 32 == 0 && !refresh()) break;
         const int32_t g = s.ids[k];
-        const int32_t position = static_cast<int32_t>(k - begin) + 1;
-        const float mx = s.means2d[2 * g], my = s.means2d[2 * g + 1];
-        const float ca = s.conics[3 * g], cb = s.conics[3 * g + 1], cc = s.conics[3 * g + 2];
-        const float o = s.opacities[g], z = s.depths[g];
-        const float cr = s.colors[3 * g], cg = s.colors[3 * g + 1], cbl = s.colors[3 * g + 2];
-        // only the tile rows that the Gaussian's ellipse reaches
-        const int row0 = std::max(s.boxes[4 * g + 2], v0) - v0, row1 = std::min(s.boxes[4 * g + 3], v0 + ts - 1) - v0;
-        for (int row = row0; row <= row1; ++row) {
-          const float dy = static_cast<float>(v0 + row) - my;
-          float* __restrict Tr = T.data() + row * ts;
-          float* __restrict doner = done.data() + row * ts;
-          float* __restrict Rr = R.data() + row * ts;
-          float* __restrict Gr = G.data() + row * ts;
-          float* __restrict Br = B.data() + row * ts;
-          float* __restrict Dr = D.data() + row * ts;
-          float* __restrict bwr = best_w.data() + row * ts;
-          int32_t* __restrict bestr = best.data() + row * ts;
-          int32_t* __restrict lastr = last.data() + row * ts;
-#pragma omp simd
-          for (int col = 0; col < ts; ++col) {
-            const float dx = static_cast<float>(u0 + col) - mx;
-            const float power = gauss_power(ca, cb, cc, dx, dy);
-            const float oG = o * exp_approx(power);
-            const float alpha = oG > kMaxAlpha ? kMaxAlpha : oG;
-            // masks as 0/1 floats, and alpha >= 1/255 tested as oG >= 1/255 (the same, as
-            // 0.99 > 1/255): GCC 12 does not vectorise this loop with bool selects mixed in
-            const float counted = (doner[col] == 0.0f) & (power <= 0.0f) & (oG >= kAlphaThreshold) ? 1.0f : 0.0f;
-            const float T_here = Tr[col];
-            const float test_T = T_here * (1.0f - alpha);
-            // the first Gaussian that would take T below the stop ends the pixel, uncomposited
-            const float stop = test_T < kTransmittanceStop ? counted : 0.0f;
-            const float contributes = counted - stop;
-            const float w = contributes * (alpha * T_here);
-            Rr[col] += w * cr;
-            Gr[col] += w * cg;
-            Br[col] += w * cbl;
-            Dr[col] += w * z;
-            const bool better = w > bwr[col];  // strict: ties go to the nearer Gaussian
-            bwr[col] = better ? w : bwr[col];
-            bestr[col] = better ? g : bestr[col];
-            Tr[col] = contributes != 0.0f ? test_T : T_here;
-            doner[col] += stop;
-            lastr[col] = contributes != 0.0f ? position : lastr[col];
-          }
-        }
+        const Splat splat = load_splat(s, g, static_cast<int32_t>(k - begin) + 1);
+        const Span span = tile_span(s, g, u0, v0, ts);
+        const int half = TS == 16 ? half_of(span) : -1;
+        if (half >= 0)
+          forward_rows<kHalf>(splat, t, ts, half * kHalf, span.row0, span.row1, u0, v0, live_half[half]);
+        else
+          forward_rows<TS>(splat, t, ts, 0, span.row0, span.row1, u0, v0, live_row);
       }
       for (int i = 0; i < P; ++i) {
         const int u = u0 + i % ts, v = v0 + i / ts;
@@ -181,27 +251,114 @@ void forward_tiles(const Scene& s, int threads, float* rgb, float* depth_out, fl
   }
 }
 
+// Backward per-pixel state of one tile, row-major with stride ts, and the per-lane gradient
+// accumulators of one Gaussian (kChannels rows of ts lanes).
+struct BackwardTile {
+  float *T, *rest, *gR, *gG, *gB, *gD;
+  int32_t* last;
+  float* acc;
+};
+
+// Accumulates the gradients of Gaussian ``s`` over lanes [lo, lo + W) (W = 0: all ``ts``) of the
+// rows among [row0, row1] where some pixel's last contributor lies behind it (``row_last``), and
+// adds them to ``out``.
+template <int W>
+inline void backward_rows(const Splat& s, const BackwardTile& t, int ts, int lo, int row0, int row1, int u0, int v0,
+                          const int32_t* row_last, float* out) {
+  const int lanes = W > 0 ? W : ts;
+  // per-channel lanes, summed after the pixel loop: a reduction inside it stops vectorisation
+  float* __restrict a_mx = t.acc;
+  float* __restrict a_my = a_mx + lanes;
+  float* __restrict a_ca = a_my + lanes;
+  float* __restrict a_cb = a_ca + lanes;
+  float* __restrict a_cc = a_cb + lanes;
+  float* __restrict a_o = a_cc + lanes;
+  float* __restrict a_r = a_o + lanes;
+  float* __restrict a_g = a_r + lanes;
+  float* __restrict a_b = a_g + lanes;
+  float* __restrict a_z = a_b + lanes;
+  std::fill(t.acc, t.acc + kChannels * lanes, 0.0f);
+  bool any = false;
+  for (int row = row0; row <= row1; ++row) {
+    if (row_last[row] <= s.position) continue;  // no pixel of the row had it among its contributors
+    any = true;
+    const float dy = static_cast<float>(v0 + row) - s.my;
+    const int at = row * ts + lo;
+    float* __restrict Tr = t.T + at;
+    float* __restrict restr = t.rest + at;
+    const float* __restrict gRr = t.gR + at;
+    const float* __restrict gGr = t.gG + at;
+    const float* __restrict gBr = t.gB + at;
+    const float* __restrict gDr = t.gD + at;
+    const int32_t* __restrict lastr = t.last + at;
+#pragma omp simd
+    for (int col = 0; col < lanes; ++col) {
+      const float dx = static_cast<float>(u0 + lo + col) - s.mx;
+      const float power = gauss_power(s.ca, s.cb, s.cc, dx, dy);
+      const float G = exp_approx(power);
+      const float oG = s.o * G;
+      const float alpha = oG > kMaxAlpha ? kMaxAlpha : oG;
+      // before the pixel's last contributor, every Gaussian that counts contributed
+      const float used = (s.position < lastr[col]) & (power <= 0.0f) & (oG >= kAlphaThreshold) ? 1.0f : 0.0f;
+      const float one_minus = 1.0f - alpha;
+      const float T_k = Tr[col] / one_minus;
+      const float f = s.red * gRr[col] + s.green * gGr[col] + s.blue * gBr[col] + s.z * gDr[col];
+      const float w = used * (alpha * T_k);
+      const float d_alpha = T_k * f - restr[col] / one_minus;
+      restr[col] += w * f;
+      Tr[col] = used != 0.0f ? T_k : Tr[col];
+      // clamp_max passes the gradient where its input is <= the maximum
+      const float d_opacity = oG <= kMaxAlpha ? used * (d_alpha * G) : 0.0f;
+      const float d_power = d_opacity * s.o;  // = dL/dalpha · alpha where unclamped
+      a_o[col] += d_opacity;
+      a_r[col] += w * gRr[col];
+      a_g[col] += w * gGr[col];
+      a_b[col] += w * gBr[col];
+      a_z[col] += w * gDr[col];
+      a_ca[col] += -0.5f * dx * dx * d_power;
+      a_cb[col] += -dx * dy * d_power;
+      a_cc[col] += -0.5f * dy * dy * d_power;
+      // d power / d mean = -(d power / d offset)
+      a_mx[col] += (s.ca * dx + s.cb * dy) * d_power;
+      a_my[col] += (s.cc * dy + s.cb * dx) * d_power;
+    }
+  }
+  if (!any) return;
+  for (int c = 0; c < kChannels; ++c) {
+    float sum = 0.0f;
+    for (int col = 0; col < lanes; ++col) sum += t.acc[c * lanes + col];
+    out[c] += sum;
+  }
+}
+
 // Walks each tile's list back to front from each pixel's last contributor, recovering the
 // transmittance before Gaussian k as T_k = T_(k+1) / (1 - alpha_k), as the reference CUDA
 // backward does. With f_k = c_k · dL/drgb + z_k · dL/ddepth and rest_k = Σ_(j>k) w_j f_j +
 // T_final · dL/dT:  dL/dalpha_k = T_k f_k - rest_k / (1 - alpha_k).
 template <int TS>
 void backward_tiles(const Scene& s, int64_t n, int threads, const float* T_final, const int32_t* last_in,
-                    const float* grad_rgb, const float* grad_depth, const float* grad_T, std::vector<float>& buffers) {
+                    const float* grad_rgb, const float* grad_depth, const float* grad_T, float* buffers) {
   const int n_tiles = s.tiles_x * s.tiles_y;
 #pragma omp parallel num_threads(threads)
   {
     const int ts = TS > 0 ? TS : s.tile_size;
     const int P = ts * ts;
-    float* __restrict grads = buffers.data() + static_cast<size_t>(omp_get_thread_num()) * n * kChannels;
+    float* __restrict grads = buffers + static_cast<size_t>(omp_get_thread_num()) * n * kChannels;
     std::fill(grads, grads + n * kChannels, 0.0f);
     std::vector<float> Tcur(P), rest(P), gR(P), gG(P), gB(P), gD(P);
     std::vector<int32_t> last(P);
     std::vector<float> acc(kChannels * ts);
+    const BackwardTile t{Tcur.data(), rest.data(), gR.data(), gG.data(), gB.data(), gD.data(), last.data(),
+                         acc.data()};
+    // the largest ``last`` of the row's left half (last_half[0][row]), right half
+    // (last_half[1][row]) and of the whole row (last_row[row])
+    std::vector<int32_t> row_last(3 * ts);
+    const int32_t* last_half[2] = {row_last.data(), row_last.data() + ts};
+    const int32_t* last_row = row_last.data() + 2 * ts;
 #pragma omp for schedule(dynamic, 1)
     for (int tile = 0; tile < n_tiles; ++tile) {
       const int u0 = tile % s.tiles_x * ts, v0 = tile / s.tiles_x * ts;
-      int32_t max_last = 0;
+      std::fill(row_last.begin(), row_last.end(), 0);
       for (int i = 0; i < P; ++i) {
         const int u = u0 + i % ts, v = v0 + i / ts;
         if (u >= s.width || v >= s.height) {
@@ -217,77 +374,23 @@ void backward_tiles(const Scene& s, int64_t n, int threads, const float* T_final
         gB[i] = grad_rgb[3 * p + 2];
         gD[i] = grad_depth[p];
         last[i] = last_in[p];
-        max_last = std::max(max_last, last[i]);
+        const int row = i / ts, h = i % ts < kHalf ? 0 : 1;
+        row_last[h * ts + row] = std::max(row_last[h * ts + row], last[i]);
+        row_last[2 * ts + row] = std::max(row_last[2 * ts + row], last[i]);
       }
+      const int32_t max_last = *std::max_element(row_last.begin() + 2 * ts, row_last.end());
       const int64_t begin = s.offsets[tile];
       for (int64_t k = begin + max_last - 1; k >= begin; --k) {
         const int32_t g = s.ids[k];
-        const int32_t position = static_cast<int32_t>(k - begin);
-        const float mx = s.means2d[2 * g], my = s.means2d[2 * g + 1];
-        const float ca = s.conics[3 * g], cb = s.conics[3 * g + 1], cc = s.conics[3 * g + 2];
-        const float o = s.opacities[g], z = s.depths[g];
-        const float cr = s.colors[3 * g], cg = s.colors[3 * g + 1], cbl = s.colors[3 * g + 2];
-        const int row0 = std::max(s.boxes[4 * g + 2], v0) - v0, row1 = std::min(s.boxes[4 * g + 3], v0 + ts - 1) - v0;
-        std::fill(acc.begin(), acc.end(), 0.0f);
-        // per-channel lanes, summed after the pixel loop: a reduction inside it stops vectorisation
-        float* __restrict a_mx = acc.data();
-        float* __restrict a_my = a_mx + ts;
-        float* __restrict a_ca = a_my + ts;
-        float* __restrict a_cb = a_ca + ts;
-        float* __restrict a_cc = a_cb + ts;
-        float* __restrict a_o = a_cc + ts;
-        float* __restrict a_r = a_o + ts;
-        float* __restrict a_g = a_r + ts;
-        float* __restrict a_b = a_g + ts;
-        float* __restrict a_z = a_b + ts;
-        for (int row = row0; row <= row1; ++row) {
-          const float dy = static_cast<float>(v0 + row) - my;
-          float* __restrict Tr = Tcur.data() + row * ts;
-          float* __restrict restr = rest.data() + row * ts;
-          const float* __restrict gRr = gR.data() + row * ts;
-          const float* __restrict gGr = gG.data() + row * ts;
-          const float* __restrict gBr = gB.data() + row * ts;
-          const float* __restrict gDr = gD.data() + row * ts;
-          const int32_t* __restrict lastr = last.data() + row * ts;
-#pragma omp simd
-          for (int col = 0; col < ts; ++col) {
-            const float dx = static_cast<float>(u0 + col) - mx;
-            const float power = gauss_power(ca, cb, cc, dx, dy);
-            const float G = exp_approx(power);
-            const float oG = o * G;
-            const float alpha = oG > kMaxAlpha ? kMaxAlpha : oG;
-            // before the pixel's last contributor, every Gaussian that counts contributed
-            const float used = (position < lastr[col]) & (power <= 0.0f) & (oG >= kAlphaThreshold) ? 1.0f : 0.0f;
-            const float one_minus = 1.0f - alpha;
-            const float T_k = Tr[col] / one_minus;
-            const float f = cr * gRr[col] + cg * gGr[col] + cbl * gBr[col] + z * gDr[col];
-            const float w = used * (alpha * T_k);
-            const float d_alpha = T_k * f - restr[col] / one_minus;
-            restr[col] += w * f;
-            Tr[col] = used != 0.0f ? T_k : Tr[col];
-            // clamp_max passes the gradient where its input is <= the maximum
-            const float d_opacity = oG <= kMaxAlpha ? used * (d_alpha * G) : 0.0f;
-            const float d_power = d_opacity * o;  // = dL/dalpha · alpha where unclamped
-            a_o[col] += d_opacity;
-            a_r[col] += w * gRr[col];
-            a_g[col] += w * gGr[col];
-            a_b[col] += w * gBr[col];
-            a_z[col] += w * gDr[col];
-            a_ca[col] += -0.5f * dx * dx * d_power;
-            a_cb[col] += -dx * dy * d_power;
-            a_cc[col] += -0.5f * dy * dy * d_power;
-            // d power / d mean = -(d power / d offset)
-            a_mx[col] += (ca * dx + cb * dy) * d_power;
-            a_my[col] += (cc * dy + cb * dx) * d_power;
-          }
-        }
-        if (row0 > row1) continue;
-        float* __restrict out = grads + static_cast<int64_t>(g) * kChannels;
-        for (int c = 0; c < kChannels; ++c) {
-          float sum = 0.0f;
-          for (int col = 0; col < ts; ++col) sum += acc[c * ts + col];
-          out[c] += sum;
-        }
+        const Splat splat = load_splat(s, g, static_cast<int32_t>(k - begin));
+        const Span span = tile_span(s, g, u0, v0, ts);
+        if (span.row0 > span.row1) continue;
+        float* out = grads + static_cast<int64_t>(g) * kChannels;
+        const int half = TS == 16 ? half_of(span) : -1;
+        if (half >= 0)
+          backward_rows<kHalf>(splat, t, ts, half * kHalf, span.row0, span.row1, u0, v0, last_half[half], out);
+        else
+          backward_rows<TS>(splat, t, ts, 0, span.row0, span.row1, u0, v0, last_row, out);
       }
     }
   }
@@ -393,11 +496,12 @@ void omnimap_backward(int64_t n, const float* means2d, const float* conics, cons
   const Scene s{means2d, conics, opacities, colors, depths, boxes, offsets, ids, width, height, tile_size,
                 (width + tile_size - 1) / tile_size, (height + tile_size - 1) / tile_size};
   // one gradient buffer per thread, summed below: no atomics in the tile loop
-  std::vector<float> buffers(static_cast<size_t>(threads) * n * kChannels);
+  // (uninitialised: each thread zeroes its own)
+  std::unique_ptr<float[]> buffers(new float[static_cast<size_t>(threads) * n * kChannels]);
   if (tile_size == 16)
-    backward_tiles<16>(s, n, threads, T_final, last, grad_rgb, grad_depth, grad_T, buffers);
+    backward_tiles<16>(s, n, threads, T_final, last, grad_rgb, grad_depth, grad_T, buffers.get());
   else
-    backward_tiles<0>(s, n, threads, T_final, last, grad_rgb, grad_depth, grad_T, buffers);
+    backward_tiles<0>(s, n, threads, T_final, last, grad_rgb, grad_depth, grad_T, buffers.get());
 #pragma omp parallel for num_threads(threads) schedule(static)
   for (int64_t g = 0; g < n; ++g) {
     float sum[kChannels] = {0.0f};
