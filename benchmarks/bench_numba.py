@@ -70,7 +70,7 @@ def binned(n: int, width: int, height: int, tile: int, threads: int):
     kept = library.omnimap_bin_prepare(n, ptr(means2d), ptr(conics), ptr(opacities), ptr(depths), ptr(radii), width,
                                        height, tile, threads, ptr(boxes), ptr(order), ptr(offsets))
     ids = torch.empty(int(offsets[-1]), dtype=torch.int32)
-    library.omnimap_bin_fill(kept, ptr(order), ptr(boxes), width, height, tile, ptr(offsets), ptr(ids))
+    library.omnimap_bin_fill(kept, ptr(order), ptr(boxes), width, height, tile, threads, ptr(offsets), ptr(ids))
     return library, (means2d, conics, opacities, colors, depths, boxes, offsets, ids)
 
 

@@ -409,35 +409,47 @@ int64_t omnimap_bin_prepare(int64_t n, const float* means2d, const float* conics
                             const float* depths, const int32_t* radii, int width, int height, int tile_size,
                             int threads, int32_t* boxes, int32_t* order, int64_t* offsets) {
   const int tiles_x = (width + tile_size - 1) / tile_size, tiles_y = (height + tile_size - 1) / tile_size;
-#pragma omp parallel for num_threads(threads) schedule(static)
-  for (int64_t g = 0; g < n; ++g) {
-    int32_t* box = boxes + 4 * g;
-    box[0] = box[2] = 0;
-    box[1] = box[3] = -1;  // empty
-    if (radii[g] <= 0) continue;
-    const float u = means2d[2 * g], v = means2d[2 * g + 1], r = static_cast<float>(radii[g]);
-    float x0 = std::max(std::ceil(u - r), 0.0f), x1 = std::min(std::floor(u + r), width - 1.0f);
-    float y0 = std::max(std::ceil(v - r), 0.0f), y1 = std::min(std::floor(v + r), height - 1.0f);
-    const float ca = conics[3 * g], cb = conics[3 * g + 1], cc = conics[3 * g + 2];
-    const float det = ca * cc - cb * cb;
-    // alpha >= 1/255  <=>  offsetᵀ conic offset <= 2 ln(255 o): an ellipse with half-widths
-    // sqrt(e2 Σxx), sqrt(e2 Σyy), Σ = conic⁻¹
-    const float e2 = 2.0f * std::log(std::max(255.0f * opacities[g], 1.0f));
-    if (det > 0.0f && std::isfinite(det)) {
-      const float hx = std::sqrt(e2 * cc / det) * 1.001f + 0.05f, hy = std::sqrt(e2 * ca / det) * 1.001f + 0.05f;
-      x0 = std::max(x0, std::ceil(u - hx));
-      x1 = std::min(x1, std::floor(u + hx));
-      y0 = std::max(y0, std::ceil(v - hy));
-      y1 = std::min(y1, std::floor(v + hy));
+  const int tiles = tiles_x * tiles_y;
+  // each thread counts its Gaussians' tiles here, in index order (the boxes are read once, in
+  // sequence; counting in depth order would read them at random)
+  std::vector<int64_t> counts(static_cast<size_t>(threads) * tiles, 0);
+#pragma omp parallel num_threads(threads)
+  {
+    int64_t* count = counts.data() + static_cast<size_t>(omp_get_thread_num()) * tiles;
+#pragma omp for schedule(static)
+    for (int64_t g = 0; g < n; ++g) {
+      int32_t* box = boxes + 4 * g;
+      box[0] = box[2] = 0;
+      box[1] = box[3] = -1;  // empty
+      if (radii[g] <= 0) continue;
+      const float u = means2d[2 * g], v = means2d[2 * g + 1], r = static_cast<float>(radii[g]);
+      float x0 = std::max(std::ceil(u - r), 0.0f), x1 = std::min(std::floor(u + r), width - 1.0f);
+      float y0 = std::max(std::ceil(v - r), 0.0f), y1 = std::min(std::floor(v + r), height - 1.0f);
+      const float ca = conics[3 * g], cb = conics[3 * g + 1], cc = conics[3 * g + 2];
+      const float det = ca * cc - cb * cb;
+      // alpha >= 1/255  <=>  offsetᵀ conic offset <= 2 ln(255 o): an ellipse with half-widths
+      // sqrt(e2 Σxx), sqrt(e2 Σyy), Σ = conic⁻¹
+      const float e2 = 2.0f * std::log(std::max(255.0f * opacities[g], 1.0f));
+      if (det > 0.0f && std::isfinite(det)) {
+        const float hx = std::sqrt(e2 * cc / det) * 1.001f + 0.05f, hy = std::sqrt(e2 * ca / det) * 1.001f + 0.05f;
+        x0 = std::max(x0, std::ceil(u - hx));
+        x1 = std::min(x1, std::floor(u + hx));
+        y0 = std::max(y0, std::ceil(v - hy));
+        y1 = std::min(y1, std::floor(v + hy));
+      }
+      if (!(x0 <= x1 && y0 <= y1)) continue;
+      box[0] = static_cast<int32_t>(x0);
+      box[1] = static_cast<int32_t>(x1);
+      box[2] = static_cast<int32_t>(y0);
+      box[3] = static_cast<int32_t>(y1);
+      for (int ty = box[2] / tile_size; ty <= box[3] / tile_size; ++ty)
+        for (int tx = box[0] / tile_size; tx <= box[1] / tile_size; ++tx) ++count[ty * tiles_x + tx];
     }
-    if (!(x0 <= x1 && y0 <= y1)) continue;
-    box[0] = static_cast<int32_t>(x0);
-    box[1] = static_cast<int32_t>(x1);
-    box[2] = static_cast<int32_t>(y0);
-    box[3] = static_cast<int32_t>(y1);
   }
   std::vector<uint32_t> keys;
   std::vector<int32_t> kept;
+  keys.reserve(n);
+  kept.reserve(n);
   for (int64_t g = 0; g < n; ++g) {
     if (boxes[4 * g] <= boxes[4 * g + 1]) {
       keys.push_back(sortable(depths[g]));
@@ -445,27 +457,34 @@ int64_t omnimap_bin_prepare(int64_t n, const float* means2d, const float* conics
     }
   }
   radix_sort(keys, kept);
-  std::fill(offsets, offsets + tiles_x * tiles_y + 1, 0);
-  for (const int32_t g : kept) {
-    const int32_t* box = boxes + 4 * g;
-    for (int ty = box[2] / tile_size; ty <= box[3] / tile_size; ++ty)
-      for (int tx = box[0] / tile_size; tx <= box[1] / tile_size; ++tx) ++offsets[ty * tiles_x + tx + 1];
+  offsets[0] = 0;
+  for (int t = 0; t < tiles; ++t) {
+    int64_t sum = 0;
+    for (int thread = 0; thread < threads; ++thread) sum += counts[static_cast<size_t>(thread) * tiles + t];
+    offsets[t + 1] = offsets[t] + sum;
   }
-  for (int t = 0; t < tiles_x * tiles_y; ++t) offsets[t + 1] += offsets[t];
   std::copy(kept.begin(), kept.end(), order);
   return static_cast<int64_t>(kept.size());
 }
 
-// Fills ids [M] with each tile's list, front to back, from omnimap_bin_prepare's results. Serial:
-// one pass of M writes is faster than threads that each scan every Gaussian for their tiles.
+// Fills ids [M] with each tile's list, front to back, from omnimap_bin_prepare's results: the
+// kept Gaussians' tile ranges are gathered into depth order by all threads, then written out in
+// one serial pass over them (one pass of M writes is faster than threads that each scan every
+// Gaussian for their tiles).
 void omnimap_bin_fill(int64_t n_kept, const int32_t* order, const int32_t* boxes, int width, int height,
-                      int tile_size, const int64_t* offsets, int32_t* ids) {
+                      int tile_size, int threads, const int64_t* offsets, int32_t* ids) {
   const int tiles_x = (width + tile_size - 1) / tile_size, tiles_y = (height + tile_size - 1) / tile_size;
+  std::unique_ptr<int32_t[]> spans(new int32_t[4 * n_kept]);  // tile columns tx0, tx1, rows ty0, ty1
+#pragma omp parallel for num_threads(threads) schedule(static)
+  for (int64_t k = 0; k < n_kept; ++k) {
+    const int32_t* box = boxes + 4 * static_cast<int64_t>(order[k]);
+    for (int c = 0; c < 4; ++c) spans[4 * k + c] = box[c] / tile_size;
+  }
   std::vector<int64_t> cursor(offsets, offsets + tiles_x * tiles_y);
   for (int64_t k = 0; k < n_kept; ++k) {
-    const int32_t* box = boxes + 4 * order[k];
-    for (int ty = box[2] / tile_size; ty <= box[3] / tile_size; ++ty)
-      for (int tx = box[0] / tile_size; tx <= box[1] / tile_size; ++tx) ids[cursor[ty * tiles_x + tx]++] = order[k];
+    const int32_t* span = &spans[4 * k];
+    for (int ty = span[2]; ty <= span[3]; ++ty)
+      for (int tx = span[0]; tx <= span[1]; ++tx) ids[cursor[ty * tiles_x + tx]++] = order[k];
   }
 }
 

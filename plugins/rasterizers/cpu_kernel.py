@@ -33,7 +33,7 @@ _f32, _i32, _i64 = POINTER, POINTER, POINTER  # pointers, named for readability
 _int, _long = INT, INT64
 SIGNATURES = {
     "omnimap_bin_prepare": (_long, [_long, _f32, _f32, _f32, _f32, _i32, _int, _int, _int, _int, _i32, _i32, _i64]),
-    "omnimap_bin_fill": (None, [_long, _i32, _i32, _int, _int, _int, _i64, _i32]),
+    "omnimap_bin_fill": (None, [_long, _i32, _i32, _int, _int, _int, _int, _i64, _i32]),
     "omnimap_forward": (None, [_f32, _f32, _f32, _f32, _f32, _i32, _i64, _i32, _int, _int, _int, _int,
                                _f32, _f32, _f32, _i32, _i32]),
     "omnimap_backward": (None, [_long, _f32, _f32, _f32, _f32, _f32, _i32, _i64, _i32, _int, _int, _int, _int,
@@ -129,7 +129,8 @@ class _Composite(torch.autograd.Function):
                                              _ptr(radii), width, height, tile_size, threads, _ptr(boxes),
                                              _ptr(order), _ptr(offsets))
         ids = torch.empty(int(offsets[-1]), dtype=torch.int32)
-        library.omnimap_bin_fill(n_kept, _ptr(order), _ptr(boxes), width, height, tile_size, _ptr(offsets), _ptr(ids))
+        library.omnimap_bin_fill(n_kept, _ptr(order), _ptr(boxes), width, height, tile_size, threads, _ptr(offsets),
+                                 _ptr(ids))
         rgb = torch.empty((height, width, 3))
         depth, T = torch.empty((height, width)), torch.empty((height, width))
         best, last = torch.empty((height, width), dtype=torch.int32), torch.empty((height, width), dtype=torch.int32)
