@@ -8,7 +8,7 @@ cd "$(dirname "$0")/.."
 work="${1:-$(mktemp -d)}"
 omnimap=".venv/bin/omnimap"
 "$omnimap" run experiment=tiny segmenter=dataset_masks encoder=sbert segmenter.miss_prob=0 segmenter.split_prob=0 \
-  segmenter.merge_prob=0 segmenter.boundary_jitter_px=0 segmenter.wrong_caption_prob=0 segmenter.captions=class_names fusion.cadence=frames fusion.instance_skip=1 \
+  segmenter.merge_prob=0 segmenter.boundary_jitter=0 segmenter.wrong_caption_prob=0 segmenter.captions=class_names fusion.cadence=frames fusion.instance_skip=1 \
   gaussians=incremental gaussians.warmup_iters=300 gaussians.post_iters=1000 dataset.width=320 dataset.height=240 \
   dataset.focal=260 dataset.num_frames=60 eval.enabled=false output_dir="$work/map"
 "$omnimap" edit map="$work/map" object=box op=duplicate offset=[-0.5,0.1,0] yaw_deg=30 out="$work/edited"

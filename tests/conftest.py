@@ -107,7 +107,7 @@ def gaussian_map(registry, tmp_path_factory):
     with initialize_config_module(config_module="omnimap_configs", version_base="1.3"):
         cfg = compose(config_name="config", overrides=[
             "experiment=tiny", "segmenter=dataset_masks", "encoder=sbert", "segmenter.miss_prob=0", "segmenter.split_prob=0",
-            "segmenter.merge_prob=0", "segmenter.boundary_jitter_px=0", "segmenter.wrong_caption_prob=0", "segmenter.captions=class_names",
+            "segmenter.merge_prob=0", "segmenter.boundary_jitter=0", "segmenter.wrong_caption_prob=0", "segmenter.captions=class_names",
             "fusion.cadence=frames", "fusion.instance_skip=1", "gaussians=incremental",
             "gaussians.rasterizer=cpu_kernel", "gaussians.warmup_iters=100", "gaussians.window_size=4", "gaussians.post_iters=200",
             "eval.enabled=false", "mapping.render_mesh_voxel_size=0.03"])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -50,6 +51,29 @@ def test_noise_model_is_seeded_and_produces_each_failure(tiny_frames):
     assert all(w.caption != r.caption for w, r in zip(wrong, right))
     jittered = segmenter(source, boundary_jitter_px=3).segment(frames[1], [])
     assert any((j.mask != r.mask).any() for j, r in zip(jittered, right))
+
+
+def test_boundary_jitter_is_relative_to_the_image_width(tiny_frames):
+    """The jitter is a fraction of the image width, rounded half up (2 px at 320 wide, 1 at 160),
+    unless given in pixels; the masks move by at most that many pixels. Catches a jitter that
+    stays in pixels whatever the resolution (the same setting then being twice the noise at
+    160x120) and a px override that does not win."""
+    default = DatasetMasks(DatasetMasksConfig(boundary_jitter=0.00625))
+    assert [default.jitter_pixels(w) for w in (160, 320, 1200)] == [1, 2, 8]
+    assert DatasetMasks(DatasetMasksConfig(boundary_jitter=0.00625, boundary_jitter_px=3)).jitter_pixels(160) == 3
+    assert DatasetMasks(DatasetMasksConfig()).jitter_pixels(320) == 0
+    source, frames = tiny_frames
+    width = frames[1].rgb.shape[1]
+    right = segmenter(source).segment(frames[1], [])
+    jittered = segmenter(source, boundary_jitter=1.0 / width, seed=2).segment(frames[1], [])
+    one_px = np.ones((3, 3), np.uint8)
+    for j, r in zip(jittered, right):
+        inner = cv2.erode(r.mask.astype(np.uint8), one_px).astype(bool)
+        outer = cv2.dilate(r.mask.astype(np.uint8), one_px).astype(bool)
+        assert (inner <= j.mask).all() and (j.mask <= outer).all()
+    assert any((j.mask != r.mask).any() for j, r in zip(jittered, right))
+    with pytest.raises(StageInputError, match="boundary_jitter"):
+        DatasetMasks(DatasetMasksConfig(boundary_jitter=-0.1))
 
 
 def test_split_halves_cover_the_mask(tiny_frames):

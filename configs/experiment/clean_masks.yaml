@@ -9,6 +9,6 @@ segmenter:
   miss_prob: 0.0
   split_prob: 0.0
   merge_prob: 0.0
-  boundary_jitter_px: 0
+  boundary_jitter: 0
   wrong_caption_prob: 0.0
   captions: class_names

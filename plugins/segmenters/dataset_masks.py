@@ -14,14 +14,19 @@ mask and frame from ``seed``:
 * ``miss_prob``: the mask is not detected;
 * ``split_prob``: over-segmentation, the mask is cut in two across its principal axis;
 * ``merge_prob``: under-segmentation, the mask is merged with an adjacent one;
-* ``boundary_jitter_px``: the boundary moves by up to this many pixels (erode or dilate);
+* ``boundary_jitter``: the boundary moves (erodes or dilates) by up to this many image widths,
+  rounded half up to whole pixels (0.00625: 2 px at 320 wide, 1 px at 160), so that the same
+  setting is the same front end at every resolution (as the fusion's mask filters are);
+  ``boundary_jitter_px`` gives it in pixels instead (and wins: configs written before the
+  fraction existed);
 * ``wrong_caption_prob``: the caption names another class.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
-from typing import List
+from typing import List, Optional
 
 import cv2
 import numpy as np
@@ -72,7 +77,8 @@ class DatasetMasksConfig:
     miss_prob: float = 0.0
     split_prob: float = 0.0
     merge_prob: float = 0.0
-    boundary_jitter_px: int = 0
+    boundary_jitter: float = 0.0
+    boundary_jitter_px: Optional[int] = None
     wrong_caption_prob: float = 0.0
 
 
@@ -85,6 +91,9 @@ class DatasetMasks(SegmenterCaptioner):
             p = getattr(config, name)
             if not 0.0 <= p <= 1.0:
                 raise StageInputError("segmenter:dataset_masks", name, f"must lie in [0, 1], got {p}")
+        if not config.boundary_jitter >= 0 or (config.boundary_jitter_px is not None and config.boundary_jitter_px < 0):
+            raise StageInputError("segmenter:dataset_masks", "boundary_jitter",
+                                  f"must be >= 0, got {config.boundary_jitter} (boundary_jitter_px {config.boundary_jitter_px})")
         if config.captions not in CAPTION_MODELS:
             raise StageInputError("segmenter:dataset_masks", "captions", f"must be one of {', '.join(CAPTION_MODELS)}, got {config.captions!r}")
         self.config = config
@@ -113,12 +122,13 @@ class DatasetMasks(SegmenterCaptioner):
             masks.append(mask)
             classes.append(class_name)
         masks, classes = self._merge(masks, classes, rng)
+        jitter_px = self.jitter_pixels(frame.rgb.shape[1])
         out = []
         for mask, class_name in zip(masks, classes):
             if rng.random() < c.miss_prob:
                 continue
-            if c.boundary_jitter_px > 0:
-                mask = self._jitter(mask, rng)
+            if jitter_px > 0:
+                mask = self._jitter(mask, jitter_px, rng)
             if rng.random() < c.wrong_caption_prob and len(names) > 1:
                 class_name = rng.choice([n for n in names if n != class_name])
             pieces = self._split(mask) if rng.random() < c.split_prob else [mask]
@@ -165,8 +175,14 @@ class DatasetMasks(SegmenterCaptioner):
             out_c.append(classes[i])
         return out_m, out_c
 
-    def _jitter(self, mask, rng):
-        k = int(rng.integers(1, self.config.boundary_jitter_px + 1))
+    def jitter_pixels(self, width: int) -> int:
+        """The largest boundary move in pixels of an image ``width`` pixels wide."""
+        c = self.config
+        return c.boundary_jitter_px if c.boundary_jitter_px is not None else math.floor(c.boundary_jitter * width + 0.5)
+
+    @staticmethod
+    def _jitter(mask, max_px: int, rng):
+        k = int(rng.integers(1, max_px + 1))
         kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * k + 1, 2 * k + 1))
         op = cv2.erode if rng.random() < 0.5 else cv2.dilate
         return op(mask.astype(np.uint8), kernel).astype(bool)
