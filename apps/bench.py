@@ -129,8 +129,9 @@ def parse_sizes(text: str) -> tuple[tuple[int, int, int], ...]:
     return sizes
 
 
-#: the pure-torch paths every compiled one is tested against: rasterizer, SSIM, no culling
-TORCH_REFERENCE = ("gaussians.rasterizer=torch", "gaussians.loss_ssim_impl=torch", "gaussians.cull_cell_size=null")
+#: the pure-torch paths every compiled one is tested against: rasterizer, SSIM, depth / normal terms, no culling
+TORCH_REFERENCE = ("gaussians.rasterizer=torch", "gaussians.loss_ssim_impl=torch", "gaussians.loss_geometry_impl=torch",
+                   "gaussians.cull_cell_size=null")
 MAPPING_STAGES = ("volumetric", "segmenter", "encoder", "fusion", "gaussians")
 
 
@@ -176,7 +177,8 @@ def bench_mapping(frames: int = 5, prefix: int = 60, overrides: list[str] = (), 
             stages = [1e3 * sum(per_frame.get(stage, [])[before.get(stage, 0):]) / frames for stage in MAPPING_STAGES]
             optimiser = run.gaussians
             cells = f"cells of {optimiser.cells.cell_size:g} m" if getattr(optimiser, "cells", None) else "no culling"
-            row = f"{label}: {run.rasterizer_name}, {getattr(optimiser, 'ssim_impl', '?')} SSIM, {cells}"
+            row = (f"{label}: {run.rasterizer_name}, {getattr(optimiser, 'ssim_impl', '?')} SSIM, "
+                   f"{getattr(optimiser, 'geometry_impl', '?')} depth / normal terms, {cells}")
             lines.append(f"| {row} | " + " | ".join(f"{ms:.1f}" for ms in stages)
                          + f" | {1e3 * seconds[label] / frames:.1f} | {frames / seconds[label]:.2f} |")
     lines += ["", f"speedup vs torch reference: {seconds['torch reference'] / seconds['default']:.2f}"]

@@ -1,12 +1,14 @@
-"""Forward + backward time of the Gaussian mapping loss with each SSIM implementation.
+"""Forward + backward time of the Gaussian mapping loss with each SSIM and depth / normal implementation.
 
     .venv/bin/python benchmarks/bench_loss.py [--repeats 30] [--threads 2] [--write]
     .venv/bin/python benchmarks/bench_loss.py --pipeline [--frames 100] [--write]
 
 ``mapping_loss`` on a random render against a random target at 320x240 and 640x480, as one
-training iteration calls it: "torch" (pytorch_msssim under autograd) and "fused" (the compiled
-SSIM against the target's statistics, cached per keyframe as in training, so not timed; their
-one-off cost per keyframe is its own column), and the SSIM term alone each way. Median over
+training iteration calls it, the render's normals from its depth included: all in torch
+(pytorch_msssim and the depth / normal terms under autograd), with the compiled SSIM (against the
+target's statistics, cached per keyframe as in training, so not timed; their one-off cost per
+keyframe is its own column), and with the compiled depth / normal terms as well (the default);
+and the SSIM term alone each way. Median over
 ``--repeats`` after two warm-up calls; ``--write`` replaces this benchmark's section of
 benchmarks/RESULTS.md.
 
@@ -44,9 +46,9 @@ def median_ms(function, repeats: int) -> float:
     return 1e3 * statistics.median(times)
 
 
-def loss_step(width: int, height: int, impl: str):
-    """A function running one forward + backward of mapping_loss, and (for fused) the target's
-    statistics it uses."""
+def loss_step(width: int, height: int, impl: str, geometry: str = "torch"):
+    """A function running one forward + backward of mapping_loss (SSIM ``impl``, depth / normal
+    terms ``geometry``), and (for the fused SSIM) the target's statistics it uses."""
     generator = torch.Generator().manual_seed(0)
     K = torch.tensor([[0.8 * width, 0.0, width / 2], [0.0, 0.8 * width, height / 2], [0.0, 0.0, 1.0]])
     target_rgb = torch.rand(height, width, 3, generator=generator)
@@ -58,8 +60,10 @@ def loss_step(width: int, height: int, impl: str):
 
     def step():
         render_rgb.grad = render_depth.grad = None
+        # the rasterizers return the normals with every render; the fused depth / normal terms
+        # compute their own from the depth (these are then not read, nor differentiated)
         total, _ = mapping_loss(render_rgb, render_depth, normals_from_depth(render_depth, K), target_rgb, target_depth,
-                                target_normals, LossWeights(), impl, target)
+                                target_normals, LossWeights(), impl, target, geometry, K)
         total.backward()
 
     return step, render_rgb, target_rgb
@@ -118,18 +122,20 @@ def main() -> None:
     if args.pipeline:
         pipeline(args.frames, args.write)
         return
-    rows = ["| image | loss, torch SSIM (ms) | loss, fused SSIM (ms) | speed-up | SSIM alone, torch / fused (ms) "
-            "| target statistics, once per keyframe (ms) |", "|---|---|---|---|---|---|"]
+    rows = ["| image | loss, all torch (ms) | loss, fused SSIM (ms) | loss, fused SSIM and depth / normal terms (ms) "
+            "| speed-up over all torch | SSIM alone, torch / fused (ms) | target statistics, once per keyframe (ms) |",
+            "|---|---|---|---|---|---|---|"]
     for width, height in SIZES:
         torch_ms = median_ms(loss_step(width, height, "torch")[0], args.repeats)
         step, render_rgb, target_rgb = loss_step(width, height, "fused")
         fused_ms = median_ms(step, args.repeats)
+        both_ms = median_ms(loss_step(width, height, "fused", "fused")[0], args.repeats)
         alone = [median_ms(ssim_step(render_rgb, target_rgb, impl), args.repeats) for impl in ("torch", "fused")]
         statistics_ms = median_ms(lambda: TargetStatistics.of(target_rgb), args.repeats)
-        rows.append(f"| {width}x{height} | {torch_ms:.1f} | {fused_ms:.1f} | {torch_ms / fused_ms:.1f}x "
+        rows.append(f"| {width}x{height} | {torch_ms:.1f} | {fused_ms:.1f} | {both_ms:.1f} | {torch_ms / both_ms:.1f}x "
                     f"| {alone[0]:.1f} / {alone[1]:.1f} | {statistics_ms:.1f} |")
-    section = (f"Machine: {machine()}. Commit: {commit()}. `mapping_loss` forward + backward (all four terms), median of "
-               f"{args.repeats} after two warm-up calls.\n\n" + "\n".join(rows))
+    section = (f"Machine: {machine()}. Commit: {commit()}. `mapping_loss` forward + backward (all four terms, the render's "
+               f"normals from its depth included), median of {args.repeats} after two warm-up calls.\n\n" + "\n".join(rows))
     print(section)
     if args.write:
         write_section(NAME, TITLE, section)

@@ -67,7 +67,8 @@ RUN_ONLY_KEYS = ("output_dir", "overwrite", "resume", "eval", "viz", "mapping.nu
                  "gaussians.keyframe_spill_dir",
                  # implementations of one computation (tested against each other): a map saved with
                  # one continues with another, e.g. a GPU's rasterizer then a CPU's
-                 "gaussians.rasterizer", "gaussians.loss_ssim_impl", "gaussians.cull_cell_size")
+                 "gaussians.rasterizer", "gaussians.loss_ssim_impl", "gaussians.loss_geometry_impl",
+                 "gaussians.cull_cell_size")
 
 
 @dataclass

@@ -46,9 +46,10 @@ def test_bench_mapping_times_the_default_and_the_torch_reference_paths_on_the_sa
     rows = [line for line in lines if line.startswith("| default") or line.startswith("| torch reference")]
     assert len(rows) == 2
     default, reference = ([cell.strip() for cell in row.strip("|").split("|")] for row in rows)
-    assert reference[0] == "torch reference: torch, torch SSIM, no culling"
+    assert reference[0] == "torch reference: torch, torch SSIM, torch depth / normal terms, no culling"
     kernel = CpuKernelRasterizer.unavailable_reason() is None
-    assert default[0] == ("default: cpu_kernel, fused SSIM, cells of 0.5 m" if kernel else "default: torch, torch SSIM, cells of 0.5 m")
+    assert default[0] == ("default: cpu_kernel, fused SSIM, fused depth / normal terms, cells of 0.5 m" if kernel
+                          else "default: torch, torch SSIM, torch depth / normal terms, cells of 0.5 m")
     assert len(default) == len(reference) == 8  # paths, five stages, total, frames/s
     for row in (default, reference):
         stages, total, fps = [float(x) for x in row[1:6]], float(row[6]), float(row[7])

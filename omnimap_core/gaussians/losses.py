@@ -10,6 +10,9 @@ The SSIM has two implementations with the same value and gradient: ``pytorch_mss
 autograd (:func:`ssim_rgb`, any device and dtype) and the compiled one of
 :mod:`omnimap_core.gaussians.fused_ssim` (float32 CPU images), which filters the render only,
 against the target's statistics computed once per keyframe; "auto" takes it where it can run.
+The depth and normal terms likewise: torch (the render's normals as given) or compiled
+(:mod:`omnimap_core.gaussians.fused_geometry`: the normals of the rendered depth and both terms in
+one pass each way, given the render's intrinsics).
 """
 
 from __future__ import annotations
@@ -19,6 +22,8 @@ from dataclasses import dataclass
 import torch
 from pytorch_msssim import ssim
 
+from .fused_geometry import fused_geometry_loss
+from .fused_geometry import resolve as resolve_geometry
 from .fused_ssim import K1, K2, SIGMA, TargetStatistics, fused_ssim, resolve, window_size
 
 
@@ -59,6 +64,8 @@ def mapping_loss(
     weights: LossWeights,
     ssim_impl: str = "auto",
     ssim_target: TargetStatistics | None = None,
+    geometry_impl: str = "auto",
+    intrinsics: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """The paper's weighted loss for one keyframe.
 
@@ -74,6 +81,11 @@ def mapping_loss(
             "auto" (fused for float32 CPU images where the kernel is built, else torch).
         ssim_target: the fused SSIM's statistics of ``target_rgb`` (a keyframe's cached
             ``TrainingView.ssim_target``); computed here when None. Unused by the torch path.
+        geometry_impl: the depth and normal terms' implementation: "torch", "fused" (compiled,
+            from ``render_depth`` and ``intrinsics``; ``render_normals`` is then not read) or
+            "auto" (fused for float32 CPU images where the kernel is built and ``intrinsics``
+            are given, else torch).
+        intrinsics: the render's 3x3 K, for the fused depth and normal terms.
 
     Every term is a mean: the rgb L1 over all pixels and channels, the depth L1 over the pixels
     with valid sensor depth (> 0) only, the normal term over the pixels where both normals are
@@ -86,17 +98,21 @@ def mapping_loss(
     """
     rgb_l1 = (render_rgb - target_rgb).abs().mean()
 
-    valid_depth = target_depth > 0
-    depth_l1 = _masked_mean((render_depth - target_depth).abs(), valid_depth)
+    if geometry_impl == "fused" and intrinsics is None:
+        raise ValueError("the fused depth / normal loss needs the render's intrinsics")
+    geometry = resolve_geometry(geometry_impl, render_depth.device, render_depth.dtype) if intrinsics is not None else "torch"
+    if geometry == "fused":
+        depth_l1, normal = fused_geometry_loss(render_depth, intrinsics, target_depth, target_normals)
+    else:
+        depth_l1 = _masked_mean((render_depth - target_depth).abs(), target_depth > 0)
+        both_normals = (render_normals != 0).any(dim=-1) & (target_normals != 0).any(dim=-1)
+        cosine = (render_normals * target_normals).sum(dim=-1)
+        normal = _masked_mean(1.0 - cosine, both_normals)
 
     if resolve(ssim_impl, render_rgb.device, torch.promote_types(render_rgb.dtype, target_rgb.dtype)) == "fused":
         ssim_value = fused_ssim(render_rgb, TargetStatistics.of(target_rgb) if ssim_target is None else ssim_target)
     else:
         ssim_value = ssim_rgb(render_rgb, target_rgb)
-
-    both_normals = (render_normals != 0).any(dim=-1) & (target_normals != 0).any(dim=-1)
-    cosine = (render_normals * target_normals).sum(dim=-1)
-    normal = _masked_mean(1.0 - cosine, both_normals)
 
     total = (weights.alpha * rgb_l1 + (1.0 - weights.alpha) * depth_l1
              + weights.ssim_weight * (1.0 - ssim_value) + weights.normal * normal)

@@ -35,6 +35,7 @@ import torch
 from torch.profiler import record_function
 
 from omnimap_core.gaussians.culling import CellIndex
+from omnimap_core.gaussians.fused_geometry import resolve as resolve_geometry
 from omnimap_core.gaussians.fused_ssim import resolve as resolve_ssim
 from omnimap_core.gaussians.keyframe_store import KeyframeStore, TrainingView
 from omnimap_core.gaussians.keyframes import KeyframeSelector
@@ -120,6 +121,9 @@ class IncrementalGaussiansConfig:
     #: SSIM implementation: auto (the compiled fused SSIM where it builds and the device is the
     #: CPU, else torch), fused (an error where unavailable) or torch (pytorch_msssim under autograd)
     loss_ssim_impl: str = "auto"
+    #: the depth and normal terms' implementation: auto (compiled, omnimap_core.gaussians.fused_geometry,
+    #: where it builds and the device is the CPU, else torch), fused (an error where unavailable) or torch
+    loss_geometry_impl: str = "auto"
     #: visible-set culling (:mod:`omnimap_core.gaussians.culling`): each training view renders only
     #: the Gaussians of the cells (cubes of this side, metres) that may reach its image, with the
     #: same image and gradients as rendering all of them; null = render every Gaussian
@@ -149,6 +153,10 @@ class IncrementalGaussians(GaussianOptimizer):
             self.ssim_impl = resolve_ssim(config.loss_ssim_impl, self.device)
         except (ValueError, RuntimeError) as error:
             raise ConfigError(f"gaussians.loss_ssim_impl: {error}") from None
+        try:
+            self.geometry_impl = resolve_geometry(config.loss_geometry_impl, self.device)
+        except (ValueError, RuntimeError) as error:
+            raise ConfigError(f"gaussians.loss_geometry_impl: {error}") from None
         self.background = torch.tensor(config.background, dtype=torch.float32, device=self.device)
         self.generator = torch.Generator().manual_seed(config.seed)
         rest = (config.sh_degree + 1) ** 2 - 1
@@ -405,7 +413,7 @@ class IncrementalGaussians(GaussianOptimizer):
                 # the fused SSIM filters the keyframe's image once, on its first iteration
                 ssim_target = view.ssim_target if self.ssim_impl == "fused" else None
                 loss, parts = mapping_loss(sensor_rgb, render.depth, render.normals, view.rgb, view.depth, view.normals,
-                                           self.loss_weights, self.ssim_impl, ssim_target)
+                                           self.loss_weights, self.ssim_impl, ssim_target, self.geometry_impl, view.camera.K)
             with record_function("gaussians.backward"):
                 loss.backward()
                 if self.cells is not None:
