@@ -99,3 +99,29 @@ def cached_loader(name: str, source: Path, signatures: dict[str, tuple], unavail
         return library, reason
 
     return load
+
+
+#: how a computation with a compiled CPU kernel and a torch twin is chosen (a config key's values)
+IMPLEMENTATIONS = ("auto", "fused", "torch")
+
+
+def float32_cpu_reason(what: str, device, dtype, loader) -> str | None:
+    """None where a kernel of ``loader`` (a :func:`cached_loader`) can take ``dtype`` tensors on
+    ``device`` (building it on first call), else why not."""
+    if torch.device(device).type != "cpu" or dtype != torch.float32:
+        return f"the compiled {what} takes float32 CPU tensors, not {dtype} on {device}"
+    return loader()[1]
+
+
+def choose_implementation(choice: str, what: str, reason) -> str:
+    """"fused" or "torch" for a ``choice`` among IMPLEMENTATIONS of how to compute ``what``: auto =
+    fused unless ``reason()`` (called only then) says why it cannot run; fused where it cannot is
+    an error."""
+    if choice not in IMPLEMENTATIONS:
+        raise ValueError(f"{what} implementation: one of {', '.join(IMPLEMENTATIONS)}, got {choice!r}")
+    if choice == "torch":
+        return choice
+    why = reason()
+    if why and choice == "fused":
+        raise RuntimeError(f"fused {what} unavailable: {why} (choose 'torch' or 'auto')")
+    return "torch" if why else "fused"

@@ -18,8 +18,7 @@ from pathlib import Path
 
 import torch
 
-from ..native import INT, INT64, POINTER, cached_loader
-from .fused_ssim import IMPLEMENTATIONS
+from ..native import INT, INT64, POINTER, cached_loader, choose_implementation, float32_cpu_reason
 
 _i, _p = INT64, POINTER
 SIGNATURES = {
@@ -35,21 +34,12 @@ library = cached_loader("omnimap_geometry_loss_kernel", Path(__file__).with_name
 def unavailable_reason(device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32) -> str | None:
     """None where the fused terms can run on images of this device and dtype, else why not
     (building the kernel on first call)."""
-    if torch.device(device).type != "cpu" or dtype != torch.float32:
-        return f"the compiled depth / normal loss takes float32 CPU images, not {dtype} on {device}"
-    return library()[1]
+    return float32_cpu_reason("depth / normal loss", device, dtype, library)
 
 
 def resolve(choice: str, device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32) -> str:
     """"fused" or "torch" for a choice (auto = fused where it can run); "fused" where it cannot is an error."""
-    if choice not in IMPLEMENTATIONS:
-        raise ValueError(f"depth / normal loss implementation: one of {', '.join(IMPLEMENTATIONS)}, got {choice!r}")
-    if choice == "torch":
-        return choice
-    reason = unavailable_reason(device, dtype)
-    if reason and choice == "fused":
-        raise RuntimeError(f"fused depth / normal loss unavailable: {reason} (choose 'torch' or 'auto')")
-    return "torch" if reason else "fused"
+    return choose_implementation(choice, "depth / normal loss", lambda: unavailable_reason(device, dtype))
 
 
 def _float32_cpu(name: str, tensor: torch.Tensor, shape: tuple[int, ...]) -> torch.Tensor:

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import torch
 
-from ..native import DOUBLE, INT, INT64, POINTER, cached_loader
+from ..native import DOUBLE, INT, INT64, POINTER, cached_loader, choose_implementation, float32_cpu_reason
 
 SOURCE = Path(__file__).with_name("ssim_kernel.cpp")
 _i, _p = INT64, POINTER
@@ -39,9 +39,6 @@ C1, C2 = K1**2, K2**2
 
 #: () -> (the compiled kernel, None) or (None, why it is unavailable)
 library = cached_loader("omnimap_ssim_kernel", SOURCE, SIGNATURES, "fused SSIM unavailable (%s); the loss uses pytorch_msssim")
-
-IMPLEMENTATIONS = ("auto", "fused", "torch")
-
 
 def window_size(height: int, width: int) -> int:
     """The largest odd window up to 11 pixels that fits the image (pytorch_msssim takes odd
@@ -71,22 +68,13 @@ def gaussian_window(size: int) -> torch.Tensor:
 def unavailable_reason(device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32) -> str | None:
     """None where the fused SSIM can run on images of this device and dtype, else why not
     (building the kernel on first call)."""
-    if torch.device(device).type != "cpu" or dtype != torch.float32:
-        return f"the compiled SSIM takes float32 CPU images, not {dtype} on {device}"
-    return library()[1]
+    return float32_cpu_reason("SSIM", device, dtype, library)
 
 
 def resolve(choice: str, device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32) -> str:
     """The implementation, "fused" or "torch", that a choice takes for images of this device and
     dtype: auto = fused where it can run, else torch; "fused" where it cannot is an error."""
-    if choice not in IMPLEMENTATIONS:
-        raise ValueError(f"SSIM implementation: one of {', '.join(IMPLEMENTATIONS)}, got {choice!r}")
-    if choice == "torch":
-        return choice
-    reason = unavailable_reason(device, dtype)
-    if reason and choice == "fused":
-        raise RuntimeError(f"fused SSIM unavailable: {reason} (choose 'torch' or 'auto')")
-    return "torch" if reason else "fused"
+    return choose_implementation(choice, "SSIM", lambda: unavailable_reason(device, dtype))
 
 
 def _kernel():
