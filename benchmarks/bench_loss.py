@@ -8,7 +8,7 @@ training iteration calls it, the render's normals from its depth included: all i
 (pytorch_msssim and the depth / normal terms under autograd), with the compiled SSIM (against the
 target's statistics, cached per keyframe as in training, so not timed; their one-off cost per
 keyframe is its own column), and with the compiled depth / normal terms as well (the default);
-and the SSIM term alone each way. Median over
+and the SSIM term and the depth / normal terms alone each way. Median over
 ``--repeats`` after two warm-up calls; ``--write`` replaces this benchmark's section of
 benchmarks/RESULTS.md.
 
@@ -28,7 +28,8 @@ import torch
 from results import commit, machine, run_pipeline, write_section
 
 from omnimap_core.gaussians.fused_ssim import TargetStatistics, fused_ssim, unavailable_reason
-from omnimap_core.gaussians.losses import LossWeights, mapping_loss, ssim_rgb
+from omnimap_core.gaussians.fused_geometry import fused_geometry_loss
+from omnimap_core.gaussians.losses import LossWeights, _masked_mean, mapping_loss, ssim_rgb
 from omnimap_core.gaussians.normals import normals_from_depth
 
 NAME, TITLE = "bench_loss", "Mapping loss: fused SSIM vs torch"
@@ -67,6 +68,29 @@ def loss_step(width: int, height: int, impl: str, geometry: str = "torch"):
         total.backward()
 
     return step, render_rgb, target_rgb
+
+
+def geometry_step(width: int, height: int, impl: str):
+    """A function running the depth and normal terms' forward + backward alone (the render's
+    normals from its depth included for the torch path)."""
+    generator = torch.Generator().manual_seed(0)
+    K = torch.tensor([[0.8 * width, 0.0, width / 2], [0.0, 0.8 * width, height / 2], [0.0, 0.0, 1.0]])
+    target_depth = 1.0 + torch.rand(height, width, generator=generator)
+    target_normals = normals_from_depth(target_depth, K)
+    render_depth = (target_depth + 0.01 * torch.randn(height, width, generator=generator)).requires_grad_(True)
+
+    def step():
+        render_depth.grad = None
+        if impl == "fused":
+            depth_l1, normal = fused_geometry_loss(render_depth, K, target_depth, target_normals)
+        else:
+            normals = normals_from_depth(render_depth, K)
+            both = (normals != 0).any(dim=-1) & (target_normals != 0).any(dim=-1)
+            depth_l1 = _masked_mean((render_depth - target_depth).abs(), target_depth > 0)
+            normal = _masked_mean(1.0 - (normals * target_normals).sum(dim=-1), both)
+        (0.1 * depth_l1 + 0.05 * normal).backward()
+
+    return step
 
 
 def ssim_step(render_rgb: torch.Tensor, target_rgb: torch.Tensor, impl: str):
@@ -123,17 +147,19 @@ def main() -> None:
         pipeline(args.frames, args.write)
         return
     rows = ["| image | loss, all torch (ms) | loss, fused SSIM (ms) | loss, fused SSIM and depth / normal terms (ms) "
-            "| speed-up over all torch | SSIM alone, torch / fused (ms) | target statistics, once per keyframe (ms) |",
-            "|---|---|---|---|---|---|---|"]
+            "| speed-up over all torch | SSIM alone, torch / fused (ms) | depth / normal terms alone, torch / fused (ms) "
+            "| target statistics, once per keyframe (ms) |",
+            "|---|---|---|---|---|---|---|---|"]
     for width, height in SIZES:
         torch_ms = median_ms(loss_step(width, height, "torch")[0], args.repeats)
         step, render_rgb, target_rgb = loss_step(width, height, "fused")
         fused_ms = median_ms(step, args.repeats)
         both_ms = median_ms(loss_step(width, height, "fused", "fused")[0], args.repeats)
         alone = [median_ms(ssim_step(render_rgb, target_rgb, impl), args.repeats) for impl in ("torch", "fused")]
+        geometry = [median_ms(geometry_step(width, height, impl), args.repeats) for impl in ("torch", "fused")]
         statistics_ms = median_ms(lambda: TargetStatistics.of(target_rgb), args.repeats)
         rows.append(f"| {width}x{height} | {torch_ms:.1f} | {fused_ms:.1f} | {both_ms:.1f} | {torch_ms / both_ms:.1f}x "
-                    f"| {alone[0]:.1f} / {alone[1]:.1f} | {statistics_ms:.1f} |")
+                    f"| {alone[0]:.1f} / {alone[1]:.1f} | {geometry[0]:.1f} / {geometry[1]:.1f} | {statistics_ms:.1f} |")
     section = (f"Machine: {machine()}. Commit: {commit()}. `mapping_loss` forward + backward (all four terms, the render's "
                f"normals from its depth included), median of {args.repeats} after two warm-up calls.\n\n" + "\n".join(rows))
     print(section)
