@@ -104,7 +104,7 @@ def sh_to_rgb(sh: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
 def appearance(gaussians: Gaussians, camera: RenderCamera) -> tuple[torch.Tensor, torch.Tensor]:
     """Peak opacities sigmoid(logit) [N] and the view-dependent colours [N, 3] seen from ``camera``."""
     if gaussians.sh.shape[1] == 1:  # degree 0, as the mapping trains: no view direction needed
-        colors = torch.clamp_min(SH_C0 * gaussians.sh[:, 0] + 0.5, 0.0)
+        colors = torch.clamp_min(SH_C0 * gaussians.sh.squeeze(1) + 0.5, 0.0)  # a view: its backward copies nothing
     else:
         camera_centre = camera.T_world_cam[:3, 3].to(device=gaussians.means.device, dtype=gaussians.means.dtype)
         colors = sh_to_rgb(gaussians.sh, F.normalize(gaussians.means - camera_centre, dim=-1))

@@ -437,8 +437,10 @@ class IncrementalGaussians(GaussianOptimizer):
 
     @staticmethod
     def _as_gaussians(p: dict[str, torch.Tensor]) -> Gaussians:
+        # degree 0 (no sh_rest coefficients): the dc terms themselves, no copy to differentiate through
+        sh = p["sh_dc"] if p["sh_rest"].shape[1] == 0 else torch.cat([p["sh_dc"], p["sh_rest"]], dim=1)
         return Gaussians(means=p["means"], quats=p["quats"], log_scales=p["log_scales"],
-                         opacity_logits=p["opacity_logits"], sh=torch.cat([p["sh_dc"], p["sh_rest"]], dim=1))
+                         opacity_logits=p["opacity_logits"], sh=sh)
 
 
 @hookimpl
