@@ -4,15 +4,15 @@
 // opacities come from torch. Plain C++ with an extern "C" interface called through ctypes: without torch headers
 // it compiles in about a second instead of most of a minute.
 //
-// Parallelism: OpenMP over tiles (binning: over tile rows; projection: over Gaussians). Inside a tile the innermost loop runs
-// over one row of the tile's pixels for one Gaussian at a time, so that it vectorises; every
-// per-pixel decision is a select, not a branch.
+// Parallelism: OpenMP over tiles (binning: over Gaussians; projection: over Gaussians, vectorised
+// across them). Inside a tile the innermost loop runs over one row of the tile's pixels for one
+// Gaussian at a time, so that it vectorises; every per-pixel decision is a select, not a branch.
 //
 // Forward and backward must take the same per-pixel decisions (does Gaussian k count here?), so
 // both evaluate alpha through the same inline functions, and the file is built without
 // -ffast-math and with -ffp-contract=off (see cpu_kernel.py): the compiler may then neither
-// reassociate nor fuse differently in the two loops. exp() comes from our own vectorisable
-// polynomial, since glibc's vector expf is only used under -ffast-math.
+// reassociate nor fuse differently in the two loops. exp() and the projection's log() come from our
+// own vectorisable polynomials, since glibc's vector expf / logf are only used under -ffast-math.
 
 #include <omp.h>
 
@@ -50,6 +50,33 @@ inline float exp_approx(float x) {
   float scale;
   std::memcpy(&scale, &bits, sizeof scale);
   return p * scale;
+}
+
+// ln(x) for x >= 1 to ~1 ulp (Cephes logf), vectorisable as exp_approx is.
+inline float log_approx(float x) {
+  int32_t bits;
+  std::memcpy(&bits, &x, sizeof bits);
+  float e = static_cast<float>(((bits >> 23) & 0xFF) - 126);
+  bits = (bits & 0x807FFFFF) | 0x3F000000;  // the mantissa, in [0.5, 1)
+  float m;
+  std::memcpy(&m, &bits, sizeof m);
+  const bool low = m < 0.707106781186547524f;
+  e = low ? e - 1.0f : e;
+  m = low ? m + m - 1.0f : m - 1.0f;
+  const float z = m * m;
+  float y = 7.0376836292e-2f;
+  y = y * m - 1.1514610310e-1f;
+  y = y * m + 1.1676998740e-1f;
+  y = y * m - 1.2420140846e-1f;
+  y = y * m + 1.4249322787e-1f;
+  y = y * m - 1.6668057665e-1f;
+  y = y * m + 2.0000714765e-1f;
+  y = y * m - 2.4999993993e-1f;
+  y = y * m + 3.3333331174e-1f;
+  y = y * m * z;
+  y += -2.12194440e-4f * e;
+  y += -0.5f * z;
+  return m + y + 0.693359375f * e;
 }
 
 // the exponent of the Gaussian at offset (dx, dy) from its centre, as the reference computes it
@@ -545,54 +572,69 @@ namespace {
 
 // ---- Projection (EWA, as omnimap_core/gaussians/projection.py) ----------------------------------
 // camera: R_cw (row-major 3x3), t_cw, fx, fy, cx, cy, near, lim_x, lim_y (the Jacobian's clamp of
-// x/z and y/z), width, height. Same expressions, in the same order, as the torch projection; the
-// colours and opacities stay in torch (elementwise, cheap there).
-struct Camera {
-  float R[9], t[3], fx, fy, cx, cy, near_plane, lim_x, lim_y;
-  int width, height;
-};
+// x/z and y/z). Same expressions, in the same order, as the torch projection; the colours and
+// opacities stay in torch (elementwise, cheap there). Scales and the opacity's extent use the
+// inline exp / log polynomials (1 ulp), so that the loops over Gaussians vectorise.
 
 inline float clampf(float x, float lo, float hi) { return x < lo ? lo : (x > hi ? hi : x); }
 
-// rotation of the normalised (w, x, y, z) quaternion, row-major
-inline void quat_rotation(const float* q, float* R, float* qn) {
-  const float norm = std::max(std::sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]), 1e-12f);
-  const float w = q[0] / norm, x = q[1] / norm, y = q[2] / norm, z = q[3] / norm;
-  qn[0] = w, qn[1] = x, qn[2] = y, qn[3] = z;
-  R[0] = 1 - 2 * (y * y + z * z), R[1] = 2 * (x * y - w * z), R[2] = 2 * (x * z + w * y);
-  R[3] = 2 * (x * y + w * z), R[4] = 1 - 2 * (x * x + z * z), R[5] = 2 * (y * z - w * x);
-  R[6] = 2 * (x * z - w * y), R[7] = 2 * (y * z + w * x), R[8] = 1 - 2 * (x * x + y * y);
-}
+// The camera as the projection reads it (see _camera_parameters in cpu_kernel.py).
+struct Cam {
+  float R0, R1, R2, R3, R4, R5, R6, R7, R8, t0, t1, t2, fx, fy, cx, cy, near_plane, lim_x, lim_y;
+};
 
-// The per-Gaussian intermediates the backward needs again (recomputed there, not stored).
-struct Projection {
-  float p[3], zz, xz, yz, tx, ty, J[4];  // J: fx/zz, -fx tx/zz, fy/zz, -fy ty/zz
-  float JW[6], M[9], Rq[9], qn[4], s[3], A[6], a, b, c, det;
+// A Gaussian's projection and the intermediates its backward needs: scalar members only, so
+// that the loops over Gaussians vectorise (GCC gives a struct with array members a per-lane
+// array in an `omp simd` loop and then does not vectorise).
+struct Projected {
+  float p0, p1, p2, zz, xz, yz, tx, ty;
+  float W0, W1, W2, W3, W4, W5;  // J R_cw, J = [[fx/z, 0, -fx tx/z], [0, fy/z, -fy ty/z]]
+  float w, x, y, z, norm;        // the unit quaternion and |q|
+  float Q0, Q1, Q2, Q3, Q4, Q5, Q6, Q7, Q8;  // its rotation, row-major
+  float s0, s1, s2;
+  float M0, M1, M2, M3, M4, M5, M6, M7, M8;  // Q diag(s)
+  float A0, A1, A2, A3, A4, A5;  // W M
+  float a, b, c, det;            // the 2-D covariance [[a, b], [b, c]] (with the 0.3 px² low-pass)
   bool in_front;
 };
 
-inline void project_one(const Camera& cam, const float* m, const float* q, const float* log_s, Projection& P) {
-  for (int r = 0; r < 3; ++r) P.p[r] = cam.R[3 * r] * m[0] + cam.R[3 * r + 1] * m[1] + cam.R[3 * r + 2] * m[2] + cam.t[r];
-  P.in_front = P.p[2] > cam.near_plane;
-  P.zz = P.in_front ? P.p[2] : 1.0f;
-  P.xz = P.p[0] / P.zz, P.yz = P.p[1] / P.zz;
-  P.tx = clampf(P.xz, -cam.lim_x, cam.lim_x), P.ty = clampf(P.yz, -cam.lim_y, cam.lim_y);
-  P.J[0] = cam.fx / P.zz, P.J[1] = -cam.fx * P.tx / P.zz, P.J[2] = cam.fy / P.zz, P.J[3] = -cam.fy * P.ty / P.zz;
-  for (int k = 0; k < 3; ++k) {  // JW = J R_cw, J = [[J0, 0, J1], [0, J2, J3]]
-    P.JW[k] = P.J[0] * cam.R[k] + P.J[1] * cam.R[6 + k];
-    P.JW[3 + k] = P.J[2] * cam.R[3 + k] + P.J[3] * cam.R[6 + k];
-  }
-  quat_rotation(q, P.Rq, P.qn);
-  for (int k = 0; k < 3; ++k) P.s[k] = std::exp(log_s[k]);
-  for (int r = 0; r < 3; ++r)
-    for (int k = 0; k < 3; ++k) P.M[3 * r + k] = P.Rq[3 * r + k] * P.s[k];
-  for (int r = 0; r < 2; ++r)
-    for (int k = 0; k < 3; ++k)
-      P.A[3 * r + k] = P.JW[3 * r] * P.M[k] + P.JW[3 * r + 1] * P.M[3 + k] + P.JW[3 * r + 2] * P.M[6 + k];
-  P.a = P.A[0] * P.A[0] + P.A[1] * P.A[1] + P.A[2] * P.A[2] + 0.3f;
-  P.b = P.A[0] * P.A[3] + P.A[1] * P.A[4] + P.A[2] * P.A[5];
-  P.c = P.A[3] * P.A[3] + P.A[4] * P.A[4] + P.A[5] * P.A[5] + 0.3f;
+// Same expressions, in the same order, as the torch projection.
+__attribute__((always_inline)) inline Projected project(const Cam& k, const float* m, const float* q, const float* log_s) {
+  Projected P;
+  P.p0 = k.R0 * m[0] + k.R1 * m[1] + k.R2 * m[2] + k.t0;
+  P.p1 = k.R3 * m[0] + k.R4 * m[1] + k.R5 * m[2] + k.t1;
+  P.p2 = k.R6 * m[0] + k.R7 * m[1] + k.R8 * m[2] + k.t2;
+  P.in_front = P.p2 > k.near_plane;
+  P.zz = P.in_front ? P.p2 : 1.0f;
+  P.xz = P.p0 / P.zz, P.yz = P.p1 / P.zz;
+  P.tx = clampf(P.xz, -k.lim_x, k.lim_x), P.ty = clampf(P.yz, -k.lim_y, k.lim_y);
+  const float J0 = k.fx / P.zz, J1 = -k.fx * P.tx / P.zz, J2 = k.fy / P.zz, J3 = -k.fy * P.ty / P.zz;
+  P.W0 = J0 * k.R0 + J1 * k.R6, P.W1 = J0 * k.R1 + J1 * k.R7, P.W2 = J0 * k.R2 + J1 * k.R8;
+  P.W3 = J2 * k.R3 + J3 * k.R6, P.W4 = J2 * k.R4 + J3 * k.R7, P.W5 = J2 * k.R5 + J3 * k.R8;
+  P.norm = std::max(std::sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]), 1e-12f);
+  const float w = q[0] / P.norm, x = q[1] / P.norm, y = q[2] / P.norm, z = q[3] / P.norm;
+  P.w = w, P.x = x, P.y = y, P.z = z;
+  P.Q0 = 1 - 2 * (y * y + z * z), P.Q1 = 2 * (x * y - w * z), P.Q2 = 2 * (x * z + w * y);
+  P.Q3 = 2 * (x * y + w * z), P.Q4 = 1 - 2 * (x * x + z * z), P.Q5 = 2 * (y * z - w * x);
+  P.Q6 = 2 * (x * z - w * y), P.Q7 = 2 * (y * z + w * x), P.Q8 = 1 - 2 * (x * x + y * y);
+  P.s0 = exp_approx(log_s[0]), P.s1 = exp_approx(log_s[1]), P.s2 = exp_approx(log_s[2]);
+  P.M0 = P.Q0 * P.s0, P.M1 = P.Q1 * P.s1, P.M2 = P.Q2 * P.s2;
+  P.M3 = P.Q3 * P.s0, P.M4 = P.Q4 * P.s1, P.M5 = P.Q5 * P.s2;
+  P.M6 = P.Q6 * P.s0, P.M7 = P.Q7 * P.s1, P.M8 = P.Q8 * P.s2;
+  P.A0 = P.W0 * P.M0 + P.W1 * P.M3 + P.W2 * P.M6, P.A1 = P.W0 * P.M1 + P.W1 * P.M4 + P.W2 * P.M7;
+  P.A2 = P.W0 * P.M2 + P.W1 * P.M5 + P.W2 * P.M8, P.A3 = P.W3 * P.M0 + P.W4 * P.M3 + P.W5 * P.M6;
+  P.A4 = P.W3 * P.M1 + P.W4 * P.M4 + P.W5 * P.M7, P.A5 = P.W3 * P.M2 + P.W4 * P.M5 + P.W5 * P.M8;
+  P.a = P.A0 * P.A0 + P.A1 * P.A1 + P.A2 * P.A2 + 0.3f;
+  P.b = P.A0 * P.A3 + P.A1 * P.A4 + P.A2 * P.A5;
+  P.c = P.A3 * P.A3 + P.A4 * P.A4 + P.A5 * P.A5 + 0.3f;
   P.det = P.a * P.c - P.b * P.b;
+  return P;
+}
+
+inline Cam read_camera(const float* camera) {
+  Cam k;
+  std::memcpy(&k, camera, sizeof k);
+  return k;
 }
 
 }  // namespace
@@ -603,24 +645,22 @@ extern "C" {
 void omnimap_project_forward(int64_t n, const float* means, const float* quats, const float* log_scales,
                              const float* opacities, const float* camera, int width, int height, int threads,
                              float* means2d, float* depths, float* conics, int32_t* radii) {
-  Camera cam;
-  std::memcpy(&cam, camera, 19 * sizeof(float));
-  cam.width = width, cam.height = height;
-#pragma omp parallel for num_threads(threads) schedule(static)
+  const Cam k = read_camera(camera);
+  const float right = width - 1.0f, bottom = height - 1.0f;
+#pragma omp parallel for simd num_threads(threads) schedule(simd:static)
   for (int64_t g = 0; g < n; ++g) {
-    Projection P;
-    project_one(cam, means + 3 * g, quats + 4 * g, log_scales + 3 * g, P);
-    const float u = cam.fx * P.xz + cam.cx, v = cam.fy * P.yz + cam.cy;
+    const Projected P = project(k, means + 3 * g, quats + 4 * g, log_scales + 3 * g);
+    const float u = k.fx * P.xz + k.cx, v = k.fy * P.yz + k.cy;
     means2d[2 * g] = u, means2d[2 * g + 1] = v;
-    depths[g] = P.p[2];
+    depths[g] = P.p2;
     conics[3 * g] = P.c / P.det, conics[3 * g + 1] = -P.b / P.det, conics[3 * g + 2] = P.a / P.det;
     const float o = opacities[g];
-    const float extent = std::sqrt(2.0f * std::log(std::max(255.0f * o, 1.0f)));
+    const float extent = std::sqrt(2.0f * log_approx(std::max(255.0f * o, 1.0f)));
     const float mid = 0.5f * (P.a + P.c);
     const float lambda_max = mid + std::sqrt(std::max(mid * mid - P.det, 0.0f));
     const float radius = std::ceil(extent * std::sqrt(lambda_max));
-    bool visible = P.in_front && o >= kAlphaThreshold && radius > 0;
-    visible = visible && u + radius >= 0 && u - radius <= width - 1 && v + radius >= 0 && v - radius <= height - 1;
+    const bool visible = P.in_front & (o >= kAlphaThreshold) & (radius > 0) & (u + radius >= 0) & (u - radius <= right) &
+                         (v + radius >= 0) & (v - radius <= bottom);
     radii[g] = visible ? static_cast<int32_t>(std::min(radius, 1073741824.0f)) : 0;
   }
 }
@@ -632,12 +672,10 @@ void omnimap_project_backward(int64_t n, const float* means, const float* quats,
                               const float* camera, int threads, const float* grad_means2d,
                               const float* grad_depths, const float* grad_conics, float* grad_means,
                               float* grad_quats, float* grad_log_scales) {
-  Camera cam;
-  std::memcpy(&cam, camera, 19 * sizeof(float));
-#pragma omp parallel for num_threads(threads) schedule(static)
+  const Cam k = read_camera(camera);
+#pragma omp parallel for simd num_threads(threads) schedule(simd:static)
   for (int64_t g = 0; g < n; ++g) {
-    Projection P;
-    project_one(cam, means + 3 * g, quats + 4 * g, log_scales + 3 * g, P);
+    const Projected P = project(k, means + 3 * g, quats + 4 * g, log_scales + 3 * g);
     const float gu = grad_means2d[2 * g], gv = grad_means2d[2 * g + 1];
     const float g0 = grad_conics[3 * g], g1 = grad_conics[3 * g + 1], g2 = grad_conics[3 * g + 2];
     // conic = (c, -b, a) / det, det = a c - b^2
@@ -645,54 +683,46 @@ void omnimap_project_backward(int64_t n, const float* means, const float* quats,
     const float ga = -c * c * inv2 * g0 + b * c * inv2 * g1 - b * b * inv2 * g2;
     const float gb = 2 * b * c * inv2 * g0 + (-inv - 2 * b * b * inv2) * g1 + 2 * a * b * inv2 * g2;
     const float gc = -b * b * inv2 * g0 + a * b * inv2 * g1 - a * a * inv2 * g2;
-    float gA[6];
-    for (int k = 0; k < 3; ++k) {
-      gA[k] = 2 * ga * P.A[k] + gb * P.A[3 + k];
-      gA[3 + k] = 2 * gc * P.A[3 + k] + gb * P.A[k];
-    }
-    // A = JW M: dJW = dA M^T, dM = JW^T dA
-    float gJW[6], gM[9];
-    for (int r = 0; r < 2; ++r)
-      for (int k = 0; k < 3; ++k)
-        gJW[3 * r + k] = gA[3 * r] * P.M[3 * k] + gA[3 * r + 1] * P.M[3 * k + 1] + gA[3 * r + 2] * P.M[3 * k + 2];
-    for (int r = 0; r < 3; ++r)
-      for (int k = 0; k < 3; ++k) gM[3 * r + k] = P.JW[r] * gA[k] + P.JW[3 + r] * gA[3 + k];
-    // M = Rq diag(s), s = exp(log_s)
-    float gR[9];
-    for (int k = 0; k < 3; ++k) {
-      float gs = 0.0f;
-      for (int r = 0; r < 3; ++r) {
-        gR[3 * r + k] = gM[3 * r + k] * P.s[k];
-        gs += gM[3 * r + k] * P.Rq[3 * r + k];
-      }
-      grad_log_scales[3 * g + k] = gs * P.s[k];
-    }
-    const float w = P.qn[0], x = P.qn[1], y = P.qn[2], z = P.qn[3];
-    float gq[4];
-    gq[0] = 2 * (-z * gR[1] + y * gR[2] + z * gR[3] - x * gR[5] - y * gR[6] + x * gR[7]);
-    gq[1] = 2 * (y * gR[1] + z * gR[2] + y * gR[3] - 2 * x * gR[4] - w * gR[5] + z * gR[6] + w * gR[7] - 2 * x * gR[8]);
-    gq[2] = 2 * (-2 * y * gR[0] + x * gR[1] + w * gR[2] + x * gR[3] + z * gR[5] - w * gR[6] + z * gR[7] - 2 * y * gR[8]);
-    gq[3] = 2 * (-2 * z * gR[0] - w * gR[1] + x * gR[2] + w * gR[3] - 2 * z * gR[4] + y * gR[5] + x * gR[6] + y * gR[7]);
-    // through the normalisation qn = q / |q|
-    const float* q = quats + 4 * g;
-    const float norm = std::max(std::sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]), 1e-12f);
-    const float dot = w * gq[0] + x * gq[1] + y * gq[2] + z * gq[3];
-    for (int k = 0; k < 4; ++k) grad_quats[4 * g + k] = (gq[k] - P.qn[k] * dot) / norm;
-    // JW = J R_cw -> dJ; J = (fx/zz, -fx tx/zz, fy/zz, -fy ty/zz)
-    const float gJ0 = gJW[0] * cam.R[0] + gJW[1] * cam.R[1] + gJW[2] * cam.R[2];
-    const float gJ1 = gJW[0] * cam.R[6] + gJW[1] * cam.R[7] + gJW[2] * cam.R[8];
-    const float gJ2 = gJW[3] * cam.R[3] + gJW[4] * cam.R[4] + gJW[5] * cam.R[5];
-    const float gJ3 = gJW[3] * cam.R[6] + gJW[4] * cam.R[7] + gJW[5] * cam.R[8];
+    const float gA0 = 2 * ga * P.A0 + gb * P.A3, gA1 = 2 * ga * P.A1 + gb * P.A4, gA2 = 2 * ga * P.A2 + gb * P.A5;
+    const float gA3 = 2 * gc * P.A3 + gb * P.A0, gA4 = 2 * gc * P.A4 + gb * P.A1, gA5 = 2 * gc * P.A5 + gb * P.A2;
+    // A = W M: dW = dA M^T, dM = W^T dA
+    const float gW0 = gA0 * P.M0 + gA1 * P.M1 + gA2 * P.M2, gW1 = gA0 * P.M3 + gA1 * P.M4 + gA2 * P.M5;
+    const float gW2 = gA0 * P.M6 + gA1 * P.M7 + gA2 * P.M8, gW3 = gA3 * P.M0 + gA4 * P.M1 + gA5 * P.M2;
+    const float gW4 = gA3 * P.M3 + gA4 * P.M4 + gA5 * P.M5, gW5 = gA3 * P.M6 + gA4 * P.M7 + gA5 * P.M8;
+    const float gM0 = P.W0 * gA0 + P.W3 * gA3, gM1 = P.W0 * gA1 + P.W3 * gA4, gM2 = P.W0 * gA2 + P.W3 * gA5;
+    const float gM3 = P.W1 * gA0 + P.W4 * gA3, gM4 = P.W1 * gA1 + P.W4 * gA4, gM5 = P.W1 * gA2 + P.W4 * gA5;
+    const float gM6 = P.W2 * gA0 + P.W5 * gA3, gM7 = P.W2 * gA1 + P.W5 * gA4, gM8 = P.W2 * gA2 + P.W5 * gA5;
+    // M = Q diag(s), s = exp(log_s)
+    grad_log_scales[3 * g] = (gM0 * P.Q0 + gM3 * P.Q3 + gM6 * P.Q6) * P.s0;
+    grad_log_scales[3 * g + 1] = (gM1 * P.Q1 + gM4 * P.Q4 + gM7 * P.Q7) * P.s1;
+    grad_log_scales[3 * g + 2] = (gM2 * P.Q2 + gM5 * P.Q5 + gM8 * P.Q8) * P.s2;
+    const float gR0 = gM0 * P.s0, gR1 = gM1 * P.s1, gR2 = gM2 * P.s2, gR3 = gM3 * P.s0, gR4 = gM4 * P.s1;
+    const float gR5 = gM5 * P.s2, gR6 = gM6 * P.s0, gR7 = gM7 * P.s1, gR8 = gM8 * P.s2;
+    const float w = P.w, x = P.x, y = P.y, z = P.z;
+    const float gq0 = 2 * (-z * gR1 + y * gR2 + z * gR3 - x * gR5 - y * gR6 + x * gR7);
+    const float gq1 = 2 * (y * gR1 + z * gR2 + y * gR3 - 2 * x * gR4 - w * gR5 + z * gR6 + w * gR7 - 2 * x * gR8);
+    const float gq2 = 2 * (-2 * y * gR0 + x * gR1 + w * gR2 + x * gR3 + z * gR5 - w * gR6 + z * gR7 - 2 * y * gR8);
+    const float gq3 = 2 * (-2 * z * gR0 - w * gR1 + x * gR2 + w * gR3 - 2 * z * gR4 + y * gR5 + x * gR6 + y * gR7);
+    // through the normalisation q / |q|
+    const float dot = w * gq0 + x * gq1 + y * gq2 + z * gq3;
+    grad_quats[4 * g] = (gq0 - w * dot) / P.norm;
+    grad_quats[4 * g + 1] = (gq1 - x * dot) / P.norm;
+    grad_quats[4 * g + 2] = (gq2 - y * dot) / P.norm;
+    grad_quats[4 * g + 3] = (gq3 - z * dot) / P.norm;
+    // W = J R_cw -> dJ; J = (fx/zz, -fx tx/zz, fy/zz, -fy ty/zz)
+    const float gJ0 = gW0 * k.R0 + gW1 * k.R1 + gW2 * k.R2, gJ1 = gW0 * k.R6 + gW1 * k.R7 + gW2 * k.R8;
+    const float gJ2 = gW3 * k.R3 + gW4 * k.R4 + gW5 * k.R5, gJ3 = gW3 * k.R6 + gW4 * k.R7 + gW5 * k.R8;
     const float zz = P.zz, inv_z = 1.0f / zz, inv_z2 = inv_z * inv_z;
-    float gzz = -cam.fx * inv_z2 * gJ0 + cam.fx * P.tx * inv_z2 * gJ1 - cam.fy * inv_z2 * gJ2 + cam.fy * P.ty * inv_z2 * gJ3;
-    const float gtx = -cam.fx * inv_z * gJ1, gty = -cam.fy * inv_z * gJ3;
-    const bool x_inside = P.xz >= -cam.lim_x && P.xz <= cam.lim_x, y_inside = P.yz >= -cam.lim_y && P.yz <= cam.lim_y;
-    const float gxz = cam.fx * gu + (x_inside ? gtx : 0.0f), gyz = cam.fy * gv + (y_inside ? gty : 0.0f);
-    float gp[3];
-    gp[0] = gxz * inv_z, gp[1] = gyz * inv_z;
-    gzz += -P.p[0] * inv_z2 * gxz - P.p[1] * inv_z2 * gyz;
-    gp[2] = grad_depths[g] + (P.in_front ? gzz : 0.0f);
-    for (int k = 0; k < 3; ++k) grad_means[3 * g + k] = cam.R[k] * gp[0] + cam.R[3 + k] * gp[1] + cam.R[6 + k] * gp[2];
+    float gzz = -k.fx * inv_z2 * gJ0 + k.fx * P.tx * inv_z2 * gJ1 - k.fy * inv_z2 * gJ2 + k.fy * P.ty * inv_z2 * gJ3;
+    const float gtx = -k.fx * inv_z * gJ1, gty = -k.fy * inv_z * gJ3;
+    const bool x_inside = (P.xz >= -k.lim_x) & (P.xz <= k.lim_x), y_inside = (P.yz >= -k.lim_y) & (P.yz <= k.lim_y);
+    const float gxz = k.fx * gu + (x_inside ? gtx : 0.0f), gyz = k.fy * gv + (y_inside ? gty : 0.0f);
+    const float gp0 = gxz * inv_z, gp1 = gyz * inv_z;
+    gzz += -P.p0 * inv_z2 * gxz - P.p1 * inv_z2 * gyz;
+    const float gp2 = grad_depths[g] + (P.in_front ? gzz : 0.0f);
+    grad_means[3 * g] = k.R0 * gp0 + k.R3 * gp1 + k.R6 * gp2;
+    grad_means[3 * g + 1] = k.R1 * gp0 + k.R4 * gp1 + k.R7 * gp2;
+    grad_means[3 * g + 2] = k.R2 * gp0 + k.R5 * gp1 + k.R8 * gp2;
   }
 }
 
