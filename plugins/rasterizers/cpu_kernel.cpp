@@ -20,6 +20,7 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <limits>
 #include <memory>
 #include <vector>
 
@@ -94,6 +95,18 @@ struct Scene {
   const int64_t* offsets;  // [tiles + 1] start of each tile's list in ids
   const int32_t* ids;      // [M] Gaussian indices, each tile's list front to back
   int width, height, tile_size, tiles_x, tiles_y;
+};
+
+// The tile of a pixel coordinate: a shift for a power-of-two tile size (an integer division by a
+// run-time value costs tens of cycles, and binning does four per Gaussian).
+struct TileOf {
+  int size, shift;
+  explicit TileOf(int tile_size) : size(tile_size), shift(-1) {
+    if ((tile_size & (tile_size - 1)) == 0)
+      for (shift = 0; (1 << shift) < tile_size; ++shift) {
+      }
+  }
+  int operator()(int pixel) const { return shift >= 0 ? pixel >> shift : pixel / size; }
 };
 
 // Key whose unsigned order is the float order (negative depths included).
@@ -437,40 +450,44 @@ int64_t omnimap_bin_prepare(int64_t n, const float* means2d, const float* conics
                             int threads, int32_t* boxes, int32_t* order, int64_t* offsets) {
   const int tiles_x = (width + tile_size - 1) / tile_size, tiles_y = (height + tile_size - 1) / tile_size;
   const int tiles = tiles_x * tiles_y;
+  const TileOf tile_of(tile_size);
   // each thread counts its Gaussians' tiles here, in index order (the boxes are read once, in
   // sequence; counting in depth order would read them at random)
   std::vector<int64_t> counts(static_cast<size_t>(threads) * tiles, 0);
+  const float right = width - 1.0f, bottom = height - 1.0f;
+  // branch-free, so that it vectorises across Gaussians
+#pragma omp parallel for simd num_threads(threads) schedule(simd:static)
+  for (int64_t g = 0; g < n; ++g) {
+    const float u = means2d[2 * g], v = means2d[2 * g + 1], r = static_cast<float>(radii[g]);
+    float x0 = std::max(std::ceil(u - r), 0.0f), x1 = std::min(std::floor(u + r), right);
+    float y0 = std::max(std::ceil(v - r), 0.0f), y1 = std::min(std::floor(v + r), bottom);
+    const float ca = conics[3 * g], cb = conics[3 * g + 1], cc = conics[3 * g + 2];
+    const float det = ca * cc - cb * cb;
+    // alpha >= 1/255  <=>  offsetᵀ conic offset <= 2 ln(255 o): an ellipse with half-widths
+    // sqrt(e2 Σxx), sqrt(e2 Σyy), Σ = conic⁻¹ (the margin covers log_approx's ulp)
+    const float e2 = 2.0f * log_approx(std::max(255.0f * opacities[g], 1.0f));
+    const bool ellipse = (det > 0.0f) & (det <= std::numeric_limits<float>::max());  // also false for NaN
+    const float safe_det = ellipse ? det : 1.0f;
+    const float hx = std::sqrt(e2 * cc / safe_det) * 1.001f + 0.05f, hy = std::sqrt(e2 * ca / safe_det) * 1.001f + 0.05f;
+    x0 = ellipse ? std::max(x0, std::ceil(u - hx)) : x0;
+    x1 = ellipse ? std::min(x1, std::floor(u + hx)) : x1;
+    y0 = ellipse ? std::max(y0, std::ceil(v - hy)) : y0;
+    y1 = ellipse ? std::min(y1, std::floor(v + hy)) : y1;
+    const bool keep = (radii[g] > 0) & (x0 <= x1) & (y0 <= y1);
+    boxes[4 * g] = keep ? static_cast<int32_t>(x0) : 0;
+    boxes[4 * g + 1] = keep ? static_cast<int32_t>(x1) : -1;  // empty
+    boxes[4 * g + 2] = keep ? static_cast<int32_t>(y0) : 0;
+    boxes[4 * g + 3] = keep ? static_cast<int32_t>(y1) : -1;
+  }
 #pragma omp parallel num_threads(threads)
   {
     int64_t* count = counts.data() + static_cast<size_t>(omp_get_thread_num()) * tiles;
 #pragma omp for schedule(static)
     for (int64_t g = 0; g < n; ++g) {
-      int32_t* box = boxes + 4 * g;
-      box[0] = box[2] = 0;
-      box[1] = box[3] = -1;  // empty
-      if (radii[g] <= 0) continue;
-      const float u = means2d[2 * g], v = means2d[2 * g + 1], r = static_cast<float>(radii[g]);
-      float x0 = std::max(std::ceil(u - r), 0.0f), x1 = std::min(std::floor(u + r), width - 1.0f);
-      float y0 = std::max(std::ceil(v - r), 0.0f), y1 = std::min(std::floor(v + r), height - 1.0f);
-      const float ca = conics[3 * g], cb = conics[3 * g + 1], cc = conics[3 * g + 2];
-      const float det = ca * cc - cb * cb;
-      // alpha >= 1/255  <=>  offsetᵀ conic offset <= 2 ln(255 o): an ellipse with half-widths
-      // sqrt(e2 Σxx), sqrt(e2 Σyy), Σ = conic⁻¹
-      const float e2 = 2.0f * std::log(std::max(255.0f * opacities[g], 1.0f));
-      if (det > 0.0f && std::isfinite(det)) {
-        const float hx = std::sqrt(e2 * cc / det) * 1.001f + 0.05f, hy = std::sqrt(e2 * ca / det) * 1.001f + 0.05f;
-        x0 = std::max(x0, std::ceil(u - hx));
-        x1 = std::min(x1, std::floor(u + hx));
-        y0 = std::max(y0, std::ceil(v - hy));
-        y1 = std::min(y1, std::floor(v + hy));
-      }
-      if (!(x0 <= x1 && y0 <= y1)) continue;
-      box[0] = static_cast<int32_t>(x0);
-      box[1] = static_cast<int32_t>(x1);
-      box[2] = static_cast<int32_t>(y0);
-      box[3] = static_cast<int32_t>(y1);
-      for (int ty = box[2] / tile_size; ty <= box[3] / tile_size; ++ty)
-        for (int tx = box[0] / tile_size; tx <= box[1] / tile_size; ++tx) ++count[ty * tiles_x + tx];
+      const int32_t* box = boxes + 4 * g;
+      if (box[0] > box[1]) continue;
+      for (int ty = tile_of(box[2]); ty <= tile_of(box[3]); ++ty)
+        for (int tx = tile_of(box[0]); tx <= tile_of(box[1]); ++tx) ++count[ty * tiles_x + tx];
     }
   }
   std::vector<uint32_t> keys;
@@ -501,11 +518,12 @@ int64_t omnimap_bin_prepare(int64_t n, const float* means2d, const float* conics
 void omnimap_bin_fill(int64_t n_kept, const int32_t* order, const int32_t* boxes, int width, int height,
                       int tile_size, int threads, const int64_t* offsets, int32_t* ids) {
   const int tiles_x = (width + tile_size - 1) / tile_size, tiles_y = (height + tile_size - 1) / tile_size;
+  const TileOf tile_of(tile_size);
   std::unique_ptr<int32_t[]> spans(new int32_t[4 * n_kept]);  // tile columns tx0, tx1, rows ty0, ty1
 #pragma omp parallel for num_threads(threads) schedule(static)
   for (int64_t k = 0; k < n_kept; ++k) {
     const int32_t* box = boxes + 4 * static_cast<int64_t>(order[k]);
-    for (int c = 0; c < 4; ++c) spans[4 * k + c] = box[c] / tile_size;
+    for (int c = 0; c < 4; ++c) spans[4 * k + c] = tile_of(box[c]);
   }
   std::vector<int64_t> cursor(offsets, offsets + tiles_x * tiles_y);
   for (int64_t k = 0; k < n_kept; ++k) {
