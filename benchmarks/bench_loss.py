@@ -13,9 +13,9 @@ and the SSIM term and the depth / normal terms alone each way. Median over
 benchmarks/RESULTS.md.
 
 ``--pipeline``: the README's main job (the synthetic room at 320x240, the paper's schedule and
-the 4000-iteration refinement, eval on) once with each implementation, one after the other in
-one process: the Gaussian stage's time per frame, the refinement's time and the train / novel
-PSNR (the fused SSIM must change the speed, not the map). Section ``bench_loss_pipeline``.
+the 4000-iteration refinement, eval on) with the loss all in torch and all fused, one after the
+other in one process: the Gaussian stage's time per frame, the refinement's time and the train /
+novel PSNR (the fused terms must change the speed, not the map). Section ``bench_loss_pipeline``.
 """
 
 from __future__ import annotations
@@ -110,10 +110,11 @@ def pipeline(frames: int, write: bool) -> None:
 
     registry = PluginRegistry()
     register_configs(registry)
-    rows = ["| SSIM | Gaussian stage s a frame | refinement s | mapping frames/s | train PSNR | novel PSNR / SSIM | Gaussians |",
-            "|---|---|---|---|---|---|---|"]
+    rows = ["| SSIM and depth / normal terms | Gaussian stage s a frame | refinement s | mapping frames/s | train PSNR "
+            "| novel PSNR / SSIM | Gaussians |", "|---|---|---|---|---|---|---|"]
     for impl in ("torch", "fused"):
-        result = run_pipeline(registry, [f"dataset.num_frames={frames}", f"gaussians.loss_ssim_impl={impl}"])
+        result = run_pipeline(registry, [f"dataset.num_frames={frames}", f"gaussians.loss_ssim_impl={impl}",
+                                         f"gaussians.loss_geometry_impl={impl}"])
         timings, rendering = result.timings, result.metrics["rendering"]
         per_frame = statistics.mean(timings["per_frame"]["gaussians"]["per_frame_s"])
         refinement = timings["per_run_s"]["gaussian_refinement"]
@@ -123,8 +124,9 @@ def pipeline(frames: int, write: bool) -> None:
                     f"{result.metrics['gaussians']['count']:,} |")
         print(rows[-1], flush=True)
     section = (f"Machine: {machine()}. Commit: {commit()}. The README's main job (`omnimap run`: synthetic room 320x240, "
-               f"{frames} frames, the paper's schedule, 4000 refinement iterations), `gaussians.loss_ssim_impl=torch` then "
-               "`fused`, one after the other in one process; mapping frames/s over the per-frame stages (refinement "
+               f"{frames} frames, the paper's schedule, 4000 refinement iterations), `gaussians.loss_ssim_impl` and "
+               "`gaussians.loss_geometry_impl` both `torch`, then both `fused`, one after the other in one process; "
+               "mapping frames/s over the per-frame stages (refinement "
                "excluded); PSNR on all pixels.\n\n" + "\n".join(rows))
     print(section)
     if write:
