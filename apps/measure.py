@@ -8,28 +8,51 @@ the smallest-area box with one axis along gravity (objects stand on floors), its
 object's dimensions (horizontal ones first, the larger first; then the height). Where the mesh
 shows the object standing on a surface (``resting_on_surface``), its bottom is that surface's
 height (``SavedMap.resting_height``: the object's lowest band takes its support's label); its
-top is its highest point that does not face down (``SIDEWAYS_COS``).
+top is :func:`object_top`.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .objects import MapObject, SavedMap, surface_distance, upright_box
+from .objects import UP_FACING_COS, MapObject, SavedMap, surface_distance, upright_box
 
-#: an object's top is its highest surface point whose normal does not face down (cosine with up
-#: above minus this): the top of a surface seen from above faces up or sideways, and down-facing
-#: points above it are the underside of something resting on the object (the bottom of a ball
-#: on a table takes the table's label at the voxel scale)
+#: surface points whose normal does not face down (cosine with up above minus this): the top of
+#: a surface seen from above faces up or sideways, and down-facing points above it are the
+#: underside of something resting on the object (the bottom of a ball on a table takes the
+#: table's label at the voxel scale)
 SIDEWAYS_COS = 0.1
+#: how far (in voxels) below an object's highest sideways point its highest up-facing point may lie
+#: and still be its top: further than objects.LABEL_RADIUS_VOXELS, the band of a resting object's
+#: sides that takes the support's label
+TOP_BAND_VOXELS = 2.0
+
+
+def object_top(surface: np.ndarray, normals: np.ndarray, up: np.ndarray, voxel_size: float) -> float | None:
+    """Height along ``up`` of an object's top: its highest up-facing surface point (a top seen from
+    above) where one lies within TOP_BAND_VOXELS of its highest point that does not face down;
+    else that point (a top never seen from above: a lamp over the cameras); None where every
+    point faces down. The sideways points above an up-facing top are the sides of something
+    resting on it (a ball on a table: its lower band takes the table's label)."""
+    heights, along = surface @ up, normals @ up
+    facing = along > -SIDEWAYS_COS
+    if not facing.any():
+        return None
+    highest = float(heights[facing].max())
+    up_facing = along > UP_FACING_COS
+    if up_facing.any():
+        top = float(heights[up_facing].max())
+        if highest - top <= TOP_BAND_VOXELS * voxel_size:
+            return top
+    return highest
 
 
 def measure_object(saved: SavedMap, obj: MapObject, up: np.ndarray, floor: float) -> dict:
     box = upright_box(obj.surface, up, obj.normals)
     resting = saved.resting_height(obj, up)
     bottom = box.bottom if resting is None else resting  # below the surface's lowest point by construction
-    facing = obj.normals @ up > -SIDEWAYS_COS
-    top = float((obj.surface[facing] @ up).max()) if facing.any() else box.top
+    top = object_top(obj.surface, obj.normals, up, saved.voxel_size)
+    top = box.top if top is None else top
     order = np.argsort(-box.extents[:2])  # the longer horizontal side first
     rotation = np.concatenate([box.rotation[:, :2][:, order], box.rotation[:, 2:]], axis=1)
     extents = np.concatenate([box.extents[:2][order], [top - bottom]])

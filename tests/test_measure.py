@@ -130,6 +130,33 @@ def test_the_upright_box_follows_a_tilted_gravity_axis():
     np.testing.assert_allclose(box.rotation[:, 2], [0, 1, 0], atol=1e-12)
 
 
+def test_the_top_is_the_up_facing_top_below_a_resting_objects_band_and_the_highest_point_when_unseen():
+    """object_top by hand. A table top (up-facing, z = 0.75) with the lower band of a ball resting
+    on it labelled as the table (sideways up to 4 cm above, down-facing above that): its top is
+    0.75, where the highest not-down-facing point (the rule before) gives 0.79. A lamp whose top
+    no camera saw from above (sideways up to 1.6 m, an up-facing base at 5 cm): 1.6, not the base.
+    Only down-facing points: None."""
+    from omnimap_apps.measure import object_top
+
+    up, voxel = np.array([0.0, 0.0, 1.0]), 0.03
+    rng = np.random.default_rng(0)
+    top_face = np.column_stack([rng.uniform(-0.5, 0.5, 200), rng.uniform(-0.3, 0.3, 200), np.full(200, 0.75)])
+    angle = rng.uniform(0, 2 * np.pi, 60)
+    band = np.column_stack([0.1 + 0.08 * np.cos(angle), 0.08 * np.sin(angle), rng.uniform(0.75, 0.79, 60)])
+    band_normals = np.column_stack([np.cos(angle), np.sin(angle), np.zeros(60)])
+    underside = np.column_stack([np.full(10, 0.1), np.zeros(10), np.full(10, 0.80)])
+    surface = np.vstack([top_face, band, underside])
+    normals = np.vstack([np.tile(up, (200, 1)), band_normals, np.tile(-up, (10, 1))])
+    assert object_top(surface, normals, up, voxel) == pytest.approx(0.75)
+    lamp_sides = np.column_stack([0.1 * np.cos(angle), 0.1 * np.sin(angle), rng.uniform(0.1, 1.6, 60)])
+    lamp_sides[0, 2] = 1.6
+    base = np.column_stack([rng.uniform(-0.1, 0.1, 30), rng.uniform(-0.1, 0.1, 30), np.full(30, 0.05)])
+    surface = np.vstack([lamp_sides, base])
+    normals = np.vstack([band_normals, np.tile(up, (30, 1))])
+    assert object_top(surface, normals, up, voxel) == pytest.approx(1.6)
+    assert object_top(underside, np.tile(-up, (10, 1)), up, voxel) is None
+
+
 def test_the_surface_distance_is_the_closest_pair():
     """Bug caught: the distance between centroids or the largest of the nearest distances
     reported instead of the smallest."""
