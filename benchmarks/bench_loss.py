@@ -29,7 +29,7 @@ from results import commit, machine, run_pipeline, write_section
 
 from omnimap_core.gaussians.fused_ssim import TargetStatistics, fused_ssim, unavailable_reason
 from omnimap_core.gaussians.fused_geometry import fused_geometry_loss
-from omnimap_core.gaussians.losses import LossWeights, _masked_mean, mapping_loss, ssim_rgb
+from omnimap_core.gaussians.losses import LossWeights, geometry_terms, mapping_loss, ssim_rgb
 from omnimap_core.gaussians.normals import normals_from_depth
 
 NAME, TITLE = "bench_loss", "Mapping loss: fused SSIM vs torch"
@@ -84,10 +84,7 @@ def geometry_step(width: int, height: int, impl: str):
         if impl == "fused":
             depth_l1, normal = fused_geometry_loss(render_depth, K, target_depth, target_normals)
         else:
-            normals = normals_from_depth(render_depth, K)
-            both = (normals != 0).any(dim=-1) & (target_normals != 0).any(dim=-1)
-            depth_l1 = _masked_mean((render_depth - target_depth).abs(), target_depth > 0)
-            normal = _masked_mean(1.0 - (normals * target_normals).sum(dim=-1), both)
+            depth_l1, normal = geometry_terms(render_depth, normals_from_depth(render_depth, K), target_depth, target_normals)
         (0.1 * depth_l1 + 0.05 * normal).backward()
 
     return step

@@ -137,11 +137,13 @@ def test_thread_count_and_tile_size_do_not_change_the_result():
         for key, grad in grads.items():
             # per-thread gradient buffers are summed in a different grouping: rounding only
             torch.testing.assert_close(grad, single_grads[key], rtol=1e-5, atol=1e-6 * grad.abs().max().item())
-    # a tile size off the vectorised fast path gives the same image
-    other, _ = render_and_backward(CpuKernelRasterizer(CpuKernelRasterizerConfig(tile_size=8)), p, K, pose(3),
-                                   width, height, ids)
-    torch.testing.assert_close(other.rgb, single.rgb, atol=1e-5, rtol=0)
-    assert torch.equal(other.instance, single.instance)
+    # tile sizes off the vectorised fast path give the same image: 8 (a power of two: tiles by
+    # shifts) and 12 (by division; rows of 12 split into halves of 8 and 4 lanes for liveness)
+    for tile_size in (8, 12):
+        other, _ = render_and_backward(CpuKernelRasterizer(CpuKernelRasterizerConfig(tile_size=tile_size)), p, K,
+                                       pose(3), width, height, ids)
+        torch.testing.assert_close(other.rgb, single.rgb, atol=1e-5, rtol=0)
+        assert torch.equal(other.instance, single.instance), tile_size
 
 
 @needs_kernel

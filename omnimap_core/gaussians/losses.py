@@ -104,10 +104,7 @@ def mapping_loss(
     if geometry == "fused":
         depth_l1, normal = fused_geometry_loss(render_depth, intrinsics, target_depth, target_normals)
     else:
-        depth_l1 = _masked_mean((render_depth - target_depth).abs(), target_depth > 0)
-        both_normals = (render_normals != 0).any(dim=-1) & (target_normals != 0).any(dim=-1)
-        cosine = (render_normals * target_normals).sum(dim=-1)
-        normal = _masked_mean(1.0 - cosine, both_normals)
+        depth_l1, normal = geometry_terms(render_depth, render_normals, target_depth, target_normals)
 
     if resolve(ssim_impl, render_rgb.device, torch.promote_types(render_rgb.dtype, target_rgb.dtype)) == "fused":
         ssim_value = fused_ssim(render_rgb, TargetStatistics.of(target_rgb) if ssim_target is None else ssim_target)
@@ -118,6 +115,16 @@ def mapping_loss(
              + weights.ssim_weight * (1.0 - ssim_value) + weights.normal * normal)
     parts = {"rgb_l1": rgb_l1, "depth_l1": depth_l1, "ssim": ssim_value, "normal": normal, "total": total}
     return total, {key: float(value.detach()) for key, value in parts.items()}
+
+
+def geometry_terms(render_depth: torch.Tensor, render_normals: torch.Tensor, target_depth: torch.Tensor,
+                   target_normals: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The torch path's depth L1 (over pixels with sensor depth) and mean 1 - cos of the normals
+    (where both are defined), under autograd."""
+    depth_l1 = _masked_mean((render_depth - target_depth).abs(), target_depth > 0)
+    both_normals = (render_normals != 0).any(dim=-1) & (target_normals != 0).any(dim=-1)
+    cosine = (render_normals * target_normals).sum(dim=-1)
+    return depth_l1, _masked_mean(1.0 - cosine, both_normals)
 
 
 def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

@@ -18,6 +18,12 @@ from ..interfaces import InstanceMask
 from ..interfaces.errors import ConfigError
 
 
+def fraction_pixels(fraction: float, width: int) -> int:
+    """``fraction`` of an image ``width`` pixels wide, in whole pixels rounded half up: how the
+    front end's relative sizes (erosion radius, boundary jitter) become pixels."""
+    return math.floor(fraction * width + 0.5)
+
+
 def mask_filter_pixels(erosion_radius: float, min_area: float, width: int, height: int) -> tuple[int, int]:
     """(erosion kernel side, smallest mask area) in pixels of a ``width`` x ``height`` image, from
     ``fusion.mask_erosion_radius`` (in image widths) and ``fusion.min_mask_area`` (in image areas):
@@ -26,7 +32,7 @@ def mask_filter_pixels(erosion_radius: float, min_area: float, width: int, heigh
     if not erosion_radius >= 0 or not min_area >= 0:
         raise ConfigError(f"fusion.mask_erosion_radius / fusion.min_mask_area: must be >= 0 (fractions of the image), "
                           f"got {erosion_radius}, {min_area}")
-    return 2 * math.floor(erosion_radius * width + 0.5) + 1, math.floor(min_area * width * height + 0.5)
+    return 2 * fraction_pixels(erosion_radius, width) + 1, math.floor(min_area * width * height + 0.5)
 
 
 def postprocess_masks(masks: list[InstanceMask], erosion_px: int = 5, min_area: int = 100) -> list[InstanceMask]:

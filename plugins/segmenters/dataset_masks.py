@@ -24,7 +24,6 @@ mask and frame from ``seed``:
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import List, Optional
 
@@ -33,6 +32,7 @@ import numpy as np
 
 from omnimap_core.colours import colour_name
 from omnimap_core.interfaces.errors import StageInputError
+from omnimap_core.semantics.masks import fraction_pixels
 from omnimap_core.interfaces import Detection, Frame, InstanceMask, PluginSpec, SegmenterCaptioner, hookimpl
 
 
@@ -178,7 +178,7 @@ class DatasetMasks(SegmenterCaptioner):
     def jitter_pixels(self, width: int) -> int:
         """The largest boundary move in pixels of an image ``width`` pixels wide."""
         c = self.config
-        return c.boundary_jitter_px if c.boundary_jitter_px is not None else math.floor(c.boundary_jitter * width + 0.5)
+        return c.boundary_jitter_px if c.boundary_jitter_px is not None else fraction_pixels(c.boundary_jitter, width)
 
     @staticmethod
     def _jitter(mask, max_px: int, rng):
