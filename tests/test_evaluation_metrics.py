@@ -35,8 +35,8 @@ class FixedRender(Rasterizer):
     """Returns the same image, depth and alpha whatever it is asked to render."""
 
     def __init__(self, rgb, depth, alpha):
-        self.output = RenderOutput(rgb=rgb, depth=depth, alpha=alpha, normals=torch.zeros((*depth.shape, 3)),
-                                   instance=torch.zeros(depth.shape, dtype=torch.int64), radii=torch.zeros(0, dtype=torch.int32))
+        self.output = RenderOutput(rgb=rgb, depth=depth, alpha=alpha, instance=torch.zeros(depth.shape, dtype=torch.int64),
+                                   radii=torch.zeros(0, dtype=torch.int32), intrinsics=torch.eye(3))
 
     def render(self, gaussians, camera, background):
         return self.output

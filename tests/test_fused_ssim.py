@@ -271,8 +271,7 @@ class PatternRasterizer:
         rgb = torch.sigmoid(gaussians.opacity_logits.mean()) * pattern
         depth = torch.full((camera.height, camera.width), 2.0)
         zeros = torch.zeros(camera.height, camera.width)
-        return RenderOutput(rgb, depth, zeros + 1.0, torch.zeros(camera.height, camera.width, 3),
-                            zeros.long(), torch.zeros(len(gaussians.means), dtype=torch.int32))
+        return RenderOutput(rgb, depth, zeros + 1.0, zeros.long(), torch.zeros(len(gaussians.means), dtype=torch.int32), camera.K)
 
 
 @needs_kernel

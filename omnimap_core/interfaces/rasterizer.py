@@ -19,6 +19,7 @@ Conventions (shared with the rest of omnimap, see :mod:`omnimap_core.interfaces.
 
 from __future__ import annotations
 
+import functools
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
@@ -87,19 +88,28 @@ class RenderOutput:
         rgb: float32 [H, W, 3] composited colour plus (1 - alpha) · background (the raw render C̄).
         depth: float32 [H, W] expected z-depth Σ w_i z_i (not divided by alpha; 0 where empty).
         alpha: float32 [H, W] accumulated opacity 1 - Π(1 - alpha_i).
-        normals: float32 [H, W, 3] unit camera-frame normals computed from ``depth``
-            (:func:`omnimap_core.gaussians.normals.normals_from_depth`); 0 where undefined.
         instance: int64 [H, W] instance id of the Gaussian with the largest blending weight at
             the pixel; 0 where nothing is composited or no ids were given.
         radii: int32 [N] screen-space radius of each Gaussian in pixels (0 = culled / not visible).
+        intrinsics: the render camera's 3x3 K.
+        normals: float32 [H, W, 3] unit camera-frame normals of ``depth``
+            (:func:`omnimap_core.gaussians.normals.normals_from_depth`, differentiable); 0 where
+            undefined. Computed on first use: a loss that derives them itself (the fused
+            depth / normal terms) does not pay for them.
     """
 
     rgb: torch.Tensor
     depth: torch.Tensor
     alpha: torch.Tensor
-    normals: torch.Tensor
     instance: torch.Tensor
     radii: torch.Tensor
+    intrinsics: torch.Tensor
+
+    @functools.cached_property
+    def normals(self) -> torch.Tensor:
+        from ..gaussians.normals import normals_from_depth
+
+        return normals_from_depth(self.depth, self.intrinsics)
 
     def opaque_depth(self, min_alpha: float = OPAQUE_ALPHA) -> torch.Tensor:
         """float32 [H, W] Σ w z / α, the expected depth of the opaque part, where α >= ``min_alpha``; 0 elsewhere."""

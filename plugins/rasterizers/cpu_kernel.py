@@ -22,7 +22,6 @@ from pathlib import Path
 
 import torch
 
-from omnimap_core.gaussians.normals import normals_from_depth
 from omnimap_core.gaussians.projection import FOV_CLAMP, ProjectedGaussians, appearance
 from omnimap_core.interfaces import Gaussians, PluginSpec, Rasterizer, RenderCamera, RenderOutput, hookimpl
 from omnimap_core.native import INT, INT64, POINTER, cached_loader
@@ -185,9 +184,9 @@ class CpuKernelRasterizer(Rasterizer):
             rgb=rgb + T[..., None] * background.to(torch.float32),
             depth=depth,
             alpha=1.0 - T,
-            normals=normals_from_depth(depth, camera.K),
             instance=instance,
             radii=projected.radii,
+            intrinsics=camera.K,
         )
 
 

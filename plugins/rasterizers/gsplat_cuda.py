@@ -30,7 +30,6 @@ from dataclasses import dataclass
 
 import torch
 
-from omnimap_core.gaussians.normals import normals_from_depth
 from omnimap_core.interfaces import Gaussians, PluginSpec, Rasterizer, RenderCamera, RenderOutput, hookimpl
 
 
@@ -83,9 +82,9 @@ class GsplatRasterizer(Rasterizer):
             rgb=colors[0, ..., :3],
             depth=depth,
             alpha=alphas[0, ..., 0],
-            normals=normals_from_depth(depth, camera.K),
             instance=self.instance_map(gaussians, camera),
             radii=radii.to(torch.int32),
+            intrinsics=camera.K,
         )
 
     @torch.no_grad()
@@ -131,9 +130,9 @@ class GsplatRasterizer(Rasterizer):
             rgb=background.to(device=device, dtype=torch.float32).expand(*shape, 3) + zero,
             depth=torch.zeros(shape, device=device) + zero,
             alpha=torch.zeros(shape, device=device) + zero,
-            normals=torch.zeros((*shape, 3), device=device),
             instance=torch.zeros(shape, dtype=torch.int64, device=device),
             radii=torch.zeros(0, dtype=torch.int32, device=device),
+            intrinsics=camera.K,
         )
 
     @staticmethod

@@ -18,7 +18,6 @@ from dataclasses import dataclass
 
 import torch
 
-from omnimap_core.gaussians.normals import normals_from_depth
 from omnimap_core.gaussians.projection import ProjectedGaussians, project_gaussians
 from omnimap_core.interfaces import Gaussians, PluginSpec, Rasterizer, RenderCamera, RenderOutput, hookimpl
 from omnimap_core.interfaces.rasterizer import (
@@ -73,9 +72,9 @@ class TorchRasterizer(Rasterizer):
             rgb=image(rgb + T[..., None] * background),
             depth=depth_image,
             alpha=image(1.0 - T),
-            normals=normals_from_depth(depth_image, camera.K),
             instance=instance,
             radii=projected.radii,
+            intrinsics=camera.K,
         )
 
 
