@@ -6,9 +6,10 @@ The Gaussians of the synthetic room (the README's main job's seeding, 100 frames
 one Gaussian per surface voxel, untrained) are the visible set; the bigger maps add copies of
 the room 20 m apart straight below it (floors of a building none of the views sees: every
 view composites the same Gaussians in every map, checked). One optimiser iteration as the
-mapping runs it (20 of the room's keyframes, losses summed, one Adam step) is timed with and
-without visible-set culling (``gaussians.cull_cell_size``), and one iteration over 1 view as the
-final refinement runs it (where the optimiser's O(N) step is paid per view). Medians of
+mapping runs it (20 of the room's keyframes, losses summed, one Adam step) is timed without
+visible-set culling (``gaussians.cull_cell_size``), with it, and with it and Adam stepping only
+the Gaussians the views show (``gaussians.adam_rows=visible``, the default: no O(N) step), and
+one iteration over 1 view as the final refinement runs it (where an O(N) step is paid per view). Medians of
 ``--repeats`` after a warm-up iteration; the ratio is each map's time over the 1x map's in the
 same run.
 """
@@ -69,11 +70,12 @@ def composited(params: dict[str, torch.Tensor], view) -> int:
         return int((project_gaussians(g, view.camera).radii > 0).sum())
 
 
-def optimiser_with(template, params: dict[str, torch.Tensor], cull_cell_size):
-    """A fresh optimiser of the template's class and settings (culling as asked) holding ``params``."""
+def optimiser_with(template, params: dict[str, torch.Tensor], cull_cell_size, adam_rows: str):
+    """A fresh optimiser of the template's class and settings (culling and Adam's rows as asked)
+    holding ``params``."""
     from dataclasses import replace
 
-    fresh = type(template)(replace(template.config, cull_cell_size=cull_cell_size))
+    fresh = type(template)(replace(template.config, cull_cell_size=cull_cell_size, adam_rows=adam_rows))
     fresh.bind(template.rasterizer, template.camera)
     fresh._replace_parameters(lambda name, old, state: params[name].clone())
     if fresh.cells is not None:
@@ -97,21 +99,21 @@ def main() -> None:
     room, views = seeded_room(registry)
     cell_size = room.config.cull_cell_size
     visible = [composited(room.params, view) for view in views]
-    rows = ["| map Gaussians | composited per view (mean) | culling | ms per view, 20-view iteration | ratio to 1x "
-            "| ms, 1-view iteration | ratio to 1x |", "|---|---|---|---|---|---|---|"]
+    rows = ["| map Gaussians | composited per view (mean) | culling | Adam's rows | ms per view, 20-view iteration "
+            "| ratio to 1x | ms, 1-view iteration | ratio to 1x |", "|---|---|---|---|---|---|---|---|"]
     first: dict = {}
     for copies in args.copies:
         params = building(room, copies)
         check = [composited(params, view) for view in views[::5]]
         if check != visible[::5]:
             raise SystemExit(f"{copies} floors: the views composite {check} Gaussians, the room alone {visible[::5]}")
-        for cull in (None, cell_size):
-            optimiser = optimiser_with(room, params, cull)
-            mapping = warm_median_ms(lambda: optimiser._iterate(views), args.repeats) / len(views)
-            refinement = warm_median_ms(lambda: optimiser._iterate(views[:1]), args.repeats)
-            base = first.setdefault(cull, (mapping, refinement))
+        for cull, adam_rows in ((None, "all"), (cell_size, "all"), (cell_size, "visible")):
+            optimiser = optimiser_with(room, params, cull, adam_rows)
+            mapping = warm_median_ms(lambda: optimiser._iterate(views, adam_rows), args.repeats) / len(views)
+            refinement = warm_median_ms(lambda: optimiser._iterate(views[:1], adam_rows), args.repeats)
+            base = first.setdefault((cull, adam_rows), (mapping, refinement))
             label = f"cells of {cull} m" if cull else "none"
-            rows.append(f"| {len(params['means']):,} | {statistics.mean(visible):,.0f} | {label} | {mapping:.1f} | "
+            rows.append(f"| {len(params['means']):,} | {statistics.mean(visible):,.0f} | {label} | {adam_rows} | {mapping:.1f} | "
                         f"{mapping / base[0]:.2f} | {refinement:.1f} | {refinement / base[1]:.2f} |")
             print(rows[-1], flush=True)
     section = (f"Machine: {machine()}. Commit: {commit()}. The synthetic room's seeded Gaussians (100 frames, 320x240, "

@@ -109,12 +109,35 @@ def test_cells_follow_the_gaussians_once_refreshed_and_new_gaussians_get_cells()
     cells = indexed(behind, log_scales, cell_size=0.5)
     assert len(cells.visible(camera)) == 0
     in_front = -behind
+    cells.mark_moved()
     cells.refresh(in_front, log_scales)
     assert cells.visible(camera).tolist() == [0, 1]
     grown = torch.cat([in_front, torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]])])
     cells.append(grown)
-    cells.refresh(grown, torch.full((4, 3), math.log(0.01)))
+    cells.refresh(grown, torch.full((4, 3), math.log(0.01)))  # the new cells' boxes, without marking
     assert cells.visible(camera).tolist() == [0, 1, 2]
+
+
+def test_a_refresh_of_some_cells_recomputes_those_cells_boxes_from_all_their_members():
+    """Every Gaussian moves from behind the camera to in front of it, but only the cells of
+    rows 0 and 2 are marked moved: those cells (row 3 shares row 2's) become visible and row 1's
+    stays culled until its cell is marked too. Catches boxes written to the wrong cells (the
+    moved cells' positions among all cells mixed up) and a cell's box taken from its moved row
+    alone (row 3 left out)."""
+    camera = RenderCamera(intrinsics(30.0, 30.0, 15.5, 11.5), torch.eye(4, dtype=torch.float64), 32, 24)
+    behind = torch.tensor([[0.0, 0.0, -2.0], [0.3, 0.1, -3.0], [0.6, 0.1, -2.1], [0.7, 0.2, -2.3]])
+    log_scales = torch.full((4, 3), math.log(0.01))
+    cells = indexed(behind, log_scales, cell_size=0.5)
+    assert cells.cells == 3 and cells.cell[2] == cells.cell[3]
+    in_front = -behind
+    marked = torch.zeros(cells.cells, dtype=torch.bool)
+    marked[cells.cell[[0, 2]]] = True
+    cells.mark_moved(marked)
+    cells.refresh(in_front, log_scales)
+    assert cells.visible(camera).tolist() == [0, 2, 3]
+    cells.mark_moved()
+    cells.refresh(in_front, log_scales)
+    assert cells.visible(camera).tolist() == [0, 1, 2, 3]
 
 
 @pytest.mark.parametrize("rasterizer_class", RASTERIZERS)
@@ -150,11 +173,11 @@ def test_rendering_the_kept_subset_gives_the_whole_sets_image(rasterizer_class):
         torch.testing.assert_close(getattr(part, name), getattr(whole, name), rtol=0.0, atol=1e-6)
 
 
-def optimiser(cull_cell_size, p: dict, rasterizer_class) -> IncrementalGaussians:
+def optimiser(cull_cell_size, p: dict, rasterizer_class, adam_rows: str = "visible") -> IncrementalGaussians:
     """An optimiser holding the scene ``p``, means learning fast (Gaussians cross cell boxes). The
     kernel runs one thread: its per-thread gradient sums are added in the order the threads
     finish, which Adam's normalised steps would turn into differences between any two runs."""
-    opt = IncrementalGaussians(IncrementalGaussiansConfig(cull_cell_size=cull_cell_size, lr_means=0.2))
+    opt = IncrementalGaussians(IncrementalGaussiansConfig(cull_cell_size=cull_cell_size, lr_means=0.2, adam_rows=adam_rows))
     rasterizer = CpuKernelRasterizer(CpuKernelRasterizerConfig(threads=1)) if rasterizer_class is CpuKernelRasterizer else rasterizer_class()
     opt.bind(rasterizer, IdentityCamera(IdentityCameraConfig()))
     start = {"means": p["means"], "quats": p["quats"], "log_scales": p["log_scales"], "opacity_logits": p["opacity_logits"],
@@ -173,32 +196,40 @@ def synchronise(target: IncrementalGaussians, source: IncrementalGaussians) -> N
                 target.optimizer.state[target.params[name]][key].copy_(value)
 
 
+def sliding_views(p: dict, K: torch.Tensor, T: torch.Tensor, width: int, height: int) -> list[TrainingView]:
+    """Four views of the scene ``p`` moved by 1 cm, sliding sideways: each sees a part."""
+    views = []
+    truth = gaussians_of({**p, "means": p["means"] + 0.01})
+    for i in range(4):
+        T_i = T.clone()
+        T_i[:3, 3] += T[:3, 0] * (0.6 * i - 0.9)
+        camera = RenderCamera(K, T_i, width, height)
+        with torch.no_grad():
+            target = TorchRasterizer().render(truth, camera, BLACK)
+        views.append(TrainingView(i, camera, target.rgb.clamp(0, 1), target.depth, normals_from_depth(target.depth, K)))
+    return views
+
+
+@pytest.mark.parametrize("adam_rows", ["all", "visible"])
 @pytest.mark.parametrize("rasterizer_class", RASTERIZERS)
-def test_an_optimiser_that_culls_trains_as_one_that_renders_everything(rasterizer_class):
+def test_an_optimiser_that_culls_trains_as_one_that_renders_everything(rasterizer_class, adam_rows):
     """Eight iterations over four views (each seeing part of the scene) with and without culling:
-    each step, from the same parameters, ends at the same parameters. Catches gradients of the
-    subset not scattered back to their rows (or to the wrong rows), a parameter left out, and cell
-    boxes not refreshed after a step (the Gaussians, 7-18 mm wide, move up to 20 cm (~4 px) a step
-    across 5 cm cells). The two are brought back together after every step: rendering a subset
+    each step, from the same parameters, ends at the same parameters, whichever rows Adam steps.
+    Catches gradients of the subset not scattered back to their rows (or to the wrong rows), a
+    parameter left out, cell boxes not refreshed after a step (the Gaussians, 7-18 mm wide, move up
+    to 20 cm (~4 px) a step across 5 cm cells), and, stepping the visible rows, rows marked shown
+    at the wrong positions. The two are brought back together after every step: rendering a subset
     rounds differently from rendering everything (by 1e-7 after one step), and with the means'
     learning rate this high eight free-running steps amplify that to centimetres."""
     width, height = 40, 32
     K = intrinsics(36.0, 36.0, 19.5, 15.5)
     T = pose(3)
     p = random_scene(3, 2500, width, height, K, T, sh_degree=1, log_scale=(-5.0, -4.0))  # 7-18 mm: tight boxes
-    views = []
-    truth = gaussians_of({**p, "means": p["means"] + 0.01})
-    for i in range(4):
-        T_i = T.clone()
-        T_i[:3, 3] += T[:3, 0] * (0.6 * i - 0.9)  # slide sideways: each view sees a part
-        camera = RenderCamera(K, T_i, width, height)
-        with torch.no_grad():
-            target = TorchRasterizer().render(truth, camera, BLACK)
-        views.append(TrainingView(i, camera, target.rgb.clamp(0, 1), target.depth, normals_from_depth(target.depth, K)))
-    reference, culling = optimiser(None, p, rasterizer_class), optimiser(0.05, p, rasterizer_class)
+    views = sliding_views(p, K, T, width, height)
+    reference, culling = optimiser(None, p, rasterizer_class, adam_rows), optimiser(0.05, p, rasterizer_class, adam_rows)
     for step in range(8):
-        reference._iterate(views)
-        culling._iterate(views)
+        reference._iterate(views, adam_rows)
+        culling._iterate(views, adam_rows)
         for name in reference.params:
             torch.testing.assert_close(culling.params[name], reference.params[name], rtol=1e-5, atol=1e-5, msg=f"{name}, step {step}")
         synchronise(culling, reference)

@@ -298,8 +298,8 @@ def test_each_training_iteration_uses_the_keyframes_own_cached_statistics(monkey
     monkeypatch.setattr(incremental, "mapping_loss", spy)
     views = [training_view(i) for i in range(3)]
     for _ in range(2):
-        optimizer._iterate(views)
-        optimizer._iterate(views[::-1])
+        optimizer._iterate(views, "all")
+        optimizer._iterate(views[::-1], "all")
     assert len(seen) == 12 and len(computed) == 3
     for target_rgb, impl, statistics in seen:
         assert impl == "fused" and statistics.rgb.data_ptr() == target_rgb.data_ptr()  # the same image

@@ -21,9 +21,10 @@ and likewise for the other three edges; a cell all of whose box fails one edge's
 wholly at z <= near, holds no Gaussian the rasterizer would composite. So rendering the kept
 subset gives the same image and the same gradients as rendering everything (tested).
 
-Membership is fixed when Gaussians are grouped; only the boxes follow the optimiser
-(:meth:`CellIndex.refresh`, once per optimiser step), so a Gaussian that drifts out of its cube
-only loosens its cell's box. Gaussians added later get cells of their own (:meth:`append`); the
+Membership is fixed when Gaussians are grouped; only the boxes follow the optimiser, so a
+Gaussian that drifts out of its cube only loosens its cell's box. :meth:`CellIndex.refresh`
+recomputes the boxes of the cells marked moved (:meth:`CellIndex.mark_moved`) and of new ones:
+an optimiser step that updated only the Gaussians of some cells pays for those cells alone. Gaussians added later get cells of their own (:meth:`append`); the
 index is regrouped from scratch when such cells have doubled the count of a fresh grouping.
 """
 
@@ -69,6 +70,7 @@ class CellIndex:
         self._cells_when_grouped = 0
         self.lower = self.upper = torch.zeros((0, 3), dtype=torch.float64)
         self.sigma = torch.zeros(0, dtype=torch.float64)
+        self._moved = torch.zeros(0, dtype=torch.bool)  # cells whose boxes no longer hold
 
     def __len__(self) -> int:
         return len(self.order)
@@ -83,7 +85,7 @@ class CellIndex:
         self.order = order
         self.offsets = torch.cat([torch.zeros(1, dtype=torch.long), torch.cumsum(lengths, 0)])
         self._cells_when_grouped = self.cells
-        self._index_rows()
+        self._index_rows(renumbered=True)
 
     def append(self, means: torch.Tensor) -> None:
         """Give the Gaussians in rows len(self).. of ``means`` (newly added) cells of their own."""
@@ -98,9 +100,25 @@ class CellIndex:
         self.offsets = torch.cat([self.offsets, self.offsets[-1] + torch.cumsum(lengths, 0)])
         self._index_rows()
 
-    def _index_rows(self) -> None:
+    def _index_rows(self, renumbered: bool = False) -> None:
+        """Each row's cell, and boxes for the cells made since (all of them when ``renumbered``),
+        to be computed by the next :meth:`refresh`."""
         self.cell = torch.empty_like(self.order)
         self.cell[self.order] = torch.repeat_interleave(torch.arange(self.cells), self.offsets.diff())
+        kept = 0 if renumbered else len(self._moved)
+        new = self.cells - kept
+        self.lower = torch.cat([self.lower[:kept], torch.zeros((new, 3), dtype=torch.float64)])
+        self.upper = torch.cat([self.upper[:kept], torch.zeros((new, 3), dtype=torch.float64)])
+        self.sigma = torch.cat([self.sigma[:kept], torch.zeros(new, dtype=torch.float64)])
+        self._moved = torch.cat([self._moved[:kept], torch.ones(new, dtype=torch.bool)])
+
+    def mark_moved(self, cells: torch.Tensor | None = None) -> None:
+        """The Gaussians of ``cells`` (bool [cells]; every cell when None) have changed: their
+        boxes are recomputed by the next :meth:`refresh`."""
+        if cells is None:
+            self._moved.fill_(True)
+        else:
+            self._moved |= cells
 
     def state_dict(self) -> dict[str, np.ndarray]:
         """The grouping (not the boxes, which follow from the parameters): a map resumed from a
@@ -118,18 +136,31 @@ class CellIndex:
         self.order = torch.from_numpy(state["cells.order"]).long()
         self.offsets = torch.from_numpy(state["cells.offsets"]).long()
         self._cells_when_grouped = int(state["cells.when_grouped"])
-        self._index_rows()
+        self._index_rows(renumbered=True)
 
     def refresh(self, means: torch.Tensor, log_scales: torch.Tensor) -> None:
-        """Recompute the cells' boxes and largest standard deviations from the current parameters."""
+        """Recompute, from the current parameters, the boxes and largest standard deviations of
+        the cells marked moved and of the cells made since the last refresh."""
         if len(means) != len(self):
             raise ValueError(f"cell index over {len(self)} Gaussians refreshed with {len(means)}")
-        cells, cell, means, log_scales = self.cells, self.cell, means.detach().cpu(), log_scales.detach().cpu()
-        index = cell[:, None].expand(-1, 3)
-        self.lower = torch.full((cells, 3), math.inf).scatter_reduce_(0, index, means, "amin").double()
-        self.upper = torch.full((cells, 3), -math.inf).scatter_reduce_(0, index, means, "amax").double()
-        largest = torch.full((cells,), -math.inf).scatter_reduce_(0, cell, log_scales.amax(1), "amax")
-        self.sigma = torch.exp(largest.double()) * (1.0 + SCALE_SLACK)
+        moved = torch.nonzero(self._moved).squeeze(1)
+        if len(moved) == 0:
+            return
+        if len(moved) == self.cells:
+            rows, local = self.order, self.cell[self.order]
+        else:
+            rows = self.rows_of(self._moved)
+            position = torch.empty(self.cells, dtype=torch.long)
+            position[moved] = torch.arange(len(moved))
+            local = position[self.cell[rows]]
+        device_rows = rows.to(means.device)
+        means, largest = means.detach()[device_rows].cpu(), log_scales.detach()[device_rows].amax(1).cpu()
+        index = local[:, None].expand(-1, 3)
+        self.lower[moved] = torch.full((len(moved), 3), math.inf).scatter_reduce_(0, index, means, "amin").double()
+        self.upper[moved] = torch.full((len(moved), 3), -math.inf).scatter_reduce_(0, index, means, "amax").double()
+        largest = torch.full((len(moved),), -math.inf).scatter_reduce_(0, local, largest, "amax")
+        self.sigma[moved] = torch.exp(largest.double()) * (1.0 + SCALE_SLACK)
+        self._moved.fill_(False)
 
     def visible_cells(self, camera: RenderCamera) -> torch.Tensor:
         """bool [cells]: the cells that may hold a Gaussian ``camera``'s rasterizer would composite."""
@@ -152,11 +183,14 @@ class CellIndex:
         z_peak = centre @ R[2] + half @ R[2].abs() + t[2]
         return keep & (z_peak > camera.near)
 
+    def rows_of(self, cells: torch.Tensor) -> torch.Tensor:
+        """int64 rows of the Gaussians of ``cells`` (bool [cells]), cell after cell."""
+        starts, counts = self.offsets[:-1][cells], self.offsets.diff()[cells]
+        total = int(counts.sum())
+        ranks = torch.repeat_interleave(starts - (torch.cumsum(counts, 0) - counts), counts) + torch.arange(total)
+        return self.order[ranks]
+
     def visible(self, camera: RenderCamera) -> torch.Tensor:
         """int64 ascending rows of the Gaussians in the cells ``camera`` may see (ascending, so
         that a rasterizer breaking depth ties by position breaks them as on the whole set)."""
-        keep = self.visible_cells(camera)
-        starts, counts = self.offsets[:-1][keep], self.offsets.diff()[keep]
-        total = int(counts.sum())
-        ranks = torch.repeat_interleave(starts - (torch.cumsum(counts, 0) - counts), counts) + torch.arange(total)
-        return torch.sort(self.order[ranks]).values
+        return torch.sort(self.rows_of(self.visible_cells(camera))).values

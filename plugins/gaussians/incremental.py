@@ -42,6 +42,7 @@ from omnimap_core.gaussians.keyframes import KeyframeSelector
 from omnimap_core.geometry import downscale_frame, pixel_voxel_keys
 from omnimap_core.gaussians.losses import LossWeights, mapping_loss
 from omnimap_core.gaussians.normals import normals_from_depth
+from omnimap_core.gaussians.sparse_adam import adam_step_rows
 from omnimap_core.interfaces import (
     Frame, GaussianOptimizer, Gaussians, PluginSpec, RenderCamera, VolumetricBackend, VoxelUpdate,
     hookimpl,
@@ -54,6 +55,7 @@ log = logging.getLogger(__name__)
 
 SH_C0 = 0.28209479177387814  # degree-0 spherical-harmonics constant: rgb = 0.5 + C0 * f_dc
 PARAMETERS = ("means", "sh_dc", "sh_rest", "opacity_logits", "log_scales", "quats")
+ADAM_ROWS = ("all", "visible")
 
 
 @dataclass
@@ -128,6 +130,15 @@ class IncrementalGaussiansConfig:
     #: the Gaussians of the cells (cubes of this side, metres) that may reach its image, with the
     #: same image and gradients as rendering all of them; null = render every Gaussian
     cull_cell_size: Optional[float] = 0.5
+    #: which Gaussians a mapping step (warm-up and per frame) updates: "all" (every Gaussian's
+    #: moments and value each step, as reference 3DGS and the official OmniMap: O(map) per step) or
+    #: "visible" (those some view of the step projected, as gsplat's SelectiveAdam:
+    #: omnimap_core.gaussians.sparse_adam). A step's 20 views show most of what the momentum of
+    #: "all" would move; the refinement's one-view steps do not: "visible" there costs the main job
+    #: 0.12 dB, in the mapping nothing (benchmarks/RESULTS.md "Adam's rows")
+    adam_rows: str = "visible"
+    #: the same for the final refinement's steps
+    post_adam_rows: str = "all"
     #: remove Gaussians whose opacity falls below this at each keyframe (0 = never, as the paper)
     prune_opacity: float = 0.0
     #: RGB behind the Gaussians
@@ -177,7 +188,9 @@ class IncrementalGaussians(GaussianOptimizer):
         if config.cull_cell_size is not None and not config.cull_cell_size > 0:
             raise ConfigError(f"gaussians.cull_cell_size: must be > 0 metres or null (no culling), got {config.cull_cell_size}")
         self.cells = CellIndex(config.cull_cell_size) if config.cull_cell_size else None
-        self._cell_bounds_stale = True
+        for key in ("adam_rows", "post_adam_rows"):
+            if getattr(config, key) not in ADAM_ROWS:
+                raise ConfigError(f"gaussians.{key}: one of {', '.join(ADAM_ROWS)}, got {getattr(config, key)!r}")
 
     # --- GaussianOptimizer ----------------------------------------------------------------
     def step(self, frame: Frame, update: VoxelUpdate, volume: VolumetricBackend) -> None:
@@ -201,17 +214,17 @@ class IncrementalGaussians(GaussianOptimizer):
                 self._prune(torch.sigmoid(self.params["opacity_logits"].detach()) < self.config.prune_opacity)
         if first_frame:
             for _ in range(self.config.warmup_iters):
-                self._iterate([view])
+                self._iterate([view], self.config.adam_rows)
             return
         for _ in range(self.config.frame_iters):
-            self._iterate([view, *self._random_keyframes(self.config.window_size, exclude=frame.index)])
+            self._iterate([view, *self._random_keyframes(self.config.window_size, exclude=frame.index)], self.config.adam_rows)
 
     def finish(self) -> None:
         """Final refinement: ``post_iters`` iterations, each on ``post_views`` random keyframes
         (progress logged every tenth of them: minutes on a CPU)."""
         total, start = self.config.post_iters, time.perf_counter()
         for done in range(1, total + 1):
-            self._iterate(self._random_keyframes(self.config.post_views, exclude=None))
+            self._iterate(self._random_keyframes(self.config.post_views, exclude=None), self.config.post_adam_rows)
             if done % max(total // 10, 1) == 0 or done == total:
                 log.info("refinement: %d / %d iterations (%.0f s)", done, total, time.perf_counter() - start)
         self._fix_exposure_gauge()
@@ -277,7 +290,6 @@ class IncrementalGaussians(GaussianOptimizer):
         self.source_keys = state["source_keys"].astype(np.int64).reshape(-1, 3)
         if self.cells is not None:
             self.cells.load_state_dict(state, self.params["means"])
-            self._cell_bounds_stale = True
         self.seeded = KeyTable()
         self.seeded.append_codes(pack_keys(torch.from_numpy(state["seeded_keys"]).long().reshape(-1, 3)))
         self.generator.set_state(torch.from_numpy(state["generator"]))
@@ -370,7 +382,6 @@ class IncrementalGaussians(GaussianOptimizer):
                 self.optimizer.state[param] = state
             group["params"][0] = param
             self.params[name] = param
-        self._cell_bounds_stale = True
 
     # --- optimisation ---------------------------------------------------------------------
     def _camera_groups(self, views: list[TrainingView]) -> None:
@@ -386,26 +397,35 @@ class IncrementalGaussians(GaussianOptimizer):
             else:
                 self.camera_optimizer.add_param_group(group)
 
-    def _iterate(self, views: list[TrainingView]) -> None:
+    def _iterate(self, views: list[TrainingView], adam_rows: str) -> None:
+        """One optimiser step on the views' summed losses, of the rows ``adam_rows`` says. With
+        culling, the step works on the rows of the cells some view may see (``active``): gathered
+        once, each view rendering its own cells' part of them, the gradients summed there."""
         if not views or len(self.params["means"]) == 0:
             return
         self._camera_groups(views)
+        active = None
         if self.cells is not None:
             if len(self.cells) != len(self.params["means"]):  # parameters set from outside add / prune / load
                 self.cells.regroup(self.params["means"])
-                self._cell_bounds_stale = True
-            if self._cell_bounds_stale:
-                self.cells.refresh(self.params["means"], self.params["log_scales"])
-                self._cell_bounds_stale = False
-            grads = {name: torch.zeros_like(param) for name, param in self.params.items()}
+            self.cells.refresh(self.params["means"], self.params["log_scales"])
+            kept_cells = [self.cells.visible_cells(view.camera) for view in views]
+            seen_cells = torch.stack(kept_cells).any(0)
+            active = torch.sort(self.cells.rows_of(seen_cells)).values
+            cell_of_active = self.cells.cell[active]
+            active = active.to(self.device)
+            values = {name: param.detach()[active] for name, param in self.params.items()}
+            grads = {name: torch.zeros_like(value) for name, value in values.items()}
+        shown = torch.zeros(len(self.params["means"]) if active is None else len(active), dtype=torch.bool, device=self.device)
         totals: dict[str, float] = {}
-        for view in views:  # backward per view: the sum's gradient without holding every graph
+        for i, view in enumerate(views):  # backward per view: the sum's gradient without holding every graph
             with record_function("gaussians.render"):
-                if self.cells is None:
+                if active is None:
                     render = self.rasterizer.render(self._as_gaussians(self.params), view.camera, self.background)
                 else:
-                    rows = self.cells.visible(view.camera).to(self.device)
-                    subset = {name: param.detach()[rows].requires_grad_() for name, param in self.params.items()}
+                    # the view's rows as positions in `active`, ascending as the rows
+                    local = torch.nonzero(kept_cells[i][cell_of_active]).squeeze(1).to(self.device)
+                    subset = {name: value[local].requires_grad_() for name, value in values.items()}
                     render = self.rasterizer.render(self._as_gaussians(subset), view.camera, self.background)
             with record_function("gaussians.camera_model"):
                 sensor_rgb = self.camera.apply(render.rgb, view.frame_index)
@@ -416,24 +436,42 @@ class IncrementalGaussians(GaussianOptimizer):
                                            self.loss_weights, self.ssim_impl, ssim_target, self.geometry_impl, view.camera.K)
             with record_function("gaussians.backward"):
                 loss.backward()
-                if self.cells is not None:
+                if active is None:
+                    shown |= render.radii > 0
+                else:
+                    shown[local] |= render.radii > 0
                     for name, leaf in subset.items():
                         if leaf.grad is not None:
-                            grads[name].index_add_(0, rows, leaf.grad)
+                            grads[name].index_add_(0, local, leaf.grad)
             for k, v in parts.items():
                 totals[k] = totals.get(k, 0.0) + v / len(views)
         with record_function("gaussians.adam"):
+            self._adam_step(adam_rows, active, grads if active is not None else None, shown)
             if self.cells is not None:
-                for name, param in self.params.items():
-                    param.grad = grads[name]
-            self.optimizer.step()
-            self.optimizer.zero_grad(set_to_none=True)
-            self._cell_bounds_stale = True
+                self.cells.mark_moved(seen_cells if adam_rows == "visible" else None)
             if self.camera_optimizer is not None:
                 self.camera_optimizer.step()
                 self.camera_optimizer.zero_grad(set_to_none=True)
         if log.isEnabledFor(logging.DEBUG):
             log.debug("%d views: %s", len(views), ", ".join(f"{k} {v:.4f}" for k, v in totals.items()))
+
+    def _adam_step(self, adam_rows: str, active: torch.Tensor | None, grads: dict[str, torch.Tensor] | None,
+                   shown: torch.Tensor) -> None:
+        """The step on the gradients of rows ``active`` (every row when None, the gradients then
+        in the parameters' ``grad``); ``shown`` marks those rows some view projected."""
+        if adam_rows == "visible":
+            positions = torch.nonzero(shown).squeeze(1)
+            if active is None:
+                rows, step_grads = positions, {param: param.grad[positions] for param in self.params.values() if param.grad is not None}
+            else:
+                rows, step_grads = active[positions], {self.params[name]: grad[positions] for name, grad in grads.items()}
+            adam_step_rows(self.optimizer, rows, step_grads)
+        else:
+            if active is not None:
+                for name, param in self.params.items():
+                    param.grad = torch.zeros_like(param).index_copy_(0, active, grads[name])
+            self.optimizer.step()
+        self.optimizer.zero_grad(set_to_none=True)
 
     @staticmethod
     def _as_gaussians(p: dict[str, torch.Tensor]) -> Gaussians:
