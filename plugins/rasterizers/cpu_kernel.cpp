@@ -117,16 +117,19 @@ inline uint32_t sortable(float value) {
 }
 
 // Stable LSD radix sort of ``order`` by ``keys``: equal depths keep ascending Gaussian index.
+// Three passes of 11, 11 and 10 bits; a pass whose digit all keys share is skipped.
 void radix_sort(std::vector<uint32_t>& keys, std::vector<int32_t>& order) {
   const size_t n = keys.size();
   std::vector<uint32_t> keys_tmp(n);
   std::vector<int32_t> order_tmp(n);
-  for (int shift = 0; shift < 32; shift += 8) {
-    size_t count[257] = {0};
-    for (size_t i = 0; i < n; ++i) ++count[((keys[i] >> shift) & 0xFF) + 1];
-    for (int b = 0; b < 256; ++b) count[b + 1] += count[b];
+  constexpr int kBits = 11, kBuckets = 1 << kBits;
+  for (int shift = 0; shift < 32; shift += kBits) {
+    std::vector<size_t> count(kBuckets + 1, 0);
+    for (size_t i = 0; i < n; ++i) ++count[((keys[i] >> shift) & (kBuckets - 1)) + 1];
+    if (n == 0 || std::find(count.begin(), count.end(), n) != count.end()) continue;  // one digit throughout
+    for (int b = 0; b < kBuckets; ++b) count[b + 1] += count[b];
     for (size_t i = 0; i < n; ++i) {
-      const size_t dst = count[(keys[i] >> shift) & 0xFF]++;
+      const size_t dst = count[(keys[i] >> shift) & (kBuckets - 1)]++;
       keys_tmp[dst] = keys[i];
       order_tmp[dst] = order[i];
     }
@@ -436,28 +439,14 @@ void backward_tiles(const Scene& s, int64_t n, int threads, const float* T_final
   }
 }
 
-}  // namespace
-
-extern "C" {
-
-// Pixel boxes of the Gaussians and the tile lists' sizes. A Gaussian's box is its bounding square
-// [u - r, u + r] x [v - r, v + r] (r = radius; the reference bins by it) cut to the bounding box
-// of the ellipse where its alpha reaches 1/255 (with a margin for rounding), and to the image.
-// Writes boxes [N, 4], the kept Gaussians front to back (depth, then index) into order [N],
-// and offsets [tiles + 1]; returns the number kept.
-int64_t omnimap_bin_prepare(int64_t n, const float* means2d, const float* conics, const float* opacities,
-                            const float* depths, const int32_t* radii, int width, int height, int tile_size,
-                            int threads, int32_t* boxes, int32_t* order, int64_t* offsets) {
-  const int tiles_x = (width + tile_size - 1) / tile_size, tiles_y = (height + tile_size - 1) / tile_size;
-  const int tiles = tiles_x * tiles_y;
-  const TileOf tile_of(tile_size);
-  // each thread counts its Gaussians' tiles here, in index order (the boxes are read once, in
-  // sequence; counting in depth order would read them at random)
-  std::vector<int64_t> counts(static_cast<size_t>(threads) * tiles, 0);
+// The pixel boxes of Gaussians [begin, end) (omnimap_bin_prepare), branch-free so that the loop
+// vectorises across them.
+void gaussian_boxes(int64_t begin, int64_t end, const float* __restrict means2d, const float* __restrict conics,
+                    const float* __restrict opacities, const int32_t* __restrict radii, int width, int height,
+                    int32_t* __restrict boxes) {
   const float right = width - 1.0f, bottom = height - 1.0f;
-  // branch-free, so that it vectorises across Gaussians
-#pragma omp parallel for simd num_threads(threads) schedule(simd:static)
-  for (int64_t g = 0; g < n; ++g) {
+#pragma omp simd
+  for (int64_t g = begin; g < end; ++g) {
     const float u = means2d[2 * g], v = means2d[2 * g + 1], r = static_cast<float>(radii[g]);
     float x0 = std::max(std::ceil(u - r), 0.0f), x1 = std::min(std::floor(u + r), right);
     float y0 = std::max(std::ceil(v - r), 0.0f), y1 = std::min(std::floor(v + r), bottom);
@@ -479,6 +468,32 @@ int64_t omnimap_bin_prepare(int64_t n, const float* means2d, const float* conics
     boxes[4 * g + 2] = keep ? static_cast<int32_t>(y0) : 0;
     boxes[4 * g + 3] = keep ? static_cast<int32_t>(y1) : -1;
   }
+}
+
+}  // namespace
+
+extern "C" {
+
+// Pixel boxes of the Gaussians and the tile lists' sizes. A Gaussian's box is its bounding square
+// [u - r, u + r] x [v - r, v + r] (r = radius; the reference bins by it) cut to the bounding box
+// of the ellipse where its alpha reaches 1/255 (with a margin for rounding), and to the image.
+// Writes boxes [N, 4], the kept Gaussians front to back (depth, then index) into order [N],
+// and offsets [tiles + 1]; returns the number kept.
+int64_t omnimap_bin_prepare(int64_t n, const float* means2d, const float* conics, const float* opacities,
+                            const float* depths, const int32_t* radii, int width, int height, int tile_size,
+                            int threads, int32_t* boxes, int32_t* order, int64_t* offsets) {
+  const int tiles_x = (width + tile_size - 1) / tile_size, tiles_y = (height + tile_size - 1) / tile_size;
+  const int tiles = tiles_x * tiles_y;
+  const TileOf tile_of(tile_size);
+  // each thread counts its Gaussians' tiles here, in index order (the boxes are read once, in
+  // sequence; counting in depth order would read them at random)
+  std::vector<int64_t> counts(static_cast<size_t>(threads) * tiles, 0);
+  // in chunks, each vectorised across its Gaussians (GCC 12 does not vectorise this loop under
+  // `omp parallel for simd`)
+  constexpr int64_t kChunk = 4096;
+#pragma omp parallel for num_threads(threads) schedule(static)
+  for (int64_t begin = 0; begin < n; begin += kChunk)
+    gaussian_boxes(begin, std::min(n, begin + kChunk), means2d, conics, opacities, radii, width, height, boxes);
 #pragma omp parallel num_threads(threads)
   {
     int64_t* count = counts.data() + static_cast<size_t>(omp_get_thread_num()) * tiles;
