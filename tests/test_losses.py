@@ -29,7 +29,9 @@ def tilted_plane_depth(slope: float, z0: float = 2.0) -> torch.Tensor:
 
 
 def loss(render_rgb, render_depth, target_rgb, target_depth, weights=None, geometry="torch"):
-    return mapping_loss(render_rgb, render_depth, normals_from_depth(render_depth, K),
+    """The loss as the optimiser calls it: the fused terms get no render normals (they derive them)."""
+    render_normals = None if geometry == "fused" else normals_from_depth(render_depth, K)
+    return mapping_loss(render_rgb, render_depth, render_normals,
                         target_rgb, target_depth, normals_from_depth(target_depth, K), weights or LossWeights(),
                         geometry_impl=geometry, intrinsics=K if geometry == "fused" else None)
 
@@ -217,3 +219,10 @@ def test_fused_geometry_needs_the_intrinsics_and_auto_without_them_is_torch():
     assert mapping_loss(*args, geometry_impl="auto")[1]["depth_l1"] == 0.0
     with pytest.raises(ValueError, match="one of"):
         mapping_loss(*args, geometry_impl="fast", intrinsics=K)
+
+
+def test_the_torch_depth_and_normal_terms_need_the_render_normals():
+    depth = tilted_plane_depth(0.2)
+    with pytest.raises(ValueError, match="render_normals is None"):
+        mapping_loss(random_rgb(), depth, None, random_rgb(1), depth, normals_from_depth(depth, K), LossWeights(),
+                     geometry_impl="torch", intrinsics=K)

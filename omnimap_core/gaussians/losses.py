@@ -57,7 +57,7 @@ def ssim_rgb(render_rgb: torch.Tensor, target_rgb: torch.Tensor) -> torch.Tensor
 def mapping_loss(
     render_rgb: torch.Tensor,
     render_depth: torch.Tensor,
-    render_normals: torch.Tensor,
+    render_normals: torch.Tensor | None,
     target_rgb: torch.Tensor,
     target_depth: torch.Tensor,
     target_normals: torch.Tensor,
@@ -72,7 +72,8 @@ def mapping_loss(
     Args:
         render_rgb: float [H, W, 3] render after the camera model.
         render_depth: float [H, W] rendered depth.
-        render_normals: float [H, W, 3] unit normals from ``render_depth`` (0 = undefined).
+        render_normals: float [H, W, 3] unit normals from ``render_depth`` (0 = undefined); may
+            be None where the fused depth and normal terms are used (they derive their own).
         target_rgb: float [H, W, 3] observed image in [0, 1].
         target_depth: float [H, W] sensor depth, 0 where invalid.
         target_normals: float [H, W, 3] unit normals from ``target_depth`` (0 = undefined).
@@ -103,6 +104,8 @@ def mapping_loss(
     geometry = resolve_geometry(geometry_impl, render_depth.device, render_depth.dtype) if intrinsics is not None else "torch"
     if geometry == "fused":
         depth_l1, normal = fused_geometry_loss(render_depth, intrinsics, target_depth, target_normals)
+    elif render_normals is None:
+        raise ValueError("the torch depth / normal loss needs the render's normals (render_normals is None)")
     else:
         depth_l1, normal = geometry_terms(render_depth, render_normals, target_depth, target_normals)
 

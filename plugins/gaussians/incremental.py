@@ -15,9 +15,10 @@ Per frame (after the TSDF integrated it):
    its cost grows with the map: benchmarks/RESULTS.md);
 3. optimisation: on the first frame ``warmup_iters`` iterations on it; afterwards
    ``frame_iters`` iterations, each over the current frame plus ``window_size`` random
-   keyframes (losses of the views summed, one Adam step), through the camera model. Each view
-   renders only the Gaussians of the cells that can reach it (``cull_cell_size``), optionally
-   at 1/``train_downscale`` of the frames' resolution.
+   keyframes (losses of the views summed, one Adam step of the Gaussians some view shows:
+   ``adam_rows``), through the camera model. Each view renders only the Gaussians of the cells
+   that can reach it (``cull_cell_size``), optionally at 1/``train_downscale`` of the frames'
+   resolution.
 
 No densification; optional pruning of transparent Gaussians (``prune_opacity``).
 """
@@ -432,7 +433,9 @@ class IncrementalGaussians(GaussianOptimizer):
             with record_function("gaussians.loss"):
                 # the fused SSIM filters the keyframe's image once, on its first iteration
                 ssim_target = view.ssim_target if self.ssim_impl == "fused" else None
-                loss, parts = mapping_loss(sensor_rgb, render.depth, render.normals, view.rgb, view.depth, view.normals,
+                # the fused depth / normal terms derive the render's normals themselves: not computed here then
+                render_normals = None if self.geometry_impl == "fused" else render.normals
+                loss, parts = mapping_loss(sensor_rgb, render.depth, render_normals, view.rgb, view.depth, view.normals,
                                            self.loss_weights, self.ssim_impl, ssim_target, self.geometry_impl, view.camera.K)
             with record_function("gaussians.backward"):
                 loss.backward()
