@@ -8,8 +8,10 @@ the room 20 m apart straight below it (floors of a building none of the views se
 view composites the same Gaussians in every map, checked). One optimiser iteration as the
 mapping runs it (20 of the room's keyframes, losses summed, one Adam step) is timed without
 visible-set culling (``gaussians.cull_cell_size``), with it, and with it and Adam stepping only
-the Gaussians the views show (``gaussians.adam_rows=visible``, the default: no O(N) step), and
-one iteration over 1 view as the final refinement runs it (where an O(N) step is paid per view). Medians of
+the Gaussians the views show (``gaussians.adam_rows=visible``, the mapping's default: no O(N)
+step), and one iteration over 1 view, as the final refinement runs them, with the same rows
+stepped (the refinement's default, ``post_adam_rows=all``, is the ``all`` rows: an O(N) step
+paid per view). Medians of
 ``--repeats`` after a warm-up iteration; the ratio is each map's time over the 1x map's in the
 same run.
 """

@@ -102,7 +102,8 @@ def test_single_gaussian_cells_around_the_image_edges_keep_every_splat_that_reac
 
 def test_cells_follow_the_gaussians_once_refreshed_and_new_gaussians_get_cells():
     """Catches boxes that are not recomputed from the current centres (a Gaussian moved into view
-    stays culled) and Gaussians appended after the grouping that belong to no cell."""
+    stays culled), Gaussians appended after the grouping that belong to no cell, and culling
+    with boxes not yet computed."""
     camera = RenderCamera(intrinsics(30.0, 30.0, 15.5, 11.5), torch.eye(4, dtype=torch.float64), 32, 24)
     behind = torch.tensor([[0.0, 0.0, -2.0], [0.3, 0.1, -3.0]])
     log_scales = torch.full((2, 3), math.log(0.01))
@@ -114,6 +115,8 @@ def test_cells_follow_the_gaussians_once_refreshed_and_new_gaussians_get_cells()
     assert cells.visible(camera).tolist() == [0, 1]
     grown = torch.cat([in_front, torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]])])
     cells.append(grown)
+    with pytest.raises(RuntimeError, match="refresh"):  # new cells have no boxes until refreshed
+        cells.visible(camera)
     cells.refresh(grown, torch.full((4, 3), math.log(0.01)))  # the new cells' boxes, without marking
     assert cells.visible(camera).tolist() == [0, 1, 2]
 
@@ -235,3 +238,32 @@ def test_an_optimiser_that_culls_trains_as_one_that_renders_everything(rasterize
         synchronise(culling, reference)
     moved = (culling.params["means"] - torch.as_tensor(p["means"]).float()).norm(dim=1)
     assert moved.max() > 0.5
+
+
+def test_an_optimiser_that_culls_follows_centres_edited_outside_its_steps():
+    """Centres moved in place (no add, prune or step: an edit the cell index is not told of) are
+    culled where they are now: after a step on the rightmost view, every centre is moved 1.8 m to
+    the right, so the part the leftmost view saw comes into the rightmost view; the next step on
+    it is given every Gaussian the projection composites there. Catches boxes refreshed only for
+    the cells the optimiser's own last step marked (the part moved in stays culled)."""
+    width, height = 40, 32
+    K = intrinsics(36.0, 36.0, 19.5, 15.5)
+    T = pose(3)
+    p = random_scene(3, 2500, width, height, K, T, log_scale=(-5.0, -4.0))
+    views = sliding_views(p, K, T, width, height)
+    shift = (1.8 * T[:3, 0]).float()
+
+    def counting(opt):
+        given = []
+        render = opt.rasterizer.render
+        opt.rasterizer.render = lambda gaussians, camera, background: given.append(len(gaussians.means)) or render(gaussians, camera, background)
+        return given
+
+    edited = optimiser(0.05, p, TorchRasterizer)
+    given = counting(edited)
+    edited._iterate(views[3:], "visible")
+    with torch.no_grad():
+        edited.params["means"] += shift
+    edited._iterate(views[3:], "visible")
+    needed = len(composited(edited.gaussians(), views[3].camera))
+    assert needed > 100 and given[1] >= needed

@@ -271,7 +271,8 @@ class PatternRasterizer:
         rgb = torch.sigmoid(gaussians.opacity_logits.mean()) * pattern
         depth = torch.full((camera.height, camera.width), 2.0)
         zeros = torch.zeros(camera.height, camera.width)
-        return RenderOutput(rgb, depth, zeros + 1.0, zeros.long(), torch.zeros(len(gaussians.means), dtype=torch.int32), camera.K)
+        return RenderOutput(rgb=rgb, depth=depth, alpha=zeros + 1.0, instance=zeros.long(),
+                            radii=torch.zeros(len(gaussians.means), dtype=torch.int32), intrinsics=camera.K)
 
 
 @needs_kernel

@@ -184,3 +184,30 @@ def test_no_compiler_is_a_clear_reason(monkeypatch):
         monkeypatch.undo()
         cpu_kernel._library.cache_clear()
     assert reason == "no C++ compiler found ('no-such-compiler-omnimap'; set CXX to use another)"
+
+
+@needs_kernel
+@pytest.mark.parametrize("threads", [1, 3])
+def test_every_gaussian_gets_its_box_whatever_chunk_it_falls_in(threads):
+    """The boxes are computed in chunks of 4096 Gaussians: with 8200 (three chunks, the last
+    short) every row's box is written and equals the one-thread result. Catches a chunk that
+    stops one Gaussian short (a row left with whatever the buffer held) or overruns ``n``."""
+    width, height, n = 40, 32, 8200
+    K = intrinsics(36.0, 36.0, 19.5, 15.5)
+    g, _ = to_gaussians(random_scene(5, n, width, height, K, pose(5)))
+    camera = RenderCamera(K, pose(5), width, height)
+    p = cpu_kernel.project_gaussians_compiled(g, camera, threads)
+    library, ptr = cpu_kernel._library()[0], cpu_kernel._ptr
+    means2d, conics, opacities, depths, radii = (t.detach().contiguous() for t in
+                                                 (p.means2d, p.conics, p.opacities, p.depths, p.radii))
+    results = []
+    for run_threads in (1, threads):
+        boxes = torch.full((n + 1, 4), 12345, dtype=torch.int32)  # one row beyond n: must stay untouched
+        order, offsets = torch.empty(n, dtype=torch.int32), torch.empty(3 * 2 + 1, dtype=torch.int64)
+        library.omnimap_bin_prepare(n, ptr(means2d), ptr(conics), ptr(opacities), ptr(depths), ptr(radii), width, height,
+                                    16, run_threads, ptr(boxes), ptr(order), ptr(offsets))
+        assert not (boxes[:n] == 12345).any(1).any(), "rows without a box"
+        assert (boxes[n] == 12345).all()
+        results.append(boxes)
+    assert torch.equal(results[0], results[1])
+    assert int((radii > 0).sum()) > 1000

@@ -35,7 +35,7 @@ def test_every_row_stepped_is_torchs_adam_and_its_state_steps_on_densely(fused):
     """All rows for four steps, then torch's own step: the same values as torch's Adam throughout.
     Catches a moment or bias correction off (beta1 for beta2, 1 - beta**t without the power), the
     learning rate of the wrong group, and a state that torch's step cannot continue (a step count
-    of the wrong type or device)."""
+    of the wrong type)."""
     ours, theirs = two_parameters(0), two_parameters(0)
     mine, reference = adam(ours, fused), adam(theirs, fused)
     rows = torch.arange(50)
@@ -69,7 +69,8 @@ def test_rows_left_out_stay_put_and_rows_stepped_use_the_global_step_count():
     schedule = [torch.tensor([0, 3, 7]), torch.tensor([7, 8]), torch.tensor([1, 3, 9, 20]), torch.tensor([], dtype=torch.long)]
     for t, rows in enumerate(schedule, start=1):
         grads = [g[rows] for g in gradients(t, params)]
-        before = [(p.detach().clone(), optimizer.state[p]["exp_avg"].clone() if optimizer.state[p] else None) for p in params]
+        before = [(p.detach().clone(), {key: optimizer.state[p][key].clone() for key in ("exp_avg", "exp_avg_sq")}
+                   if optimizer.state[p] else None) for p in params]
         adam_step_rows(optimizer, rows, {p: g for p, g in zip(params, grads)})
         for k in range(2):
             g = grads[k].double()
@@ -82,7 +83,8 @@ def test_rows_left_out_stay_put_and_rows_stepped_use_the_global_step_count():
             out[rows] = False
             assert torch.equal(params[k].detach()[out], before[k][0][out])
             if before[k][1] is not None:
-                assert torch.equal(optimizer.state[params[k]]["exp_avg"][out], before[k][1][out])
+                for key, moment in before[k][1].items():
+                    assert torch.equal(optimizer.state[params[k]][key][out], moment[out]), key
         assert float(optimizer.state[params[0]]["step"]) == t
 
 
@@ -130,3 +132,25 @@ def test_stepping_the_visible_rows_leaves_unseen_gaussians_where_all_rows_move_t
     assert moved.float().mean() > 0.9  # (those the first view showed with a zero gradient stay put)
     for name in every.params:
         torch.testing.assert_close(visible.params[name][only_right], every.params[name][only_right], rtol=1e-5, atol=1e-6)
+
+
+def test_the_refinement_steps_the_rows_post_adam_rows_names(monkeypatch):
+    """The refinement's steps take ``post_adam_rows`` (not the mapping's ``adam_rows``), and a
+    value outside the two is refused naming its key. Catches the refinement reading the wrong key."""
+    from omnimap_plugins.gaussians import incremental
+
+    from omnimap_core.interfaces.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="gaussians.post_adam_rows"):
+        incremental.IncrementalGaussians(incremental.IncrementalGaussiansConfig(post_adam_rows="some"))
+    optimizer = incremental.IncrementalGaussians(incremental.IncrementalGaussiansConfig(
+        adam_rows="visible", post_adam_rows="all", post_iters=2, warmup_iters=1))
+    calls = []
+    monkeypatch.setattr(optimizer, "_iterate", lambda views, adam_rows: calls.append(adam_rows))
+    monkeypatch.setattr(optimizer, "_fix_exposure_gauge", lambda: None)
+    optimizer.finish()
+    assert calls == ["all", "all"]
+    optimizer.config.adam_rows, optimizer.config.post_adam_rows = "all", "visible"
+    calls.clear()
+    optimizer.finish()
+    assert calls == ["visible", "visible"]

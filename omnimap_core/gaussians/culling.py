@@ -24,7 +24,10 @@ subset gives the same image and the same gradients as rendering everything (test
 Membership is fixed when Gaussians are grouped; only the boxes follow the optimiser, so a
 Gaussian that drifts out of its cube only loosens its cell's box. :meth:`CellIndex.refresh`
 recomputes the boxes of the cells marked moved (:meth:`CellIndex.mark_moved`) and of new ones:
-an optimiser step that updated only the Gaussians of some cells pays for those cells alone. Gaussians added later get cells of their own (:meth:`append`); the
+an optimiser step that updated only the Gaussians of some cells pays for those cells alone. The
+culled subset renders as the whole set only while every change of the centres and scales has
+been marked (the optimiser marks its own steps and marks every cell after any change it did not
+make itself). Gaussians added later get cells of their own (:meth:`append`); the
 index is regrouped from scratch when such cells have doubled the count of a fresh grouping.
 """
 
@@ -69,6 +72,7 @@ class CellIndex:
         self.cell = torch.zeros(0, dtype=torch.long)  # each row's cell
         self._cells_when_grouped = 0
         self.lower = self.upper = torch.zeros((0, 3), dtype=torch.float64)
+        self.largest_log_scale = torch.zeros(0)
         self.sigma = torch.zeros(0, dtype=torch.float64)
         self._moved = torch.zeros(0, dtype=torch.bool)  # cells whose boxes no longer hold
 
@@ -109,7 +113,7 @@ class CellIndex:
         new = self.cells - kept
         self.lower = torch.cat([self.lower[:kept], torch.zeros((new, 3), dtype=torch.float64)])
         self.upper = torch.cat([self.upper[:kept], torch.zeros((new, 3), dtype=torch.float64)])
-        self.sigma = torch.cat([self.sigma[:kept], torch.zeros(new, dtype=torch.float64)])
+        self.largest_log_scale = torch.cat([self.largest_log_scale[:kept], torch.zeros(new)])
         self._moved = torch.cat([self._moved[:kept], torch.ones(new, dtype=torch.bool)])
 
     def mark_moved(self, cells: torch.Tensor | None = None) -> None:
@@ -158,12 +162,16 @@ class CellIndex:
         index = local[:, None].expand(-1, 3)
         self.lower[moved] = torch.full((len(moved), 3), math.inf).scatter_reduce_(0, index, means, "amin").double()
         self.upper[moved] = torch.full((len(moved), 3), -math.inf).scatter_reduce_(0, index, means, "amax").double()
-        largest = torch.full((len(moved),), -math.inf).scatter_reduce_(0, local, largest, "amax")
-        self.sigma[moved] = torch.exp(largest.double()) * (1.0 + SCALE_SLACK)
+        self.largest_log_scale[moved] = torch.full((len(moved),), -math.inf).scatter_reduce_(0, local, largest, "amax")
+        # over every cell: torch rounds an exp by the element's position in its loop, and a map
+        # resumed from a save, whose first refresh covers all cells, must cull as one that never stopped
+        self.sigma = torch.exp(self.largest_log_scale.double()) * (1.0 + SCALE_SLACK)
         self._moved.fill_(False)
 
     def visible_cells(self, camera: RenderCamera) -> torch.Tensor:
         """bool [cells]: the cells that may hold a Gaussian ``camera``'s rasterizer would composite."""
+        if bool(self._moved.any()):
+            raise RuntimeError("cell index: boxes of moved or new cells not recomputed (call refresh first)")
         T_cam_world = torch.linalg.inv(camera.T_world_cam.double().cpu())
         R, t = T_cam_world[:3, :3], T_cam_world[:3, 3]
         K = camera.K.double().cpu()

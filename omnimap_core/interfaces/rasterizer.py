@@ -80,7 +80,7 @@ class RenderCamera:
 OPAQUE_ALPHA = 0.5
 
 
-@dataclass
+@dataclass(kw_only=True)  # by name: the fields' order is not part of the interface
 class RenderOutput:
     """Per-pixel results of one render.
 

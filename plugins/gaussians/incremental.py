@@ -189,6 +189,8 @@ class IncrementalGaussians(GaussianOptimizer):
         if config.cull_cell_size is not None and not config.cull_cell_size > 0:
             raise ConfigError(f"gaussians.cull_cell_size: must be > 0 metres or null (no culling), got {config.cull_cell_size}")
         self.cells = CellIndex(config.cull_cell_size) if config.cull_cell_size else None
+        #: the centres' and scales' (tensor, version) when the cell index last knew them
+        self._indexed_geometry: tuple = ()
         for key in ("adam_rows", "post_adam_rows"):
             if getattr(config, key) not in ADAM_ROWS:
                 raise ConfigError(f"gaussians.{key}: one of {', '.join(ADAM_ROWS)}, got {getattr(config, key)!r}")
@@ -291,6 +293,7 @@ class IncrementalGaussians(GaussianOptimizer):
         self.source_keys = state["source_keys"].astype(np.int64).reshape(-1, 3)
         if self.cells is not None:
             self.cells.load_state_dict(state, self.params["means"])
+            self._note_indexed_geometry()
         self.seeded = KeyTable()
         self.seeded.append_codes(pack_keys(torch.from_numpy(state["seeded_keys"]).long().reshape(-1, 3)))
         self.generator.set_state(torch.from_numpy(state["generator"]))
@@ -357,7 +360,8 @@ class IncrementalGaussians(GaussianOptimizer):
         self._replace_parameters(lambda name, old, state: torch.cat([old, new[name] if state is None else torch.zeros_like(new[name])]))
         self.source_keys = np.concatenate([self.source_keys, keys.astype(np.int64)])
         if self.cells is not None:
-            self.cells.append(self.params["means"])
+            self.cells.append(self.params["means"])  # the new rows' cells; the others' boxes still hold
+            self._note_indexed_geometry()
 
     def _prune(self, remove: torch.Tensor) -> None:
         if not bool(remove.any()):
@@ -367,6 +371,7 @@ class IncrementalGaussians(GaussianOptimizer):
         self.source_keys = self.source_keys[keep.cpu().numpy()]
         if self.cells is not None:
             self.cells.regroup(self.params["means"])
+            self._note_indexed_geometry()
         log.debug("pruned %d transparent Gaussians", int(remove.sum()))
 
     def _replace_parameters(self, edit) -> None:
@@ -383,6 +388,24 @@ class IncrementalGaussians(GaussianOptimizer):
                 self.optimizer.state[param] = state
             group["params"][0] = param
             self.params[name] = param
+
+    def _geometry(self) -> tuple:
+        return tuple((id(t), t._version) for t in (self.params["means"], self.params["log_scales"]))
+
+    def _note_indexed_geometry(self) -> None:
+        """The cell index has been told of every change of the centres and scales so far."""
+        self._indexed_geometry = self._geometry()
+
+    def _sync_cells(self) -> None:
+        """Bring the cell index up to the parameters: regrouped where their number changed
+        outside add / prune / load, every box recomputed where the centres or scales changed in a
+        way it was not told of (a replaced tensor, an in-place edit), the moved cells' boxes else."""
+        if len(self.cells) != len(self.params["means"]):
+            self.cells.regroup(self.params["means"])
+        elif self._geometry() != self._indexed_geometry:
+            self.cells.mark_moved()
+        self.cells.refresh(self.params["means"], self.params["log_scales"])
+        self._note_indexed_geometry()
 
     # --- optimisation ---------------------------------------------------------------------
     def _camera_groups(self, views: list[TrainingView]) -> None:
@@ -407,16 +430,14 @@ class IncrementalGaussians(GaussianOptimizer):
         self._camera_groups(views)
         active = None
         if self.cells is not None:
-            if len(self.cells) != len(self.params["means"]):  # parameters set from outside add / prune / load
-                self.cells.regroup(self.params["means"])
-            self.cells.refresh(self.params["means"], self.params["log_scales"])
+            self._sync_cells()
             kept_cells = [self.cells.visible_cells(view.camera) for view in views]
             seen_cells = torch.stack(kept_cells).any(0)
             active = torch.sort(self.cells.rows_of(seen_cells)).values
             cell_of_active = self.cells.cell[active]
             active = active.to(self.device)
             values = {name: param.detach()[active] for name, param in self.params.items()}
-            grads = {name: torch.zeros_like(value) for name, value in values.items()}
+            grads: dict[str, torch.Tensor] = {}  # summed where some view gave one, as autograd sums into .grad
         shown = torch.zeros(len(self.params["means"]) if active is None else len(active), dtype=torch.bool, device=self.device)
         totals: dict[str, float] = {}
         for i, view in enumerate(views):  # backward per view: the sum's gradient without holding every graph
@@ -445,6 +466,8 @@ class IncrementalGaussians(GaussianOptimizer):
                     shown[local] |= render.radii > 0
                     for name, leaf in subset.items():
                         if leaf.grad is not None:
+                            if name not in grads:
+                                grads[name] = torch.zeros_like(values[name])
                             grads[name].index_add_(0, local, leaf.grad)
             for k, v in parts.items():
                 totals[k] = totals.get(k, 0.0) + v / len(views)
@@ -452,6 +475,7 @@ class IncrementalGaussians(GaussianOptimizer):
             self._adam_step(adam_rows, active, grads if active is not None else None, shown)
             if self.cells is not None:
                 self.cells.mark_moved(seen_cells if adam_rows == "visible" else None)
+                self._note_indexed_geometry()
             if self.camera_optimizer is not None:
                 self.camera_optimizer.step()
                 self.camera_optimizer.zero_grad(set_to_none=True)
@@ -471,8 +495,8 @@ class IncrementalGaussians(GaussianOptimizer):
             adam_step_rows(self.optimizer, rows, step_grads)
         else:
             if active is not None:
-                for name, param in self.params.items():
-                    param.grad = torch.zeros_like(param).index_copy_(0, active, grads[name])
+                for name, grad in grads.items():
+                    self.params[name].grad = torch.zeros_like(self.params[name]).index_copy_(0, active, grad)
             self.optimizer.step()
         self.optimizer.zero_grad(set_to_none=True)
 
