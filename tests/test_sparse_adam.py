@@ -134,23 +134,28 @@ def test_stepping_the_visible_rows_leaves_unseen_gaussians_where_all_rows_move_t
         torch.testing.assert_close(visible.params[name][only_right], every.params[name][only_right], rtol=1e-5, atol=1e-6)
 
 
-def test_the_refinement_steps_the_rows_post_adam_rows_names(monkeypatch):
-    """The refinement's steps take ``post_adam_rows`` (not the mapping's ``adam_rows``), and a
-    value outside the two is refused naming its key. Catches the refinement reading the wrong key."""
+@pytest.mark.parametrize("mapping, refinement", [("all", "visible"), ("visible", "all")])
+def test_the_mapping_and_the_refinement_step_the_rows_their_keys_name(mapping, refinement, registry, tiny_frames,
+                                                                      monkeypatch):
+    """Three frames through a Mapper (warm-up and per-frame steps) then its refinement: the
+    mapping's steps take ``adam_rows``, the refinement's ``post_adam_rows``, both ways round; a
+    value outside the two is refused naming its key. Catches the keys swapped in either place."""
     from omnimap_plugins.gaussians import incremental
 
     from omnimap_core.interfaces.errors import ConfigError
+    from omnimap_core.mapper import Mapper
 
     with pytest.raises(ConfigError, match="gaussians.post_adam_rows"):
         incremental.IncrementalGaussians(incremental.IncrementalGaussiansConfig(post_adam_rows="some"))
-    optimizer = incremental.IncrementalGaussians(incremental.IncrementalGaussiansConfig(
-        adam_rows="visible", post_adam_rows="all", post_iters=2, warmup_iters=1))
+    source, frames = tiny_frames
+    mapper = Mapper.from_overrides(["experiment=tiny", "gaussians=incremental", "gaussians.warmup_iters=2",
+                                    "gaussians.window_size=1", "gaussians.post_iters=2", f"gaussians.adam_rows={mapping}",
+                                    f"gaussians.post_adam_rows={refinement}"], registry, source.class_names)
     calls = []
-    monkeypatch.setattr(optimizer, "_iterate", lambda views, adam_rows: calls.append(adam_rows))
-    monkeypatch.setattr(optimizer, "_fix_exposure_gauge", lambda: None)
-    optimizer.finish()
-    assert calls == ["all", "all"]
-    optimizer.config.adam_rows, optimizer.config.post_adam_rows = "all", "visible"
+    monkeypatch.setattr(mapper.gaussians, "_iterate", lambda views, adam_rows: calls.append(adam_rows))
+    for frame in frames[:3]:
+        mapper.integrate(frame)
+    assert calls == [mapping] * 4  # 2 warm-up steps, then one a frame
     calls.clear()
-    optimizer.finish()
-    assert calls == ["visible", "visible"]
+    mapper.gaussians.finish()
+    assert calls == [refinement] * 2
