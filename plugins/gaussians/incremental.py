@@ -357,10 +357,13 @@ class IncrementalGaussians(GaussianOptimizer):
             "log_scales": torch.full((n, 3), math.log(scale_voxels * volume.voxel_size), device=dev),
             "quats": quats,
         }
+        edited_unnoticed = self.cells is not None and self._geometry() != self._indexed_geometry
         self._replace_parameters(lambda name, old, state: torch.cat([old, new[name] if state is None else torch.zeros_like(new[name])]))
         self.source_keys = np.concatenate([self.source_keys, keys.astype(np.int64)])
         if self.cells is not None:
-            self.cells.append(self.params["means"])  # the new rows' cells; the others' boxes still hold
+            self.cells.append(self.params["means"])  # the new rows' cells; the others' boxes hold unless edited since
+            if edited_unnoticed:
+                self.cells.mark_moved()
             self._note_indexed_geometry()
 
     def _prune(self, remove: torch.Tensor) -> None:
