@@ -213,22 +213,37 @@ def sliding_views(p: dict, K: torch.Tensor, T: torch.Tensor, width: int, height:
     return views
 
 
+def coinciding_views(p: dict, K: torch.Tensor, T: torch.Tensor, width: int, height: int) -> list[TrainingView]:
+    """Two views from one camera of the scene ``p`` moved by 1 and by 2 cm: each sees every cell
+    the step keeps, with a gradient of its own."""
+    camera = RenderCamera(K, T, width, height)
+    views = []
+    for i, shift in enumerate((0.01, 0.02)):
+        with torch.no_grad():
+            target = TorchRasterizer().render(gaussians_of({**p, "means": p["means"] + shift}), camera, BLACK)
+        views.append(TrainingView(i, camera, target.rgb.clamp(0, 1), target.depth, normals_from_depth(target.depth, K)))
+    return views
+
+
+@pytest.mark.parametrize("make_views", [sliding_views, coinciding_views], ids=["sliding", "coinciding"])
 @pytest.mark.parametrize("adam_rows", ["all", "visible"])
 @pytest.mark.parametrize("rasterizer_class", RASTERIZERS)
-def test_an_optimiser_that_culls_trains_as_one_that_renders_everything(rasterizer_class, adam_rows):
-    """Eight iterations over four views (each seeing part of the scene) with and without culling:
-    each step, from the same parameters, ends at the same parameters, whichever rows Adam steps.
+def test_an_optimiser_that_culls_trains_as_one_that_renders_everything(rasterizer_class, adam_rows, make_views):
+    """Eight iterations over four views each seeing part of the scene (``sliding``), or over two
+    views that each see all of the step's cells (``coinciding``), with and without culling: each
+    step, from the same parameters, ends at the same parameters, whichever rows Adam steps.
     Catches gradients of the subset not scattered back to their rows (or to the wrong rows), a
-    parameter left out, cell boxes not refreshed after a step (the Gaussians, 7-18 mm wide, move up
-    to 20 cm (~4 px) a step across 5 cm cells), and, stepping the visible rows, rows marked shown
-    at the wrong positions. The two are brought back together after every step: rendering a subset
+    parameter left out, one view's gradient kept instead of the views' sum, cell boxes not
+    refreshed after a step (the Gaussians, 7-18 mm wide, move up to 20 cm (~4 px) a step across
+    5 cm cells), and, stepping the visible rows, rows marked shown at the wrong positions. The
+    two are brought back together after every step: rendering a subset
     rounds differently from rendering everything (by 1e-7 after one step), and with the means'
     learning rate this high eight free-running steps amplify that to centimetres."""
     width, height = 40, 32
     K = intrinsics(36.0, 36.0, 19.5, 15.5)
     T = pose(3)
     p = random_scene(3, 2500, width, height, K, T, sh_degree=1, log_scale=(-5.0, -4.0))  # 7-18 mm: tight boxes
-    views = sliding_views(p, K, T, width, height)
+    views = make_views(p, K, T, width, height)
     reference, culling = optimiser(None, p, rasterizer_class, adam_rows), optimiser(0.05, p, rasterizer_class, adam_rows)
     for step in range(8):
         reference._iterate(views, adam_rows)

@@ -150,19 +150,17 @@ class CellIndex:
         moved = torch.nonzero(self._moved).squeeze(1)
         if len(moved) == 0:
             return
-        if len(moved) == self.cells:
-            rows, local = self.order, self.cell[self.order]
-        else:
-            rows = self.rows_of(self._moved)
-            position = torch.empty(self.cells, dtype=torch.long)
-            position[moved] = torch.arange(len(moved))
-            local = position[self.cell[rows]]
+        # the moved cells' members, cell after cell: each cell's box is a reduction over its run
+        # of rows (cells are never empty: each is made from the Gaussians it groups)
+        rows = self.order if len(moved) == self.cells else self.rows_of(self._moved)
+        lengths = self.offsets.diff()[moved]
+        starts = (torch.cumsum(lengths, 0) - lengths).numpy()
         device_rows = rows.to(means.device)
-        means, largest = means.detach()[device_rows].cpu(), log_scales.detach()[device_rows].amax(1).cpu()
-        index = local[:, None].expand(-1, 3)
-        self.lower[moved] = torch.full((len(moved), 3), math.inf).scatter_reduce_(0, index, means, "amin").double()
-        self.upper[moved] = torch.full((len(moved), 3), -math.inf).scatter_reduce_(0, index, means, "amax").double()
-        self.largest_log_scale[moved] = torch.full((len(moved),), -math.inf).scatter_reduce_(0, local, largest, "amax")
+        members = means.detach()[device_rows].cpu().numpy()
+        largest = log_scales.detach()[device_rows].amax(1).cpu().numpy()
+        self.lower[moved] = torch.from_numpy(np.minimum.reduceat(members, starts, axis=0)).double()
+        self.upper[moved] = torch.from_numpy(np.maximum.reduceat(members, starts, axis=0)).double()
+        self.largest_log_scale[moved] = torch.from_numpy(np.maximum.reduceat(largest, starts))
         # over every cell: torch rounds an exp by the element's position in its loop, and a map
         # resumed from a save, whose first refresh covers all cells, must cull as one that never stopped
         self.sigma = torch.exp(self.largest_log_scale.double()) * (1.0 + SCALE_SLACK)

@@ -436,7 +436,7 @@ class IncrementalGaussians(GaussianOptimizer):
             self._sync_cells()
             kept_cells = [self.cells.visible_cells(view.camera) for view in views]
             seen_cells = torch.stack(kept_cells).any(0)
-            active = torch.sort(self.cells.rows_of(seen_cells)).values
+            active = torch.from_numpy(np.sort(self.cells.rows_of(seen_cells).numpy()))
             cell_of_active = self.cells.cell[active]
             active = active.to(self.device)
             values = {name: param.detach()[active] for name, param in self.params.items()}
@@ -448,9 +448,13 @@ class IncrementalGaussians(GaussianOptimizer):
                 if active is None:
                     render = self.rasterizer.render(self._as_gaussians(self.params), view.camera, self.background)
                 else:
-                    # the view's rows as positions in `active`, ascending as the rows
-                    local = torch.nonzero(kept_cells[i][cell_of_active]).squeeze(1).to(self.device)
-                    subset = {name: value[local].requires_grad_() for name, value in values.items()}
+                    if torch.equal(kept_cells[i], seen_cells):  # the view's rows are all of `active`
+                        local = None
+                        subset = {name: value.detach().requires_grad_() for name, value in values.items()}
+                    else:
+                        # the view's rows as positions in `active`, ascending as the rows
+                        local = torch.nonzero(kept_cells[i][cell_of_active]).squeeze(1).to(self.device)
+                        subset = {name: value[local].requires_grad_() for name, value in values.items()}
                     render = self.rasterizer.render(self._as_gaussians(subset), view.camera, self.background)
             with record_function("gaussians.camera_model"):
                 sensor_rgb = self.camera.apply(render.rgb, view.frame_index)
@@ -465,6 +469,11 @@ class IncrementalGaussians(GaussianOptimizer):
                 loss.backward()
                 if active is None:
                     shown |= render.radii > 0
+                elif local is None:
+                    shown |= render.radii > 0
+                    for name, leaf in subset.items():
+                        if leaf.grad is not None:
+                            grads[name] = grads[name].add_(leaf.grad) if name in grads else leaf.grad
                 else:
                     shown[local] |= render.radii > 0
                     for name, leaf in subset.items():
@@ -498,8 +507,9 @@ class IncrementalGaussians(GaussianOptimizer):
             adam_step_rows(self.optimizer, rows, step_grads)
         else:
             if active is not None:
+                every_row = len(active) == len(self.params["means"])  # distinct ascending rows: 0..N-1
                 for name, grad in grads.items():
-                    self.params[name].grad = torch.zeros_like(self.params[name]).index_copy_(0, active, grad)
+                    self.params[name].grad = grad if every_row else torch.zeros_like(self.params[name]).index_copy_(0, active, grad)
             self.optimizer.step()
         self.optimizer.zero_grad(set_to_none=True)
 
