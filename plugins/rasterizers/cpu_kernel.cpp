@@ -160,16 +160,17 @@ inline Span tile_span(const Scene& s, int32_t g, int u0, int v0, int ts) {
           std::max(box[0], u0) - u0, std::min(box[1], u0 + ts - 1) - u0};
 }
 
-// 16-pixel tile rows are composited in halves of 8 where a Gaussian's columns lie within one:
-// the pixels outside its box are ones where it cannot count (alpha < 1/255), as the rows outside
-// it are, so leaving them out changes nothing, and it halves the work for the small Gaussians
-// most tiles are made of. Forward and backward pick the same lanes for the same Gaussian.
+// 16-pixel tile rows are composited in halves of 8, each half a Gaussian's columns touch in
+// turn: the pixels outside its box are ones where it cannot count (alpha < 1/255), as the rows
+// outside it are, so leaving them out changes nothing; it halves the work for the small Gaussians
+// most tiles are made of, a half whose pixels are all done is skipped on its own, and one 8-lane
+// row at a time keeps the loops' state in fewer registers than a 16-lane one (AVX2: two vectors).
+// Forward and backward pick the same lanes for the same Gaussian.
 constexpr int kHalf = 8;
 
-// Half 0 or 1 for a span within one half of a 16-wide row; -1 for one across both.
-inline int half_of(const Span& span) {
-  return span.col1 < kHalf ? 0 : (span.col0 >= kHalf ? 1 : -1);
-}
+// The halves [first, last] of a 16-wide row that a span's columns touch.
+inline int first_half_of(const Span& span) { return span.col0 < kHalf ? 0 : 1; }
+inline int last_half_of(const Span& span) { return span.col1 < kHalf ? 0 : 1; }
 
 // Forward per-pixel state of one tile, row-major with stride ts.
 struct ForwardTile {
@@ -178,8 +179,8 @@ struct ForwardTile {
 };
 
 // Composites Gaussian ``s`` into lanes [lo, lo + W) (W = 0: all ``ts``) of the tile rows whose
-// ``live`` flag is set among [row0, row1].
-template <int W>
+// ``live`` flag is set among [row0, row1]; tracks each pixel's largest weight if kBest.
+template <int W, bool kBest>
 inline void forward_rows(const Splat& s, const ForwardTile& t, int ts, int lo, int row0, int row1, int u0, int v0,
                          const uint8_t* live) {
   const int lanes = W > 0 ? W : ts;
@@ -215,9 +216,11 @@ inline void forward_rows(const Splat& s, const ForwardTile& t, int ts, int lo, i
       Gr[col] += w * s.green;
       Br[col] += w * s.blue;
       Dr[col] += w * s.z;
-      const bool better = w > bwr[col];  // strict: ties go to the nearer Gaussian
-      bwr[col] = better ? w : bwr[col];
-      bestr[col] = better ? s.id : bestr[col];
+      if constexpr (kBest) {
+        const bool better = w > bwr[col];  // strict: ties go to the nearer Gaussian
+        bwr[col] = better ? w : bwr[col];
+        bestr[col] = better ? s.id : bestr[col];
+      }
       Tr[col] = contributes != 0.0f ? test_T : T_here;
       doner[col] += stop;
       lastr[col] = contributes != 0.0f ? s.position : lastr[col];
@@ -225,7 +228,7 @@ inline void forward_rows(const Splat& s, const ForwardTile& t, int ts, int lo, i
   }
 }
 
-template <int TS>
+template <int TS, bool kBest>
 void forward_tiles(const Scene& s, int threads, float* rgb, float* depth_out, float* T_out,
                    int32_t* best_out, int32_t* last_out) {
   const int n_tiles = s.tiles_x * s.tiles_y;
@@ -272,11 +275,12 @@ void forward_tiles(const Scene& s, int threads, float* rgb, float* depth_out, fl
         const int32_t g = s.ids[k];
         const Splat splat = load_splat(s, g, static_cast<int32_t>(k - begin) + 1);
         const Span span = tile_span(s, g, u0, v0, ts);
-        const int half = TS == 16 ? half_of(span) : -1;
-        if (half >= 0)
-          forward_rows<kHalf>(splat, t, ts, half * kHalf, span.row0, span.row1, u0, v0, live_half[half]);
-        else
-          forward_rows<TS>(splat, t, ts, 0, span.row0, span.row1, u0, v0, live_row);
+        if constexpr (TS == 16) {
+          for (int h = first_half_of(span); h <= last_half_of(span); ++h)
+            forward_rows<kHalf, kBest>(splat, t, ts, h * kHalf, span.row0, span.row1, u0, v0, live_half[h]);
+        } else {
+          forward_rows<TS, kBest>(splat, t, ts, 0, span.row0, span.row1, u0, v0, live_row);
+        }
       }
       for (int i = 0; i < P; ++i) {
         const int u = u0 + i % ts, v = v0 + i / ts;
@@ -287,7 +291,7 @@ void forward_tiles(const Scene& s, int threads, float* rgb, float* depth_out, fl
         rgb[3 * p + 2] = B[i];
         depth_out[p] = D[i];
         T_out[p] = T[i];
-        best_out[p] = best[i];
+        if (kBest) best_out[p] = best[i];
         last_out[p] = last[i];
       }
     }
@@ -429,11 +433,12 @@ void backward_tiles(const Scene& s, int64_t n, int threads, const float* T_final
         const Span span = tile_span(s, g, u0, v0, ts);
         if (span.row0 > span.row1) continue;
         float* out = grads + static_cast<int64_t>(g) * kChannels;
-        const int half = TS == 16 ? half_of(span) : -1;
-        if (half >= 0)
-          backward_rows<kHalf>(splat, t, ts, half * kHalf, span.row0, span.row1, u0, v0, last_half[half], out);
-        else
+        if constexpr (TS == 16) {
+          for (int h = first_half_of(span); h <= last_half_of(span); ++h)
+            backward_rows<kHalf>(splat, t, ts, h * kHalf, span.row0, span.row1, u0, v0, last_half[h], out);
+        } else {
           backward_rows<TS>(splat, t, ts, 0, span.row0, span.row1, u0, v0, last_row, out);
+        }
       }
     }
   }
@@ -549,8 +554,9 @@ void omnimap_bin_fill(int64_t n_kept, const int32_t* order, const int32_t* boxes
 }
 
 // Front-to-back compositing. Writes rgb [H, W, 3] (Σ w c, no background), depth [H, W] (Σ w z),
-// T [H, W] (final transmittance), best [H, W] (Gaussian of the largest w, -1 if none) and
-// last [H, W] (1 + position in the tile's list of the pixel's last contributor, 0 if none).
+// T [H, W] (final transmittance), best [H, W] (Gaussian of the largest w, -1 if none; not
+// computed where best is null) and last [H, W] (1 + position in the tile's list of the pixel's
+// last contributor, 0 if none).
 void omnimap_forward(const float* means2d, const float* conics, const float* opacities, const float* colors,
                      const float* depths, const int32_t* boxes, const int64_t* offsets, const int32_t* ids,
                      int width, int height, int tile_size, int threads, float* rgb, float* depth, float* T,
@@ -558,9 +564,11 @@ void omnimap_forward(const float* means2d, const float* conics, const float* opa
   const Scene s{means2d, conics, opacities, colors, depths, boxes, offsets, ids, width, height, tile_size,
                 (width + tile_size - 1) / tile_size, (height + tile_size - 1) / tile_size};
   if (tile_size == 16)
-    forward_tiles<16>(s, threads, rgb, depth, T, best, last);
+    best ? forward_tiles<16, true>(s, threads, rgb, depth, T, best, last)
+         : forward_tiles<16, false>(s, threads, rgb, depth, T, best, last);
   else
-    forward_tiles<0>(s, threads, rgb, depth, T, best, last);
+    best ? forward_tiles<0, true>(s, threads, rgb, depth, T, best, last)
+         : forward_tiles<0, false>(s, threads, rgb, depth, T, best, last);
 }
 
 // Gradients of a loss w.r.t. the forward's inputs, from those of its outputs rgb, depth and T.

@@ -111,11 +111,12 @@ def project_gaussians_compiled(gaussians: Gaussians, camera: RenderCamera, threa
 
 
 class _Composite(torch.autograd.Function):
-    """(rgb Σ w c [H, W, 3], depth Σ w z [H, W], final T [H, W], best Gaussian [H, W] int64 or -1)
-    of the projected Gaussians; differentiable in means2d, conics, opacities, colors, depths."""
+    """(rgb Σ w c [H, W, 3], depth Σ w z [H, W], final T [H, W], best Gaussian [H, W] int64 or -1,
+    empty unless ``want_best``) of the projected Gaussians; differentiable in means2d, conics,
+    opacities, colors, depths."""
 
     @staticmethod
-    def forward(ctx, means2d, conics, opacities, colors, depths, radii, width, height, tile_size, threads):
+    def forward(ctx, means2d, conics, opacities, colors, depths, radii, width, height, tile_size, threads, want_best):
         library = _library()[0]
         means2d, conics, opacities, colors, depths, radii = (
             t.detach().contiguous() for t in (means2d, conics, opacities, colors, depths, radii))
@@ -132,10 +133,11 @@ class _Composite(torch.autograd.Function):
                                  _ptr(ids))
         rgb = torch.empty((height, width, 3))
         depth, T = torch.empty((height, width)), torch.empty((height, width))
-        best, last = torch.empty((height, width), dtype=torch.int32), torch.empty((height, width), dtype=torch.int32)
+        best = torch.empty((height, width) if want_best else 0, dtype=torch.int32)
+        last = torch.empty((height, width), dtype=torch.int32)
         library.omnimap_forward(_ptr(means2d), _ptr(conics), _ptr(opacities), _ptr(colors), _ptr(depths),
                                 _ptr(boxes), _ptr(offsets), _ptr(ids), width, height, tile_size, threads,
-                                _ptr(rgb), _ptr(depth), _ptr(T), _ptr(best), _ptr(last))
+                                _ptr(rgb), _ptr(depth), _ptr(T), _ptr(best) if want_best else None, _ptr(last))
         ctx.save_for_backward(means2d, conics, opacities, colors, depths, boxes, offsets, ids, T, last)
         ctx.image = (width, height, tile_size, threads)
         best = best.long()
@@ -151,7 +153,7 @@ class _Composite(torch.autograd.Function):
         library.omnimap_backward(len(means2d), _ptr(means2d), _ptr(conics), _ptr(opacities), _ptr(colors),
                                  _ptr(depths), _ptr(boxes), _ptr(offsets), _ptr(ids), *ctx.image, _ptr(T), _ptr(last),
                                  _ptr(grad_rgb), _ptr(grad_depth), _ptr(grad_T), *(_ptr(g) for g in grads))
-        return (*grads, None, None, None, None, None)
+        return (*grads, None, None, None, None, None, None)
 
 
 class CpuKernelRasterizer(Rasterizer):
@@ -171,9 +173,11 @@ class CpuKernelRasterizer(Rasterizer):
         threads = self.config.threads or torch.get_num_threads()
         width, height = camera.width, camera.height
         projected = project_gaussians_compiled(gaussians, camera, threads)
+        # the instance map needs each pixel's Gaussian of the largest weight; without ids it is 0
         rgb, depth, T, best = _Composite.apply(projected.means2d, projected.conics, projected.opacities,
                                                projected.colors, projected.depths, projected.radii,
-                                               width, height, self.config.tile_size, threads)
+                                               width, height, self.config.tile_size, threads,
+                                               gaussians.instance_ids is not None)
         if gaussians.instance_ids is None:
             instance = torch.zeros((height, width), dtype=torch.int64)
         else:
