@@ -217,11 +217,16 @@ inline void forward_rows(const Splat& s, const ForwardTile& t, int ts, int lo, i
       Br[col] += w * s.blue;
       Dr[col] += w * s.z;
       if constexpr (kBest) {
-        const bool better = w > bwr[col];  // strict: ties go to the nearer Gaussian
-        bwr[col] = better ? w : bwr[col];
+        const float best_here = bwr[col];
+        const bool better = w > best_here;  // strict: ties go to the nearer Gaussian
+        // = better ? w : best_here (w, best_here >= +0); the + 0 makes it a new value, which GCC
+        // stores as it is rather than as a masked store of w (slow on AMD)
+        bwr[col] = std::max(best_here, w) + 0.0f;
         bestr[col] = better ? s.id : bestr[col];
       }
-      Tr[col] = contributes != 0.0f ? test_T : T_here;
+      // arithmetic, not a select: GCC turns the select into a masked store, slow on AMD; the
+      // same value either way (contributes is 0 or 1)
+      Tr[col] = T_here * (1.0f - contributes * alpha);
       doner[col] += stop;
       lastr[col] = contributes != 0.0f ? s.position : lastr[col];
     }
