@@ -12,7 +12,8 @@
 // both evaluate alpha through the same inline functions, and the file is built without
 // -ffast-math and with -ffp-contract=off (see cpu_kernel.py): the compiler may then neither
 // reassociate nor fuse differently in the two loops. exp() and the projection's log() come from our
-// own vectorisable polynomials, since glibc's vector expf / logf are only used under -ffast-math.
+// own vectorisable polynomials, since glibc's vector expf / logf are only used under -ffast-math;
+// exp()'s polynomial fuses its multiply-adds explicitly where the CPU has FMA (the same in every loop).
 
 #include <omp.h>
 
@@ -32,6 +33,15 @@ constexpr float kMaxAlpha = 0.99f;
 // per-Gaussian gradient channels: means2d (2), conics (3), opacity, colour (3), depth
 constexpr int kChannels = 10;
 
+// a * b + c, fused where the CPU has FMA (one instruction, one rounding), else two operations
+inline float madd(float a, float b, float c) {
+#ifdef __FMA__
+  return std::fma(a, b, c);
+#else
+  return a * b + c;
+#endif
+}
+
 // e^x to ~1 ulp (Cephes expf). x is clamped to [-87, 88]: e^-87 ~ 1.6e-38 is far below any alpha
 // that counts, and a NaN input also becomes e^-87 (a NaN power never counts in the reference).
 inline float exp_approx(float x) {
@@ -41,12 +51,12 @@ inline float exp_approx(float x) {
   float r = x - n * 0.693359375f;
   r = r + n * 2.12194440e-4f;
   float p = 1.9875691500e-4f;
-  p = p * r + 1.3981999507e-3f;
-  p = p * r + 8.3334519073e-3f;
-  p = p * r + 4.1665795894e-2f;
-  p = p * r + 1.6666665459e-1f;
-  p = p * r + 5.0000001201e-1f;
-  p = p * r * r + r + 1.0f;
+  p = madd(p, r, 1.3981999507e-3f);
+  p = madd(p, r, 8.3334519073e-3f);
+  p = madd(p, r, 4.1665795894e-2f);
+  p = madd(p, r, 1.6666665459e-1f);
+  p = madd(p, r, 5.0000001201e-1f);
+  p = madd(p * r, r, r) + 1.0f;
   const int32_t bits = (static_cast<int32_t>(n) + 127) << 23;
   float scale;
   std::memcpy(&scale, &bits, sizeof scale);
