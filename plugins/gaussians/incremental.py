@@ -129,7 +129,8 @@ class IncrementalGaussiansConfig:
     loss_geometry_impl: str = "auto"
     #: visible-set culling (:mod:`omnimap_core.gaussians.culling`): each training view renders only
     #: the Gaussians of the cells (cubes of this side, metres) that may reach its image, with the
-    #: same image and gradients as rendering all of them; null = render every Gaussian
+    #: same image and gradients as rendering all of them (except in one-view steps of every row,
+    #: the refinement's: see ``_iterate``); null = render every Gaussian
     cull_cell_size: Optional[float] = 0.5
     #: which Gaussians a mapping step (warm-up and per frame) updates: "all" (every Gaussian's
     #: moments and value each step, as reference 3DGS and the official OmniMap: O(map) per step) or
@@ -427,12 +428,17 @@ class IncrementalGaussians(GaussianOptimizer):
     def _iterate(self, views: list[TrainingView], adam_rows: str) -> None:
         """One optimiser step on the views' summed losses, of the rows ``adam_rows`` says. With
         culling, the step works on the rows of the cells some view may see (``active``): gathered
-        once, each view rendering its own cells' part of them, the gradients summed there."""
+        once, each view rendering its own cells' part of them, the gradients summed there.
+
+        A one-view step of every row (the refinement's) is not culled: its Adam step and the
+        cells' refresh after it cover the whole map anyway, so culling would only save that
+        view's projection of the rest, which costs less than the gathers and scatters it needs
+        (benchmarks/RESULTS.md, "Culling's cost on the refinement's one-view steps")."""
         if not views or len(self.params["means"]) == 0:
             return
         self._camera_groups(views)
         active = None
-        if self.cells is not None:
+        if self.cells is not None and (adam_rows == "visible" or len(views) > 1):
             self._sync_cells()
             kept_cells = [self.cells.visible_cells(view.camera) for view in views]
             seen_cells = torch.stack(kept_cells).any(0)
