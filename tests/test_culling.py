@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 from omnimap_plugins.cameras.identity import IdentityCamera, IdentityCameraConfig
@@ -143,6 +144,26 @@ def test_a_refresh_of_some_cells_recomputes_those_cells_boxes_from_all_their_mem
     assert cells.visible(camera).tolist() == [0, 1, 2, 3]
 
 
+def test_a_saved_grouping_loads_as_it_was_and_a_broken_one_is_refused_by_name():
+    """A grouping saved and loaded culls as the one saved; a saved grouping with an empty cell
+    (whose box the refresh's reduction over each cell's rows cannot form) or a row missing from
+    its order is refused naming the array, not turned into boxes of other cells' rows."""
+    camera = RenderCamera(intrinsics(30.0, 30.0, 15.5, 11.5), torch.eye(4, dtype=torch.float64), 32, 24)
+    means = torch.tensor([[0.0, 0.0, 2.0], [0.3, 0.1, 3.0], [0.6, 0.1, -2.1], [0.7, 0.2, 2.3]])
+    log_scales = torch.full((4, 3), math.log(0.01))
+    saved = indexed(means, log_scales, cell_size=0.5).state_dict()
+    restored = CellIndex(0.5)
+    restored.load_state_dict(saved, means)
+    restored.refresh(means, log_scales)
+    assert restored.visible(camera).tolist() == [0, 1, 3]
+    empty_cell = {**saved, "cells.offsets": np.concatenate([saved["cells.offsets"][:1], saved["cells.offsets"]])}
+    with pytest.raises(ValueError, match="cells.offsets"):
+        CellIndex(0.5).load_state_dict(empty_cell, means)
+    repeated_row = {**saved, "cells.order": np.array([0, 0, 2, 3])}
+    with pytest.raises(ValueError, match="cells.order"):
+        CellIndex(0.5).load_state_dict(repeated_row, means)
+
+
 @pytest.mark.parametrize("rasterizer_class", RASTERIZERS)
 def test_rendering_the_kept_subset_gives_the_whole_sets_image(rasterizer_class):
     """Catches a subset whose rows are out of order (depth ties broken differently: two Gaussians
@@ -251,6 +272,40 @@ def test_an_optimiser_that_culls_trains_as_one_that_renders_everything(rasterize
         for name in reference.params:
             torch.testing.assert_close(culling.params[name], reference.params[name], rtol=1e-5, atol=1e-5, msg=f"{name}, step {step}")
         synchronise(culling, reference)
+    moved = (culling.params["means"] - torch.as_tensor(p["means"]).float()).norm(dim=1)
+    assert moved.max() > 0.5
+
+
+@pytest.mark.parametrize("adam_rows", ["all", "visible"])
+@pytest.mark.parametrize("rasterizer_class", RASTERIZERS)
+def test_culling_where_every_gaussian_is_in_view_with_one_view_steps_between(rasterizer_class, adam_rows):
+    """Steps in turn over two wide views that see every Gaussian (so the step's kept rows are all
+    rows: its gradients are taken as gathered, without the scatter into full-size ones), over one
+    of them alone (stepping every row, such a step is not culled at all) and over four narrow
+    sliding views, with and without culling: each step ends at the same parameters. Catches the
+    kept rows left cell after cell instead of ascending (their gradients land on other rows) and
+    the boxes not marked for a refresh after an un-culled step (the narrow views then cull
+    Gaussians that moved into them: they move across the 5 cm cells at this learning rate)."""
+    width, height = 40, 32
+    K = intrinsics(36.0, 36.0, 19.5, 15.5)
+    T = pose(3)
+    p = random_scene(3, 2500, width, height, K, T, sh_degree=1, log_scale=(-5.0, -4.0))
+    p = {name: value[4:] for name, value in p.items()}  # without the ones behind the camera and far off-screen
+    wide = coinciding_views(p, intrinsics(9.0, 9.0, 19.5, 15.5), T, width, height)  # a quarter of the focal length
+    steps = [wide, wide[1:], sliding_views(p, K, T, width, height)]
+    reference, culling = optimiser(None, p, rasterizer_class, adam_rows), optimiser(0.05, p, rasterizer_class, adam_rows)
+    for step in range(9):
+        reference._iterate(steps[step % 3], adam_rows)
+        culling._iterate(steps[step % 3], adam_rows)
+        if step == 0:  # many cells, each seen by both wide views
+            culling._sync_cells()
+            assert culling.cells.cells > 50 and all(bool(culling.cells.visible_cells(v.camera).all()) for v in wide)
+        for name in reference.params:
+            torch.testing.assert_close(culling.params[name], reference.params[name], rtol=1e-5, atol=1e-5, msg=f"{name}, step {step}")
+        if not (adam_rows == "all" and step % 3 == 1):
+            # (an un-culled step leaves both the same: bringing them together is an edit the cell
+            # index would notice, which would hide a missing refresh after that step)
+            synchronise(culling, reference)
     moved = (culling.params["means"] - torch.as_tensor(p["means"]).float()).norm(dim=1)
     assert moved.max() > 0.5
 

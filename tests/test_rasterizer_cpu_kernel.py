@@ -83,6 +83,26 @@ def test_matches_torch_reference(seed, n, width, height, sh_degree, opacity, log
 
 
 @needs_kernel
+@pytest.mark.parametrize("tile_size", [16, 8])
+def test_a_render_without_instance_ids_is_the_same_render(tile_size):
+    """Training renders carry no instance ids, and the kernel then skips the best-Gaussian
+    bookkeeping (a compiled variant of its own): the same image, depth, alpha and gradients as the
+    render with ids, bit for bit, and an all-zero instance map. Catches a compositing update moved
+    into the bookkeeping's branch, or that variant dispatched where ids are given."""
+    width, height, n = 40, 32, 600
+    K = intrinsics(36.0, 37.0, 19.3, 15.6)
+    p = random_scene(4, n, width, height, K, pose(4), sh_degree=1, opacity=(-1.0, 6.0))
+    rasterizer = CpuKernelRasterizer(CpuKernelRasterizerConfig(threads=1, tile_size=tile_size))
+    with_ids, with_ids_grads = render_and_backward(rasterizer, p, K, pose(4), width, height, torch.arange(1, n + 1))
+    without, without_grads = render_and_backward(rasterizer, p, K, pose(4), width, height, None)
+    for key in ("rgb", "depth", "alpha"):
+        assert torch.equal(getattr(without, key), getattr(with_ids, key)), key
+    for key, grad in with_ids_grads.items():
+        assert torch.equal(without_grads[key], grad), key
+    assert (with_ids.instance > 0).any() and (without.instance == 0).all()
+
+
+@needs_kernel
 def test_compiled_projection_matches_the_torch_projection():
     """Every Gaussian, culled ones included (behind the camera, beyond the Jacobian's clamp of
     x/z and y/z, too faint), with gradients of random weights on all outputs."""

@@ -137,8 +137,14 @@ class CellIndex:
         if "cells.order" not in state or float(state["cells.size"]) != self.cell_size or len(state["cells.order"]) != len(means):
             self.regroup(means)
             return
-        self.order = torch.from_numpy(state["cells.order"]).long()
-        self.offsets = torch.from_numpy(state["cells.offsets"]).long()
+        order = torch.from_numpy(state["cells.order"]).long()
+        offsets = torch.from_numpy(state["cells.offsets"]).long()
+        if not torch.equal(torch.sort(order).values, torch.arange(len(means))):
+            raise ValueError("cells.order: not each Gaussian's row once")
+        # refresh reduces over each cell's run of rows: it needs every cell non-empty
+        if len(offsets) < 1 or offsets[0] != 0 or offsets[-1] != len(order) or bool((offsets.diff() <= 0).any()):
+            raise ValueError("cells.offsets: not the bounds of non-empty cells over cells.order")
+        self.order, self.offsets = order, offsets
         self._cells_when_grouped = int(state["cells.when_grouped"])
         self._index_rows(renumbered=True)
 

@@ -129,8 +129,8 @@ class IncrementalGaussiansConfig:
     loss_geometry_impl: str = "auto"
     #: visible-set culling (:mod:`omnimap_core.gaussians.culling`): each training view renders only
     #: the Gaussians of the cells (cubes of this side, metres) that may reach its image, with the
-    #: same image and gradients as rendering all of them (except in one-view steps of every row,
-    #: the refinement's: see ``_iterate``); null = render every Gaussian
+    #: same image and gradients as rendering all of them; one-view steps of every row (the
+    #: refinement's) are not culled (see ``_iterate``); null = render every Gaussian
     cull_cell_size: Optional[float] = 0.5
     #: which Gaussians a mapping step (warm-up and per frame) updates: "all" (every Gaussian's
     #: moments and value each step, as reference 3DGS and the official OmniMap: O(map) per step) or

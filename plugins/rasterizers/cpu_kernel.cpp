@@ -13,7 +13,8 @@
 // -ffast-math and with -ffp-contract=off (see cpu_kernel.py): the compiler may then neither
 // reassociate nor fuse differently in the two loops. exp() and the projection's log() come from our
 // own vectorisable polynomials, since glibc's vector expf / logf are only used under -ffast-math;
-// exp()'s polynomial fuses its multiply-adds explicitly where the CPU has FMA (the same in every loop).
+// exp()'s polynomial fuses its multiply-adds explicitly where the build targets FMA (-march; the
+// same in every loop).
 
 #include <omp.h>
 
@@ -33,7 +34,7 @@ constexpr float kMaxAlpha = 0.99f;
 // per-Gaussian gradient channels: means2d (2), conics (3), opacity, colour (3), depth
 constexpr int kChannels = 10;
 
-// a * b + c, fused where the CPU has FMA (one instruction, one rounding), else two operations
+// a * b + c, fused where the build targets FMA (one instruction, one rounding), else two operations
 inline float madd(float a, float b, float c) {
 #ifdef __FMA__
   return std::fma(a, b, c);
@@ -235,7 +236,7 @@ inline void forward_rows(const Splat& s, const ForwardTile& t, int ts, int lo, i
         bestr[col] = better ? s.id : bestr[col];
       }
       // arithmetic, not a select: GCC turns the select into a masked store, slow on AMD; the
-      // same value either way (contributes is 0 or 1)
+      // same value for a finite alpha (contributes is 0 or 1)
       Tr[col] = T_here * (1.0f - contributes * alpha);
       doner[col] += stop;
       lastr[col] = contributes != 0.0f ? s.position : lastr[col];
