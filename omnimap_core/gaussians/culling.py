@@ -200,7 +200,7 @@ class CellIndex:
         starts, counts = self.offsets[:-1][cells], self.offsets.diff()[cells]
         total = int(counts.sum())
         ranks = torch.repeat_interleave(starts - (torch.cumsum(counts, 0) - counts), counts) + torch.arange(total)
-        return self.order[ranks]
+        return self.order.index_select(0, ranks)
 
     def visible(self, camera: RenderCamera) -> torch.Tensor:
         """int64 ascending rows of the Gaussians in the cells ``camera`` may see (ascending, so

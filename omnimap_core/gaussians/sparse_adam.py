@@ -42,10 +42,11 @@ def adam_step_rows(optimizer: torch.optim.Adam, rows: torch.Tensor, grads: dict[
                 if len(rows) == 0:
                     continue
                 step = float(state["step"])
-                exp_avg = state["exp_avg"][rows].lerp_(grad, 1.0 - beta1)
-                exp_avg_sq = state["exp_avg_sq"][rows].mul_(beta2).addcmul_(grad, grad, value=1.0 - beta2)
+                # index_select, not x[rows]: the same gather at a fraction of advanced indexing's cost on CPU
+                exp_avg = state["exp_avg"].index_select(0, rows).lerp_(grad, 1.0 - beta1)
+                exp_avg_sq = state["exp_avg_sq"].index_select(0, rows).mul_(beta2).addcmul_(grad, grad, value=1.0 - beta2)
                 denom = (exp_avg_sq.sqrt() / math.sqrt(1.0 - beta2 ** step)).add_(group["eps"])
-                value = param[rows].addcdiv_(exp_avg, denom, value=-group["lr"] / (1.0 - beta1 ** step))
+                value = param.index_select(0, rows).addcdiv_(exp_avg, denom, value=-group["lr"] / (1.0 - beta1 ** step))
                 state["exp_avg"].index_copy_(0, rows, exp_avg)
                 state["exp_avg_sq"].index_copy_(0, rows, exp_avg_sq)
                 param.index_copy_(0, rows, value)

@@ -443,9 +443,11 @@ class IncrementalGaussians(GaussianOptimizer):
             kept_cells = [self.cells.visible_cells(view.camera) for view in views]
             seen_cells = torch.stack(kept_cells).any(0)
             active = torch.from_numpy(np.sort(self.cells.rows_of(seen_cells).numpy()))
-            cell_of_active = self.cells.cell[active]
+            cell_of_active = self.cells.cell.index_select(0, active)
             active = active.to(self.device)
-            values = {name: param.detach()[active] for name, param in self.params.items()}
+            # index_select rather than x[rows] here and below: on CPU torch's advanced indexing costs
+            # several times as much for the same gather (benchmarks/RESULTS.md, "The mapping step's glue")
+            values = {name: param.detach().index_select(0, active) for name, param in self.params.items()}
             grads: dict[str, torch.Tensor] = {}  # summed where some view gave one, as autograd sums into .grad
         shown = torch.zeros(len(self.params["means"]) if active is None else len(active), dtype=torch.bool, device=self.device)
         totals: dict[str, float] = {}
@@ -459,8 +461,8 @@ class IncrementalGaussians(GaussianOptimizer):
                         subset = {name: value.detach().requires_grad_() for name, value in values.items()}
                     else:
                         # the view's rows as positions in `active`, ascending as the rows
-                        local = torch.nonzero(kept_cells[i][cell_of_active]).squeeze(1).to(self.device)
-                        subset = {name: value[local].requires_grad_() for name, value in values.items()}
+                        local = torch.nonzero(kept_cells[i].index_select(0, cell_of_active)).squeeze(1).to(self.device)
+                        subset = {name: value.index_select(0, local).requires_grad_() for name, value in values.items()}
                     render = self.rasterizer.render(self._as_gaussians(subset), view.camera, self.background)
             with record_function("gaussians.camera_model"):
                 sensor_rgb = self.camera.apply(render.rgb, view.frame_index)
@@ -507,9 +509,11 @@ class IncrementalGaussians(GaussianOptimizer):
         if adam_rows == "visible":
             positions = torch.nonzero(shown).squeeze(1)
             if active is None:
-                rows, step_grads = positions, {param: param.grad[positions] for param in self.params.values() if param.grad is not None}
+                rows, step_grads = positions, {param: param.grad.index_select(0, positions) for param in self.params.values()
+                                               if param.grad is not None}
             else:
-                rows, step_grads = active[positions], {self.params[name]: grad[positions] for name, grad in grads.items()}
+                rows = active.index_select(0, positions)
+                step_grads = {self.params[name]: grad.index_select(0, positions) for name, grad in grads.items()}
             adam_step_rows(self.optimizer, rows, step_grads)
         else:
             if active is not None:
