@@ -167,6 +167,38 @@ def test_thread_count_and_tile_size_do_not_change_the_result():
 
 
 @needs_kernel
+def test_the_background_and_its_gradient_match_the_reference():
+    """The kernel composites the background itself (rgb = Σ w c + T · background) and leaves its
+    gradient, Σ over pixels of T · dL/drgb, to the wrapper: both against the torch reference's
+    autograd, on a half-transparent scene. Catches that gradient dropped, or taken with another
+    transmittance than the final one."""
+    width, height, n = 37, 29, 50
+    K = intrinsics(0.9 * width, 0.95 * width, width / 2 - 1.2, height / 2 + 0.4)
+    p = random_scene(0, n, width, height, K, pose(0), opacity=(-3.0, 4.0), log_scale=(-3.5, -1.5))
+    w_rgb, _, _ = loss_weights(height, width, 5)
+    results = []
+    for rasterizer in (TorchRasterizer(), CpuKernelRasterizer()):
+        gaussians, _ = to_gaussians(p, requires_grad=True)
+        background = BACKGROUND.clone().requires_grad_(True)
+        out = rasterizer.render(gaussians, RenderCamera(K, pose(0), width, height), background)
+        (w_rgb * out.rgb).sum().backward()
+        results.append((out.alpha, background.grad))
+    (ref_alpha, ref_grad), (alpha, grad) = results
+    assert 0.2 < (1 - ref_alpha).mean() < 0.8  # the background shows through about half the image
+    torch.testing.assert_close(grad, ref_grad, rtol=1e-4, atol=1e-4 * ref_grad.abs().max().item())
+
+
+@needs_kernel
+def test_a_background_image_is_refused_naming_its_shape():
+    """The kernel reads three background values: anything else would be read out of bounds."""
+    p = random_scene(4, 6, 20, 17, intrinsics(20.0, 20.0, 10.0, 8.0), pose(4))
+    gaussians, _ = to_gaussians(p)
+    with pytest.raises(ValueError, match=r"shape \[3\], got \(17, 20, 3\)"):
+        CpuKernelRasterizer().render(gaussians, RenderCamera(intrinsics(20.0, 20.0, 10.0, 8.0), pose(4), 20, 17),
+                                     torch.zeros(17, 20, 3))
+
+
+@needs_kernel
 def test_nothing_visible_renders_background():
     p = random_scene(4, 6, 20, 17, intrinsics(20.0, 20.0, 10.0, 8.0), pose(4))  # all six are culled ones
     out, grads = render_and_backward(CpuKernelRasterizer(), p, intrinsics(20.0, 20.0, 10.0, 8.0), pose(4), 20, 17, None)

@@ -245,7 +245,7 @@ inline void forward_rows(const Splat& s, const ForwardTile& t, int ts, int lo, i
 }
 
 template <int TS, bool kBest>
-void forward_tiles(const Scene& s, int threads, float* rgb, float* depth_out, float* T_out,
+void forward_tiles(const Scene& s, int threads, const float* background, float* rgb, float* depth_out, float* T_out,
                    int32_t* best_out, int32_t* last_out) {
   const int n_tiles = s.tiles_x * s.tiles_y;
 #pragma omp parallel num_threads(threads)
@@ -302,9 +302,9 @@ void forward_tiles(const Scene& s, int threads, float* rgb, float* depth_out, fl
         const int u = u0 + i % ts, v = v0 + i / ts;
         if (u >= s.width || v >= s.height) continue;
         const int64_t p = static_cast<int64_t>(v) * s.width + u;
-        rgb[3 * p] = R[i];
-        rgb[3 * p + 1] = G[i];
-        rgb[3 * p + 2] = B[i];
+        rgb[3 * p] = R[i] + T[i] * background[0];
+        rgb[3 * p + 1] = G[i] + T[i] * background[1];
+        rgb[3 * p + 2] = B[i] + T[i] * background[2];
         depth_out[p] = D[i];
         T_out[p] = T[i];
         if (kBest) best_out[p] = best[i];
@@ -399,8 +399,9 @@ inline void backward_rows(const Splat& s, const BackwardTile& t, int ts, int lo,
 // backward does. With f_k = c_k · dL/drgb + z_k · dL/ddepth and rest_k = Σ_(j>k) w_j f_j +
 // T_final · dL/dT:  dL/dalpha_k = T_k f_k - rest_k / (1 - alpha_k).
 template <int TS>
-void backward_tiles(const Scene& s, int64_t n, int threads, const float* T_final, const int32_t* last_in,
-                    const float* grad_rgb, const float* grad_depth, const float* grad_T, float* buffers) {
+void backward_tiles(const Scene& s, int64_t n, int threads, const float* background, const float* T_final,
+                    const int32_t* last_in, const float* grad_rgb, const float* grad_depth, const float* grad_T,
+                    float* buffers) {
   const int n_tiles = s.tiles_x * s.tiles_y;
 #pragma omp parallel num_threads(threads)
   {
@@ -431,10 +432,11 @@ void backward_tiles(const Scene& s, int64_t n, int threads, const float* T_final
         }
         const int64_t p = static_cast<int64_t>(v) * s.width + u;
         Tcur[i] = T_final[p];
-        rest[i] = T_final[p] * grad_T[p];
         gR[i] = grad_rgb[3 * p];
         gG[i] = grad_rgb[3 * p + 1];
         gB[i] = grad_rgb[3 * p + 2];
+        // the final T weighs the background in rgb as well as being an output itself
+        rest[i] = T_final[p] * (grad_T[p] + gR[i] * background[0] + gG[i] * background[1] + gB[i] * background[2]);
         gD[i] = grad_depth[p];
         last[i] = last_in[p];
         const int row = i / ts, h = i % ts < kHalf ? 0 : 1;
@@ -569,31 +571,31 @@ void omnimap_bin_fill(int64_t n_kept, const int32_t* order, const int32_t* boxes
   }
 }
 
-// Front-to-back compositing. Writes rgb [H, W, 3] (Σ w c, no background), depth [H, W] (Σ w z),
+// Front-to-back compositing over background [3]. Writes rgb [H, W, 3] (Σ w c + T background), depth [H, W] (Σ w z),
 // T [H, W] (final transmittance), best [H, W] (Gaussian of the largest w, -1 if none; not
 // computed where best is null) and last [H, W] (1 + position in the tile's list of the pixel's
 // last contributor, 0 if none).
 void omnimap_forward(const float* means2d, const float* conics, const float* opacities, const float* colors,
                      const float* depths, const int32_t* boxes, const int64_t* offsets, const int32_t* ids,
-                     int width, int height, int tile_size, int threads, float* rgb, float* depth, float* T,
-                     int32_t* best, int32_t* last) {
+                     int width, int height, int tile_size, int threads, const float* background, float* rgb,
+                     float* depth, float* T, int32_t* best, int32_t* last) {
   const Scene s{means2d, conics, opacities, colors, depths, boxes, offsets, ids, width, height, tile_size,
                 (width + tile_size - 1) / tile_size, (height + tile_size - 1) / tile_size};
   if (tile_size == 16)
-    best ? forward_tiles<16, true>(s, threads, rgb, depth, T, best, last)
-         : forward_tiles<16, false>(s, threads, rgb, depth, T, best, last);
+    best ? forward_tiles<16, true>(s, threads, background, rgb, depth, T, best, last)
+         : forward_tiles<16, false>(s, threads, background, rgb, depth, T, best, last);
   else
-    best ? forward_tiles<0, true>(s, threads, rgb, depth, T, best, last)
-         : forward_tiles<0, false>(s, threads, rgb, depth, T, best, last);
+    best ? forward_tiles<0, true>(s, threads, background, rgb, depth, T, best, last)
+         : forward_tiles<0, false>(s, threads, background, rgb, depth, T, best, last);
 }
 
-// Gradients of a loss w.r.t. the forward's inputs, from those of its outputs rgb, depth and T.
-// Writes grad_means2d [N, 2], grad_conics [N, 3], grad_opacities [N], grad_colors [N, 3] and
+// Gradients of a loss w.r.t. the forward's Gaussian inputs, from those of its outputs rgb, depth
+// and T (the background's, Σ T dL/drgb, is left to the caller). Writes grad_means2d [N, 2], grad_conics [N, 3], grad_opacities [N], grad_colors [N, 3] and
 // grad_depths [N].
 void omnimap_backward(int64_t n, const float* means2d, const float* conics, const float* opacities,
                       const float* colors, const float* depths, const int32_t* boxes, const int64_t* offsets,
-                      const int32_t* ids, int width, int height, int tile_size, int threads, const float* T_final,
-                      const int32_t* last, const float* grad_rgb, const float* grad_depth, const float* grad_T,
+                      const int32_t* ids, int width, int height, int tile_size, int threads, const float* background,
+                      const float* T_final, const int32_t* last, const float* grad_rgb, const float* grad_depth, const float* grad_T,
                       float* grad_means2d, float* grad_conics, float* grad_opacities, float* grad_colors,
                       float* grad_depths) {
   const Scene s{means2d, conics, opacities, colors, depths, boxes, offsets, ids, width, height, tile_size,
@@ -602,9 +604,9 @@ void omnimap_backward(int64_t n, const float* means2d, const float* conics, cons
   // (uninitialised: each thread zeroes its own)
   std::unique_ptr<float[]> buffers(new float[static_cast<size_t>(threads) * n * kChannels]);
   if (tile_size == 16)
-    backward_tiles<16>(s, n, threads, T_final, last, grad_rgb, grad_depth, grad_T, buffers.get());
+    backward_tiles<16>(s, n, threads, background, T_final, last, grad_rgb, grad_depth, grad_T, buffers.get());
   else
-    backward_tiles<0>(s, n, threads, T_final, last, grad_rgb, grad_depth, grad_T, buffers.get());
+    backward_tiles<0>(s, n, threads, background, T_final, last, grad_rgb, grad_depth, grad_T, buffers.get());
 #pragma omp parallel for num_threads(threads) schedule(static)
   for (int64_t g = 0; g < n; ++g) {
     float sum[kChannels] = {0.0f};

@@ -34,9 +34,9 @@ SIGNATURES = {
     "omnimap_bin_prepare": (_long, [_long, _f32, _f32, _f32, _f32, _i32, _int, _int, _int, _int, _i32, _i32, _i64]),
     "omnimap_bin_fill": (None, [_long, _i32, _i32, _int, _int, _int, _int, _i64, _i32]),
     "omnimap_forward": (None, [_f32, _f32, _f32, _f32, _f32, _i32, _i64, _i32, _int, _int, _int, _int,
-                               _f32, _f32, _f32, _i32, _i32]),
+                               _f32, _f32, _f32, _f32, _i32, _i32]),
     "omnimap_backward": (None, [_long, _f32, _f32, _f32, _f32, _f32, _i32, _i64, _i32, _int, _int, _int, _int,
-                                _f32, _i32, _f32, _f32, _f32, _f32, _f32, _f32, _f32, _f32]),
+                                _f32, _f32, _i32, _f32, _f32, _f32, _f32, _f32, _f32, _f32, _f32]),
     "omnimap_project_forward": (None, [_long, _f32, _f32, _f32, _f32, _f32, _int, _int, _int, _f32, _f32, _f32, _i32]),
     "omnimap_project_backward": (None, [_long, _f32, _f32, _f32, _f32, _int, _f32, _f32, _f32, _f32, _f32, _f32]),
 }
@@ -111,15 +111,19 @@ def project_gaussians_compiled(gaussians: Gaussians, camera: RenderCamera, threa
 
 
 class _Composite(torch.autograd.Function):
-    """(rgb Σ w c [H, W, 3], depth Σ w z [H, W], final T [H, W], best Gaussian [H, W] int64 or -1,
-    empty unless ``want_best``) of the projected Gaussians; differentiable in means2d, conics,
-    opacities, colors, depths."""
+    """(rgb Σ w c + T background [H, W, 3], depth Σ w z [H, W], final T [H, W], best Gaussian
+    [H, W] int64 or -1, empty unless ``want_best``) of the projected Gaussians over ``background``
+    [3]; differentiable in means2d, conics, opacities, colors, depths and the background. The
+    background is composited in the kernel: as torch operations on the image it cost about as much
+    as the projection, forward and backward."""
 
     @staticmethod
-    def forward(ctx, means2d, conics, opacities, colors, depths, radii, width, height, tile_size, threads, want_best):
+    def forward(ctx, means2d, conics, opacities, colors, depths, radii, background, width, height, tile_size, threads,
+                want_best):
         library = _library()[0]
         means2d, conics, opacities, colors, depths, radii = (
             t.detach().contiguous() for t in (means2d, conics, opacities, colors, depths, radii))
+        background = background.detach().to(torch.float32).contiguous()
         n = len(means2d)
         tiles = math.ceil(width / tile_size) * math.ceil(height / tile_size)
         boxes = torch.empty((n, 4), dtype=torch.int32)
@@ -137,8 +141,9 @@ class _Composite(torch.autograd.Function):
         last = torch.empty((height, width), dtype=torch.int32)
         library.omnimap_forward(_ptr(means2d), _ptr(conics), _ptr(opacities), _ptr(colors), _ptr(depths),
                                 _ptr(boxes), _ptr(offsets), _ptr(ids), width, height, tile_size, threads,
-                                _ptr(rgb), _ptr(depth), _ptr(T), _ptr(best) if want_best else None, _ptr(last))
-        ctx.save_for_backward(means2d, conics, opacities, colors, depths, boxes, offsets, ids, T, last)
+                                _ptr(background), _ptr(rgb), _ptr(depth), _ptr(T), _ptr(best) if want_best else None,
+                                _ptr(last))
+        ctx.save_for_backward(means2d, conics, opacities, colors, depths, background, boxes, offsets, ids, T, last)
         ctx.image = (width, height, tile_size, threads)
         best = best.long()
         ctx.mark_non_differentiable(best)
@@ -147,13 +152,15 @@ class _Composite(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_rgb, grad_depth, grad_T, _grad_best):
         library = _library()[0]
-        means2d, conics, opacities, colors, depths, boxes, offsets, ids, T, last = ctx.saved_tensors
+        means2d, conics, opacities, colors, depths, background, boxes, offsets, ids, T, last = ctx.saved_tensors
         grad_rgb, grad_depth, grad_T = (g.contiguous().float() for g in (grad_rgb, grad_depth, grad_T))
         grads = [torch.empty_like(t) for t in (means2d, conics, opacities, colors, depths)]
         library.omnimap_backward(len(means2d), _ptr(means2d), _ptr(conics), _ptr(opacities), _ptr(colors),
-                                 _ptr(depths), _ptr(boxes), _ptr(offsets), _ptr(ids), *ctx.image, _ptr(T), _ptr(last),
-                                 _ptr(grad_rgb), _ptr(grad_depth), _ptr(grad_T), *(_ptr(g) for g in grads))
-        return (*grads, None, None, None, None, None, None)
+                                 _ptr(depths), _ptr(boxes), _ptr(offsets), _ptr(ids), *ctx.image, _ptr(background),
+                                 _ptr(T), _ptr(last), _ptr(grad_rgb), _ptr(grad_depth), _ptr(grad_T),
+                                 *(_ptr(g) for g in grads))
+        grad_background = (grad_rgb * T[..., None]).sum((0, 1)) if ctx.needs_input_grad[6] else None
+        return (*grads, None, grad_background, None, None, None, None, None)
 
 
 class CpuKernelRasterizer(Rasterizer):
@@ -170,12 +177,15 @@ class CpuKernelRasterizer(Rasterizer):
             raise RuntimeError(f"cpu_kernel rasterizer unavailable: {reason}")
         if gaussians.means.device.type != "cpu" or gaussians.means.dtype != torch.float32:
             raise ValueError("the cpu_kernel rasterizer renders float32 CPU tensors only")
+        if background.shape != (3,) or background.device.type != "cpu":
+            raise ValueError(f"the cpu_kernel rasterizer needs a CPU background of shape [3], got {tuple(background.shape)} "
+                             f"on {background.device}")
         threads = self.config.threads or torch.get_num_threads()
         width, height = camera.width, camera.height
         projected = project_gaussians_compiled(gaussians, camera, threads)
         # the instance map needs each pixel's Gaussian of the largest weight; without ids it is 0
         rgb, depth, T, best = _Composite.apply(projected.means2d, projected.conics, projected.opacities,
-                                               projected.colors, projected.depths, projected.radii,
+                                               projected.colors, projected.depths, projected.radii, background,
                                                width, height, self.config.tile_size, threads,
                                                gaussians.instance_ids is not None)
         if gaussians.instance_ids is None:
@@ -185,7 +195,7 @@ class CpuKernelRasterizer(Rasterizer):
             ids = torch.cat([torch.zeros(1, dtype=torch.int64), gaussians.instance_ids.to(torch.int64)])
             instance = ids[best + 1]
         return RenderOutput(
-            rgb=rgb + T[..., None] * background.to(torch.float32),
+            rgb=rgb,
             depth=depth,
             alpha=1.0 - T,
             instance=instance,
