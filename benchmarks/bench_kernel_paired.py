@@ -10,8 +10,9 @@ and each round renders the same scene forward + backward ``repeats`` times with 
 then the other (the order alternating between rounds). The table's last column is the median over
 rounds of each round's time ratio, this checkout's source over ``--against``'s.
 
-``--against`` is a file or a git revision (its ``plugins/rasterizers/cpu_kernel.cpp``); it must
-take the arguments this checkout's wrapper passes. The scenes are ``omnimap bench
+``--against`` is a file or a git revision (its ``plugins/rasterizers/cpu_kernel.cpp``); its
+exported functions must take the arguments this checkout's wrapper passes (checked by their
+parameter counts: from commit cbaef25 on the compositing takes the background). The scenes are ``omnimap bench
 rasterizer``'s, rendered with instance ids (the kernel then tracks each pixel's Gaussian of the
 largest weight, as every source does); ``--training`` renders them without, as the training
 does, which needs sources from commit 9fc9661 on (a null ``best`` skips that bookkeeping).
@@ -20,6 +21,7 @@ does, which needs sources from commit 9fc9661 on (a null ``best`` skips that boo
 from __future__ import annotations
 
 import argparse
+import re
 import statistics
 import subprocess
 import tempfile
@@ -49,6 +51,16 @@ def source_of(against: str, directory: Path) -> Path:
     return path
 
 
+def parameter_counts(source: Path) -> dict[str, int]:
+    """The number of parameters of each exported function defined in a kernel source."""
+    text = source.read_text()
+    counts = {}
+    for name in cpu_kernel.SIGNATURES:
+        match = re.search(rf"\b{name}\(([^)]*)\)\s*{{", text)
+        counts[name] = len(match.group(1).split(",")) if match else 0
+    return counts
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--against", required=True, help="a cpu_kernel.cpp file or a git revision")
@@ -61,7 +73,13 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory() as directory:
         builds = {}
-        for label, source in (("this checkout", cpu_kernel.SOURCE), (args.against, source_of(args.against, Path(directory)))):
+        against = source_of(args.against, Path(directory))
+        ours, theirs = parameter_counts(cpu_kernel.SOURCE), parameter_counts(against)
+        differ = [f"{name} ({ours[name]} here, {theirs[name]} there)" for name in ours if ours[name] != theirs[name]]
+        if differ:
+            raise SystemExit(f"--against {args.against}: its functions take other arguments than this checkout's wrapper "
+                             f"passes: {', '.join(differ)}")
+        for label, source in (("this checkout", cpu_kernel.SOURCE), (args.against, against)):
             library, reason = compile_library(f"omnimap_cpu_kernel_paired{len(builds)}", source, cpu_kernel.SIGNATURES)
             if reason:
                 raise SystemExit(f"{label}: {reason}")
