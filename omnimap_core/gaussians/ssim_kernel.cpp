@@ -77,6 +77,32 @@ inline void column_sums(const float* a, const float* b, int64_t i, int64_t lengt
   }
 }
 
+// One output row's SSIM s [n] from the render's filtered mx, E[X^2], E[XY] and the target's mu
+// and sigma^2 there, and with kPartials its partials d_mu, d_xx, d_xy (omnimap_ssim_forward). The
+// arrays do not overlap, which lets the loop (six divisions an element) vectorise.
+template <bool kPartials>
+void ssim_row(int64_t n, const float* __restrict mx, const float* __restrict exx, const float* __restrict exy,
+              const float* __restrict mu_y, const float* __restrict sigma_yy, float C1, float C2, float* __restrict s,
+              float* __restrict d_mu, float* __restrict d_xx, float* __restrict d_xy) {
+#pragma omp simd
+  for (int64_t m = 0; m < n; ++m) {
+    const float mu1 = mx[m], mu2 = mu_y[m];
+    const float mu1_mu2 = mu1 * mu2;
+    const float s_xx = exx[m] - mu1 * mu1, s_xy = exy[m] - mu1_mu2;
+    const float b1 = mu1 * mu1 + mu2 * mu2 + C1, b2 = s_xx + sigma_yy[m] + C2;
+    const float cs = (2.0f * s_xy + C2) / b2;
+    const float l = (2.0f * mu1_mu2 + C1) / b1;
+    const float value = l * cs;
+    s[m] = value;
+    if constexpr (kPartials) {
+      // dl/dmu_x = 2 (mu_y - l mu_x) / b1; dcs/dmu_x = 2 (cs mu_x - mu_y) / b2 (b2 holds -mu_x^2)
+      d_mu[m] = cs * (2.0f * (mu2 - l * mu1) / b1) + l * (2.0f * (cs * mu1 - mu2) / b2);
+      d_xx[m] = -value / b2;
+      d_xy[m] = 2.0f * l / b2;
+    }
+  }
+}
+
 }  // namespace
 
 extern "C" {
@@ -126,21 +152,12 @@ double omnimap_ssim_forward(int64_t height, int64_t width, int64_t channels, int
       correlate(vv.data(), out_length, channels, w, window, exx.data());
       correlate(vy.data(), out_length, channels, w, window, exy.data());
       const int64_t row = i * out_length;
-      for (int64_t m = 0; m < out_length; ++m) {
-        const float mu1 = mx[m], mu2 = mu_y[row + m];
-        const float mu1_mu2 = mu1 * mu2;
-        const float s_xx = exx[m] - mu1 * mu1, s_xy = exy[m] - mu1_mu2;
-        const float b1 = mu1 * mu1 + mu2 * mu2 + C1, b2 = s_xx + sigma_yy[row + m] + C2;
-        const float cs = (2.0f * s_xy + C2) / b2;
-        const float l = (2.0f * mu1_mu2 + C1) / b1;
-        s[m] = l * cs;
-        if (d_mu != nullptr) {
-          // dl/dmu_x = 2 (mu_y - l mu_x) / b1; dcs/dmu_x = 2 (cs mu_x - mu_y) / b2 (b2 holds -mu_x^2)
-          d_mu[row + m] = cs * (2.0f * (mu2 - l * mu1) / b1) + l * (2.0f * (cs * mu1 - mu2) / b2);
-          d_xx[row + m] = -s[m] / b2;
-          d_xy[row + m] = 2.0f * l / b2;
-        }
-      }
+      if (d_mu != nullptr)
+        ssim_row<true>(out_length, mx.data(), exx.data(), exy.data(), mu_y + row, sigma_yy + row, C1, C2, s.data(),
+                       d_mu + row, d_xx + row, d_xy + row);
+      else
+        ssim_row<false>(out_length, mx.data(), exx.data(), exy.data(), mu_y + row, sigma_yy + row, C1, C2, s.data(),
+                        nullptr, nullptr, nullptr);
       double sum = 0.0;
       for (int64_t m = 0; m < out_length; ++m) sum += s[m];
       row_sums[i] = sum;
