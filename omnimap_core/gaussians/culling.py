@@ -173,27 +173,30 @@ class CellIndex:
         self._moved.fill_(False)
 
     def visible_cells(self, camera: RenderCamera) -> torch.Tensor:
-        """bool [cells]: the cells that may hold a Gaussian ``camera``'s rasterizer would composite."""
+        """bool [cells]: the cells that may hold a Gaussian ``camera``'s rasterizer would composite.
+        In NumPy: a few small float64 operations per view, each several times cheaper there than
+        as a torch operation (a mapping step tests 20 views)."""
         if bool(self._moved.any()):
             raise RuntimeError("cell index: boxes of moved or new cells not recomputed (call refresh first)")
-        T_cam_world = torch.linalg.inv(camera.T_world_cam.double().cpu())
+        T_cam_world = np.linalg.inv(camera.T_world_cam.detach().cpu().double().numpy())
         R, t = T_cam_world[:3, :3], T_cam_world[:3, 3]
-        K = camera.K.double().cpu()
+        K = camera.K.detach().cpu().double().numpy()
         fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
         lim_x = FOV_CLAMP * 0.5 * camera.width / fx
         lim_y = FOV_CLAMP * 0.5 * camera.height / fy
         spread = SPLAT_EXTENT * math.sqrt(fx * fx * (1 + lim_x * lim_x) + fy * fy * (1 + lim_y * lim_y))
         m = SPLAT_EXTENT * math.sqrt(LOW_PASS_VARIANCE) + 1.0 + MARGIN_PX
         # each edge's test as a linear function of the camera-frame centre (x, y, z)
-        edges = torch.tensor([[fx, 0.0, cx + m], [-fx, 0.0, camera.width - 1 - cx + m],
-                              [0.0, fy, cy + m], [0.0, -fy, camera.height - 1 - cy + m]], dtype=torch.float64)
+        edges = np.array([[fx, 0.0, cx + m], [-fx, 0.0, camera.width - 1 - cx + m],
+                          [0.0, fy, cy + m], [0.0, -fy, camera.height - 1 - cy + m]])
         # over a world box (centre c, half size h) a linear function a·(R p + t) peaks at a·(R c + t) + |a R|·h
-        centre, half = 0.5 * (self.lower + self.upper), 0.5 * (self.upper - self.lower)
+        lower, upper = self.lower.numpy(), self.upper.numpy()
+        centre, half = 0.5 * (lower + upper), 0.5 * (upper - lower)
         planes = edges @ R  # [4, 3] in world coordinates
-        peaks = centre @ planes.T + half @ planes.abs().T + edges @ t  # [cells, 4]
-        keep = (peaks + spread * self.sigma[:, None] >= 0).all(1)
-        z_peak = centre @ R[2] + half @ R[2].abs() + t[2]
-        return keep & (z_peak > camera.near)
+        peaks = centre @ planes.T + half @ np.abs(planes).T + edges @ t  # [cells, 4]
+        keep = (peaks + spread * self.sigma.numpy()[:, None] >= 0).all(1)
+        z_peak = centre @ R[2] + half @ np.abs(R[2]) + t[2]
+        return torch.from_numpy(keep & (z_peak > camera.near))
 
     def rows_of(self, cells: torch.Tensor) -> torch.Tensor:
         """int64 rows of the Gaussians of ``cells`` (bool [cells]), cell after cell."""
