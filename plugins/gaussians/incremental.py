@@ -445,8 +445,8 @@ class IncrementalGaussians(GaussianOptimizer):
             active = torch.from_numpy(np.sort(self.cells.rows_of(seen_cells).numpy()))
             cell_of_active = self.cells.cell.index_select(0, active)
             active = active.to(self.device)
-            # index_select rather than x[rows] here and below: on CPU torch's advanced indexing costs
-            # several times as much for the same gather (benchmarks/RESULTS.md, "The mapping step's glue")
+            # index_select rather than x[rows] here and below: on CPU torch's advanced indexing costs several
+            # times as much for the same gather (benchmarks/RESULTS.md, "The mapping step's glue and the fused losses")
             values = {name: param.detach().index_select(0, active) for name, param in self.params.items()}
             grads: dict[str, torch.Tensor] = {}  # summed where some view gave one, as autograd sums into .grad
         shown = torch.zeros(len(self.params["means"]) if active is None else len(active), dtype=torch.bool, device=self.device)
