@@ -51,14 +51,17 @@ def source_of(against: str, directory: Path) -> Path:
     return path
 
 
-def parameter_counts(source: Path) -> dict[str, int]:
-    """The number of parameters of each exported function defined in a kernel source."""
+def mismatched_functions(source: Path) -> list[str]:
+    """The exported functions of a kernel source whose parameter count is not what the wrapper
+    (``cpu_kernel.SIGNATURES``) passes, as "name (passed, defined)" (defined 0: not there)."""
     text = source.read_text()
-    counts = {}
-    for name in cpu_kernel.SIGNATURES:
+    mismatched = []
+    for name, (_, arguments) in cpu_kernel.SIGNATURES.items():
         match = re.search(rf"\b{name}\(([^)]*)\)\s*{{", text)
-        counts[name] = len(match.group(1).split(",")) if match else 0
-    return counts
+        defined = len(match.group(1).split(",")) if match else 0
+        if defined != len(arguments):
+            mismatched.append(f"{name} ({len(arguments)} passed, {defined} defined)")
+    return mismatched
 
 
 def main() -> None:
@@ -74,11 +77,10 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as directory:
         builds = {}
         against = source_of(args.against, Path(directory))
-        ours, theirs = parameter_counts(cpu_kernel.SOURCE), parameter_counts(against)
-        differ = [f"{name} ({ours[name]} here, {theirs[name]} there)" for name in ours if ours[name] != theirs[name]]
-        if differ:
+        mismatched = mismatched_functions(against)
+        if mismatched:
             raise SystemExit(f"--against {args.against}: its functions take other arguments than this checkout's wrapper "
-                             f"passes: {', '.join(differ)}")
+                             f"passes: {', '.join(mismatched)}")
         for label, source in (("this checkout", cpu_kernel.SOURCE), (args.against, against)):
             library, reason = compile_library(f"omnimap_cpu_kernel_paired{len(builds)}", source, cpu_kernel.SIGNATURES)
             if reason:

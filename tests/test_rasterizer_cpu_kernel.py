@@ -182,9 +182,10 @@ def test_the_background_and_its_gradient_match_the_reference():
         background = BACKGROUND.clone().requires_grad_(True)
         out = rasterizer.render(gaussians, RenderCamera(K, pose(0), width, height), background)
         (w_rgb * out.rgb).sum().backward()
-        results.append((out.alpha, background.grad))
-    (ref_alpha, ref_grad), (alpha, grad) = results
+        results.append((out.rgb.detach(), out.alpha.detach(), background.grad))
+    (ref_rgb, ref_alpha, ref_grad), (rgb, _, grad) = results
     assert 0.2 < (1 - ref_alpha).mean() < 0.8  # the background shows through about half the image
+    torch.testing.assert_close(rgb, ref_rgb, rtol=0, atol=1e-4)
     torch.testing.assert_close(grad, ref_grad, rtol=1e-4, atol=1e-4 * ref_grad.abs().max().item())
 
 

@@ -245,8 +245,8 @@ inline void forward_rows(const Splat& s, const ForwardTile& t, int ts, int lo, i
 }
 
 template <int TS, bool kBest>
-void forward_tiles(const Scene& s, int threads, const float* background, float* rgb, float* depth_out, float* T_out,
-                   int32_t* best_out, int32_t* last_out) {
+void forward_tiles(const Scene& s, int threads, const float* background, float* rgb, float* depth_out,
+                   float* T_out, int32_t* best_out, int32_t* last_out) {
   const int n_tiles = s.tiles_x * s.tiles_y;
 #pragma omp parallel num_threads(threads)
   {
@@ -571,8 +571,8 @@ void omnimap_bin_fill(int64_t n_kept, const int32_t* order, const int32_t* boxes
   }
 }
 
-// Front-to-back compositing over background [3]. Writes rgb [H, W, 3] (Σ w c + T background), depth [H, W] (Σ w z),
-// T [H, W] (final transmittance), best [H, W] (Gaussian of the largest w, -1 if none; not
+// Front-to-back compositing over background [3]. Writes rgb [H, W, 3] (Σ w c + T background),
+// depth [H, W] (Σ w z), T [H, W] (final transmittance), best [H, W] (Gaussian of the largest w, -1 if none; not
 // computed where best is null) and last [H, W] (1 + position in the tile's list of the pixel's
 // last contributor, 0 if none).
 void omnimap_forward(const float* means2d, const float* conics, const float* opacities, const float* colors,
@@ -590,14 +590,14 @@ void omnimap_forward(const float* means2d, const float* conics, const float* opa
 }
 
 // Gradients of a loss w.r.t. the forward's Gaussian inputs, from those of its outputs rgb, depth
-// and T (the background's, Σ T dL/drgb, is left to the caller). Writes grad_means2d [N, 2], grad_conics [N, 3], grad_opacities [N], grad_colors [N, 3] and
-// grad_depths [N].
+// and T (the background's, Σ T dL/drgb, is left to the caller). Writes grad_means2d [N, 2],
+// grad_conics [N, 3], grad_opacities [N], grad_colors [N, 3] and grad_depths [N].
 void omnimap_backward(int64_t n, const float* means2d, const float* conics, const float* opacities,
                       const float* colors, const float* depths, const int32_t* boxes, const int64_t* offsets,
                       const int32_t* ids, int width, int height, int tile_size, int threads, const float* background,
-                      const float* T_final, const int32_t* last, const float* grad_rgb, const float* grad_depth, const float* grad_T,
-                      float* grad_means2d, float* grad_conics, float* grad_opacities, float* grad_colors,
-                      float* grad_depths) {
+                      const float* T_final, const int32_t* last, const float* grad_rgb, const float* grad_depth,
+                      const float* grad_T, float* grad_means2d, float* grad_conics, float* grad_opacities,
+                      float* grad_colors, float* grad_depths) {
   const Scene s{means2d, conics, opacities, colors, depths, boxes, offsets, ids, width, height, tile_size,
                 (width + tile_size - 1) / tile_size, (height + tile_size - 1) / tile_size};
   // one gradient buffer per thread, summed below: no atomics in the tile loop
