@@ -13,7 +13,6 @@ from omnimap_plugins.cameras.affine_exposure import AffineExposureCamera, Affine
 from omnimap_plugins.cameras.blur_exposure import BlurExposureCamera, BlurExposureCameraConfig
 
 
-
 def random_image(height=12, width=16, seed=0):
     return torch.rand((height, width, 3), generator=torch.Generator().manual_seed(seed))
 
@@ -79,6 +78,41 @@ def test_sub_pixel_shift_is_bilinear_interpolation():
     expected = (0.7 * 0.4 * image[1:, 1:] + 0.3 * 0.4 * image[1:, :-1]
                 + 0.7 * 0.6 * image[:-1, 1:] + 0.3 * 0.6 * image[:-1, :-1])
     torch.testing.assert_close(out[1:, 1:], expected)
+
+
+def grid_sample_translation(image, shift):
+    """The reference: the translation as a bilinear ``F.grid_sample`` with border padding."""
+    height, width = image.shape[:2]
+    u = torch.arange(width, dtype=image.dtype)
+    v = torch.arange(height, dtype=image.dtype)
+    # align_corners=True maps pixel centre 0 to -1 and pixel centre W-1 to +1
+    gx = (2.0 * (u - shift[0]) / (width - 1) - 1.0)[None, :].expand(height, width)
+    gy = (2.0 * (v - shift[1]) / (height - 1) - 1.0)[:, None].expand(height, width)
+    grid = torch.stack([gx, gy], dim=-1)[None]
+    moved = F.grid_sample(image.permute(2, 0, 1)[None], grid, mode="bilinear", padding_mode="border", align_corners=True)
+    return moved[0].permute(1, 2, 0)
+
+
+@pytest.mark.parametrize("shift_px", [(0.3, -0.6), (-7.25, 3.5), (-0.999, 0.001), (5.5, -11.75), (40.2, -30.6), (-300.4, 900.3)])
+def test_translation_matches_grid_sample_in_values_and_gradients(shift_px):
+    """Bug caught: the two 1-D interpolations off by a pixel (floor / ceil mixed up, the fraction's
+    sign), the border clamped to the wrong end, a shift beyond the image that wraps or indexes out
+    of it, or no gradient reaching the image or the shift. Shifts inside, across and beyond the
+    image; whole-pixel shifts are left out, where grid_sample's one-sided derivative depends on
+    how its normalised coordinates round."""
+    from omnimap_plugins.cameras.blur_exposure import translate_image
+
+    image = random_image(12, 16).double().requires_grad_(True)
+    probe = random_image(12, 16, seed=2).double()
+    results = []
+    for translate in (translate_image, grid_sample_translation):
+        shift = torch.tensor(shift_px, dtype=torch.float64, requires_grad=True)
+        moved = translate(image, shift)
+        (moved * probe).sum().backward()
+        results.append((moved.detach(), image.grad.clone(), shift.grad.clone()))
+        image.grad = None
+    for ours, reference in zip(*results):
+        torch.testing.assert_close(ours, reference, rtol=0, atol=1e-12)
 
 
 def test_weight_sum_sets_the_exposure():

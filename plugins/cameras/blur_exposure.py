@@ -24,7 +24,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from omnimap_core.interfaces import CameraModel, PluginSpec, hookimpl
 
@@ -50,20 +49,37 @@ class BlurExposureCameraConfig:
 def translate_image(image: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
     """Move the content of ``image`` [H, W, C] by ``shift`` = (x, y) pixels, sub-pixel and
     differentiable in both: out(u, v) = image(u - x, v - y), bilinear, with the border pixels
-    repeated where the source point falls outside the image. Needs H, W >= 2."""
+    repeated where the source point falls outside the image. The values and gradients of
+    ``F.grid_sample`` (bilinear, border padding, align_corners), computed as two 1-D linear
+    interpolations (a translation's sample grid is regular), at a fraction of grid_sample's cost on
+    a CPU. At a whole-pixel shift the derivative is one-sided (the next pixel's side). Needs
+    H, W >= 2."""
     height, width = image.shape[:2]
     if height < 2 or width < 2:
         raise ValueError(f"image translation needs at least 2x2 pixels, got {height}x{width}")
     shift = shift.to(image)
-    u = torch.arange(width, dtype=image.dtype, device=image.device)
-    v = torch.arange(height, dtype=image.dtype, device=image.device)
-    # align_corners=True maps pixel centre 0 to -1 and pixel centre W-1 to +1
-    gx = (2.0 * (u - shift[0]) / (width - 1) - 1.0)[None, :].expand(height, width)
-    gy = (2.0 * (v - shift[1]) / (height - 1) - 1.0)[:, None].expand(height, width)
-    grid = torch.stack([gx, gy], dim=-1)[None]
-    moved = F.grid_sample(image.permute(2, 0, 1)[None], grid, mode="bilinear",
-                          padding_mode="border", align_corners=True)
-    return moved[0].permute(1, 2, 0)
+    return _shift_along(_shift_along(image, shift[0], dim=1), shift[1], dim=0)
+
+
+def _shift_along(image: torch.Tensor, amount: torch.Tensor, dim: int) -> torch.Tensor:
+    """out[i] = image(i - amount) along ``dim``: with m = ceil(amount) and g = m - amount in
+    [0, 1), (1 - g) image[i - m] + g image[i - m + 1], indices clamped to the image."""
+    whole = torch.ceil(amount.detach())
+    fraction = whole - amount  # carries the gradient: d fraction / d amount = -1
+    return torch.lerp(_shift_whole(image, int(whole), dim), _shift_whole(image, int(whole) - 1, dim), fraction)
+
+
+def _shift_whole(image: torch.Tensor, pixels: int, dim: int) -> torch.Tensor:
+    """out[i] = image[clamp(i - pixels)] along ``dim``, from slices (cheaper to differentiate
+    than a gather)."""
+    size = image.shape[dim]
+    pixels = max(-size, min(size, pixels))
+    if pixels == 0:
+        return image
+    repeat = lambda edge, count: edge.expand(*[count if d == dim else -1 for d in range(image.dim())])
+    if pixels > 0:
+        return torch.cat([repeat(image.narrow(dim, 0, 1), pixels), image.narrow(dim, 0, size - pixels)], dim)
+    return torch.cat([image.narrow(dim, -pixels, size + pixels), repeat(image.narrow(dim, size - 1, 1), -pixels)], dim)
 
 
 class BlurExposureCamera(CameraModel):
