@@ -115,6 +115,26 @@ def test_translation_matches_grid_sample_in_values_and_gradients(shift_px):
         torch.testing.assert_close(ours, reference, rtol=0, atol=1e-12)
 
 
+@pytest.mark.parametrize("shift_px", [(0.0, 0.0), (3.0, -2.0)])
+def test_the_gradient_at_a_whole_pixel_shift_is_the_one_just_below_it(shift_px):
+    """At a whole-pixel shift the interpolation has a kink; the gradient there is the one at
+    shift - ε (both axes), the same on every run: the shift every frame starts from, (0, 0), is
+    one. Bug caught: the whole part taken as floor(shift) + 1 (the side above), which flips the
+    first step's direction."""
+    from omnimap_plugins.cameras.blur_exposure import translate_image
+
+    image = random_image(12, 16).double()
+    probe = random_image(12, 16, seed=2).double()
+    grads = []
+    for offset in (0.0, -1e-6):
+        shift = torch.tensor(shift_px, dtype=torch.float64) + offset
+        shift.requires_grad_(True)
+        (translate_image(image, shift) * probe).sum().backward()
+        grads.append(shift.grad)
+    # the other axis's fraction moves by ε too, so the bilinear cross term changes the gradient by O(ε)
+    torch.testing.assert_close(grads[0], grads[1], rtol=1e-4, atol=1e-9)
+
+
 def test_weight_sum_sets_the_exposure():
     image = random_image()
     torch.testing.assert_close(blur_camera(values=[0.6, 0.7, 0.0, 0.0]).apply(image, 0), 1.3 * image)

@@ -49,14 +49,11 @@ class BlurExposureCameraConfig:
 def translate_image(image: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
     """Move the content of ``image`` [H, W, C] by ``shift`` = (x, y) pixels, sub-pixel and
     differentiable in both: out(u, v) = image(u - x, v - y), bilinear, with the border pixels
-    repeated where the source point falls outside the image. The values and gradients of
-    ``F.grid_sample`` (bilinear, border padding, align_corners), computed as two 1-D linear
-    interpolations (a translation's sample grid is regular), at a fraction of grid_sample's cost on
-    a CPU. At a whole-pixel shift the derivative is one-sided (the next pixel's side). Needs
-    H, W >= 2."""
-    height, width = image.shape[:2]
-    if height < 2 or width < 2:
-        raise ValueError(f"image translation needs at least 2x2 pixels, got {height}x{width}")
+    repeated where the source point falls outside the image: the values of ``F.grid_sample``
+    (bilinear, border padding, align_corners), as two 1-D linear interpolations of slices (a
+    translation's sample grid is regular). The gradients are grid_sample's too, but at a
+    whole-pixel shift, where the derivative has a kink: there it is the one just below the shift
+    (at shift - ε, both axes), where grid_sample's depends on how its normalised coordinates round."""
     shift = shift.to(image)
     return _shift_along(_shift_along(image, shift[0], dim=1), shift[1], dim=0)
 
@@ -66,7 +63,8 @@ def _shift_along(image: torch.Tensor, amount: torch.Tensor, dim: int) -> torch.T
     [0, 1), (1 - g) image[i - m] + g image[i - m + 1], indices clamped to the image."""
     whole = torch.ceil(amount.detach())
     fraction = whole - amount  # carries the gradient: d fraction / d amount = -1
-    return torch.lerp(_shift_whole(image, int(whole), dim), _shift_whole(image, int(whole) - 1, dim), fraction)
+    pixels = int(whole)
+    return torch.lerp(_shift_whole(image, pixels, dim), _shift_whole(image, pixels - 1, dim), fraction)
 
 
 def _shift_whole(image: torch.Tensor, pixels: int, dim: int) -> torch.Tensor:
