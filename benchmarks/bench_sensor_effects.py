@@ -14,7 +14,8 @@ and the geometry-only front end; one JSON line a run. Seed 1 chose the refinemen
 model), held-out PSNR / depth L1 (raw render, all pixels; depth against the noisy sensor depth and
 against the GT surface's depth), surface coverage, both
 meshes' accuracy and F-score at 5 cm, and the fitted shifts of keyframes (median |shift| on
-blurred vs sharp frames).
+blurred vs sharp frames); then, per camera model, whether ``mesh.ply`` is at least as accurate
+and has as high an F-score as ``mesh_tsdf.ply`` (issue 11).
 """
 
 from __future__ import annotations
@@ -84,6 +85,13 @@ def table(args) -> None:
             values = np.array([scale * r[key] for r in mine if r[key] is not None])
             cells.append(f"{values.mean():.2f} ± {values.std():.2f}" if len(values) else "n/a")
         lines.append(f"| {camera} | " + " | ".join(cells) + f" | {np.mean([r['seconds'] for r in mine]) / 60:.1f} |")
+    lines.append("")
+    for camera in sorted({r["camera"] for r in rows}):  # issue 11: the default mesh at least as good as the TSDF's
+        mean = lambda key: np.mean([r[key] for r in rows if r["camera"] == camera])
+        accuracy, f_score = (mean("mesh_accuracy_cm"), mean("tsdf_accuracy_cm")), (100 * mean("mesh_f"), 100 * mean("tsdf_f"))
+        lines.append(f"{camera}: mesh.ply against mesh_tsdf.ply: accuracy {accuracy[0]:.2f} vs {accuracy[1]:.2f} cm "
+                     f"({'at least as accurate' if accuracy[0] <= accuracy[1] else 'less accurate'}), F@5cm "
+                     f"{f_score[0]:.2f} vs {f_score[1]:.2f} % ({'at least as high' if f_score[0] >= f_score[1] else 'lower'}).")
     body = "\n".join(lines)
     print(body)
     if args.write:
