@@ -78,6 +78,7 @@ def table(args) -> None:
              f"(mean ± std over seeds), commit {rows[0]['commit']}, {rows[0]['machine']}.", "",
              "| camera | " + " | ".join(title for _, title, _ in COLUMNS) + " | minutes |",
              "|---" * (len(COLUMNS) + 2) + "|"]
+    meshes = [""]  # issue 11: the default mesh at least as accurate as the TSDF's, and its F-score as high
     for camera in sorted({r["camera"] for r in rows}):
         mine = [r for r in rows if r["camera"] == camera]
         cells = []
@@ -85,13 +86,12 @@ def table(args) -> None:
             values = np.array([scale * r[key] for r in mine if r[key] is not None])
             cells.append(f"{values.mean():.2f} ± {values.std():.2f}" if len(values) else "n/a")
         lines.append(f"| {camera} | " + " | ".join(cells) + f" | {np.mean([r['seconds'] for r in mine]) / 60:.1f} |")
-    lines.append("")
-    for camera in sorted({r["camera"] for r in rows}):  # issue 11: the default mesh at least as good as the TSDF's
-        mean = lambda key: np.mean([r[key] for r in rows if r["camera"] == camera])
-        accuracy, f_score = (mean("mesh_accuracy_cm"), mean("tsdf_accuracy_cm")), (100 * mean("mesh_f"), 100 * mean("tsdf_f"))
-        lines.append(f"{camera}: mesh.ply against mesh_tsdf.ply: accuracy {accuracy[0]:.2f} vs {accuracy[1]:.2f} cm "
-                     f"({'at least as accurate' if accuracy[0] <= accuracy[1] else 'less accurate'}), F@5cm "
-                     f"{f_score[0]:.2f} vs {f_score[1]:.2f} % ({'at least as high' if f_score[0] >= f_score[1] else 'lower'}).")
+        accuracy, tsdf_accuracy = (np.mean([r[key] for r in mine]) for key in ("mesh_accuracy_cm", "tsdf_accuracy_cm"))
+        f_score, tsdf_f_score = (100 * np.mean([r[key] for r in mine]) for key in ("mesh_f", "tsdf_f"))
+        meshes.append(f"{camera}: mesh.ply against mesh_tsdf.ply: accuracy {accuracy:.2f} vs {tsdf_accuracy:.2f} cm "
+                      f"({'at least as accurate' if accuracy <= tsdf_accuracy else 'less accurate'}), F@5cm "
+                      f"{f_score:.2f} vs {tsdf_f_score:.2f} % ({'at least as high' if f_score >= tsdf_f_score else 'lower'}).")
+    lines += meshes
     body = "\n".join(lines)
     print(body)
     if args.write:

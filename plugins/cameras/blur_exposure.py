@@ -68,8 +68,8 @@ def _shift_along(image: torch.Tensor, amount: torch.Tensor, dim: int) -> torch.T
 
 
 def _shift_whole(image: torch.Tensor, pixels: int, dim: int) -> torch.Tensor:
-    """out[i] = image[clamp(i - pixels)] along ``dim``, from slices (cheaper to differentiate
-    than a gather)."""
+    """out[i] = image[clamp(i - pixels)] along ``dim``, from slices: autograd differentiates
+    them by slicing, where a gather's backward is a scatter-add."""
     size = image.shape[dim]
     pixels = max(-size, min(size, pixels))
     if pixels == 0:
