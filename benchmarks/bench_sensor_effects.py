@@ -43,7 +43,8 @@ def run(args) -> None:
             seconds = time.perf_counter() - start
             optimizer = result.map.gaussians
             keyframes = set(optimizer.keyframe_indices())
-            shifts = {int(k): float(np.hypot(*v[2:])) for k, v in optimizer.camera.state().items() if int(k) in keyframes}
+            motion = getattr(optimizer.camera, "image_motion_px", dict)()
+            shifts = {k: v for k, v in motion.items() if k in keyframes}
             blur_every = 3  # experiment=sensor_effects blurs frame ids 0, 3, 6, ... (index == frame id here)
             rendering, metrics = result.metrics["rendering"], result.metrics
             row = {

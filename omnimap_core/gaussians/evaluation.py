@@ -91,7 +91,7 @@ def render_quality(rasterizer: Rasterizer, gaussians: Gaussians, views: list[Ref
         out = rasterizer.render(gaussians, RenderCamera.from_numpy(view.K, view.T_world_cam, width, height), background)
         rgb = out.rgb.cpu()  # the camera model's parameters live on the CPU
         if view.frame_index is not None and str(view.frame_index) in fitted:
-            rgb = sensor.apply(rgb, view.frame_index)
+            rgb = sensor.apply_view(rgb, view.frame_index, out.opaque_depth().cpu(), torch.as_tensor(view.K))
         return rgb, out.depth.cpu(), out.alpha.cpu()
 
     return score_views(views, render)

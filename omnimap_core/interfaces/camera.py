@@ -20,6 +20,14 @@ class CameraModel(ABC):
     def apply(self, image: torch.Tensor, frame_index: int) -> torch.Tensor:
         """``image``: float [H, W, 3] raw render. Returns the modelled sensor image, same shape."""
 
+    def apply_view(self, image: torch.Tensor, frame_index: int, depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+        """:meth:`apply` for a view whose geometry is known: ``depth`` float [H, W] the render's
+        surface depth (0 where the render holds no surface), ``K`` [3, 3] its intrinsics (pixels).
+        The trainer and the evaluation call this; a model whose image formation depends on the
+        scene's geometry (parallax during the exposure) overrides it, the others inherit this,
+        which ignores the geometry."""
+        return self.apply(image, frame_index)
+
     @abstractmethod
     def param_groups(self, frame_index: int) -> list[dict]:
         """torch.optim parameter groups (``{"params": [...], "lr": ...}``) of ``frame_index``'s

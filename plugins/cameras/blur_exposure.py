@@ -150,6 +150,10 @@ class BlurExposureCamera(CameraModel):
             result[str(index)] = [float(x) for x in torch.cat([weights.detach(), shift_px])]
         return result
 
+    def image_motion_px(self) -> dict[int, float]:
+        """Frame index -> the length of its shift (pixels), for the frames the model was applied to."""
+        return {int(index): float(np.hypot(*values[2:])) for index, values in self.state().items()}
+
     def state_dict(self) -> dict[str, np.ndarray]:
         indices = sorted(self._frames)
         def stack(part: int) -> np.ndarray:  # 0: the weights, 1: the shift of every frame

@@ -465,7 +465,7 @@ class IncrementalGaussians(GaussianOptimizer):
                         subset = {name: value.index_select(0, local).requires_grad_() for name, value in values.items()}
                     render = self.rasterizer.render(self._as_gaussians(subset), view.camera, self.background)
             with record_function("gaussians.camera_model"):
-                sensor_rgb = self.camera.apply(render.rgb, view.frame_index)
+                sensor_rgb = self.camera.apply_view(render.rgb, view.frame_index, render.opaque_depth().detach(), view.camera.K)
             with record_function("gaussians.loss"):
                 # the fused SSIM filters the keyframe's image once, on its first iteration
                 ssim_target = view.ssim_target if self.ssim_impl == "fused" else None

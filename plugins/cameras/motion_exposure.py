@@ -1,0 +1,169 @@
+"""``motion_exposure`` camera model: the paper's blur and exposure model with the camera's motion
+during the exposure in place of one image shift.
+
+The sensor image keeps the paper's form (``blur_exposure``),
+
+    Ĉ = ω_trans · mean_k C̄(u + s_k f(u)) + ω_raw · C̄,   s_k = k / (N - 1), k = 1 .. N - 1,
+
+where f is the image motion of a small camera motion ξ = (rotation r, translation t) over the
+exposure, from the render's own depth: the pixel u with ray d(u) = K⁻¹ (u, 1) and inverse depth
+ρ(u) moves to u + f(u) = π(R(r) d(u) + ρ(u) t) (sampled bilinearly, border pixels repeated; pixel
+centres at integer coordinates). Where the render holds no surface ρ = 0: only the rotation moves
+it. The samples between lie along the straight line to u + f(u), which is the motion's path to
+first order (a blur's motion is a few degrees and centimetres).
+
+Why: a motion blur is the average of the images along the camera's path during the exposure.
+A rotation moves every pixel about alike, which the paper's one shift T(x, y) expresses; a
+translation moves near surfaces further than far ones, which no single shift can. On the
+sensor-effects room, where the camera orbits the room looking across it, the best single shift
+leaves 2.8 px of a frame's ~10 px blur unexplained (benchmarks/RESULTS.md, "Camera model: the
+room's blur is not one shift"). The render's depth stands for the depth of what each pixel saw
+during the exposure (the warp is backward: exact for the rotation, to first order in the motion
+for the translation away from depth edges), and is taken as it is: the camera model fits the
+motion, not the geometry.
+
+Per frame: [ω_raw, ω_trans] from the paper's [0.5, 0.5], r (radians, axis-angle) and t (metres,
+camera axes) from 0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from omnimap_core.interfaces import PluginSpec, hookimpl
+
+from .blur_exposure import INITIAL_WEIGHTS, BlurExposureCamera
+
+#: every this many pixels along each axis, the image motion behind ``state``'s ``motion_px``
+MOTION_PROBE_STRIDE = 8
+
+
+@dataclass
+class MotionExposureCameraConfig:
+    #: Adam learning rate of ω_raw and ω_trans (the official OmniMap implementation's, as ``blur_exposure``)
+    lr_weights: float = 0.01
+    #: Adam learning rate of the rotation r, radians: the official shift rate (1e-3 half-image
+    #: widths a step, ``blur_exposure``) as an angle at a 63° horizontal field of view
+    #: (1e-3 · tan 31.5° = 6.1e-4 rad)
+    lr_rotation: float = 6e-4
+    #: Adam learning rate of the translation t, metres: the same image motion a step as
+    #: ``lr_rotation`` for a surface 2 m away
+    lr_translation: float = 1.2e-3
+    #: samples of the exposure's motion (the raw render and N - 1 warped copies): the
+    #: discretised integral of the paper's Eq. (blur); 2 is the paper's one copy
+    motion_samples: int = 8
+
+
+def _skew(vectors: torch.Tensor) -> torch.Tensor:
+    """[..., 3] -> [..., 3, 3] cross-product matrices."""
+    x, y, z = vectors.unbind(-1)
+    zero = torch.zeros_like(x)
+    return torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).reshape(*vectors.shape[:-1], 3, 3)
+
+
+def image_motion(rays: torch.Tensor, inverse_depth: torch.Tensor, K: torch.Tensor, rotation: torch.Tensor,
+                 translation: torch.Tensor) -> torch.Tensor:
+    """Pixel coordinates [H, W, 2] (x, y) where the camera motion (``rotation`` [3] axis-angle,
+    ``translation`` [3]) takes the point seen along ``rays`` [H, W, 3] (z = 1) at
+    ``inverse_depth`` [H, W] (0: at infinity)."""
+    R = torch.linalg.matrix_exp(_skew(rotation))
+    points = rays @ (K @ R).T + inverse_depth[..., None] * (K @ translation)
+    return points[..., :2] / points[..., 2:].clamp_min(1e-6)
+
+
+class MotionExposureCamera(BlurExposureCamera):
+    """Per-frame [ω_raw, ω_trans], rotation r [3] and translation t [3], created the first time a
+    frame index is seen; on the CPU like ``blur_exposure``'s, moved to the image's device in
+    :meth:`apply_view`. Needs the view's geometry: :meth:`apply` alone raises."""
+
+    def __init__(self, config: MotionExposureCameraConfig):
+        super().__init__(config)
+        #: frame index -> (weights, rotation, translation), leaf tensors
+        self._frames: dict[int, tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = {}
+        #: frame index -> median image motion over the whole exposure (pixels) at the last application
+        self._motion_px: dict[int, float] = {}
+        self._rays: dict[tuple, torch.Tensor] = {}
+
+    def _parameters(self, frame_index: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        frame_index = int(frame_index)
+        if frame_index not in self._frames:
+            self._frames[frame_index] = (torch.tensor(INITIAL_WEIGHTS, dtype=torch.float32, requires_grad=True),
+                                         torch.zeros(3, requires_grad=True), torch.zeros(3, requires_grad=True))
+        return self._frames[frame_index]
+
+    def apply(self, image: torch.Tensor, frame_index: int) -> torch.Tensor:
+        raise TypeError("camera 'motion_exposure' warps the render by the camera's motion, which needs the view's depth "
+                        "and intrinsics: call apply_view(image, frame_index, depth, K)")
+
+    def _view_rays(self, K: torch.Tensor, height: int, width: int, like: torch.Tensor) -> torch.Tensor:
+        key = (height, width, like.device, like.dtype, *K.flatten().tolist())
+        if key not in self._rays:
+            v, u = torch.meshgrid(torch.arange(height, dtype=torch.float64), torch.arange(width, dtype=torch.float64), indexing="ij")
+            pixels = torch.stack([u, v, torch.ones_like(u)], -1)
+            self._rays = {key: (pixels @ torch.linalg.inv(K.double().cpu()).T).to(like)}  # one view size at a time
+        return self._rays[key]
+
+    def apply_view(self, image: torch.Tensor, frame_index: int, depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+        weights, rotation, translation = (p.to(image) for p in self._parameters(frame_index))
+        height, width = image.shape[:2]
+        self._image_sizes[int(frame_index)] = (width, height)
+        K = K.to(image)
+        rays = self._view_rays(K, height, width, image)
+        inverse_depth = torch.where(depth > 0, 1.0 / depth.clamp_min(1e-6), torch.zeros_like(depth)).to(image)
+        start = rays @ K.T  # each pixel's own coordinates (x, y, 1)
+        end = image_motion(rays, inverse_depth, K, rotation, translation)
+        copies = self.config.motion_samples - 1
+        fractions = torch.arange(1, copies + 1, dtype=image.dtype, device=image.device)[:, None, None, None] / copies
+        pixels = start[..., :2] + fractions * (end - start[..., :2])
+        scale = torch.tensor([2.0 / max(width - 1, 1), 2.0 / max(height - 1, 1)], dtype=image.dtype, device=image.device)
+        grid = (pixels * scale - 1.0).reshape(1, copies * height, width, 2)  # the copies stacked along the height
+        moved = F.grid_sample(image.permute(2, 0, 1)[None], grid, mode="bilinear", padding_mode="border", align_corners=True)
+        moved = moved.reshape(3, copies, height, width).mean(dim=1).permute(1, 2, 0)
+        with torch.no_grad():
+            probe = (end - start[..., :2])[::MOTION_PROBE_STRIDE, ::MOTION_PROBE_STRIDE]
+            self._motion_px[int(frame_index)] = float(probe.norm(dim=-1).median())
+        return weights[1] * moved + weights[0] * image
+
+    def param_groups(self, frame_index: int) -> list[dict]:
+        weights, rotation, translation = self._parameters(frame_index)
+        return [{"params": [weights], "lr": self.config.lr_weights},
+                {"params": [rotation], "lr": self.config.lr_rotation},
+                {"params": [translation], "lr": self.config.lr_translation}]
+
+    def state(self) -> dict[str, list[float]]:
+        """[ω_raw, ω_trans, r (3, radians), t (3, metres), motion_px] for every frame the model was
+        applied to: motion_px is the median image motion over the whole exposure, in pixels, at
+        the frame's last application (on a grid of every MOTION_PROBE_STRIDE-th pixel)."""
+        return {str(index): [float(x) for x in torch.cat([p.detach() for p in self._frames[index]])] + [self._motion_px.get(index, 0.0)]
+                for index in sorted(self._frames) if index in self._image_sizes}
+
+    def image_motion_px(self) -> dict[int, float]:
+        """Frame index -> the median image motion (pixels) over its exposure, for the frames applied."""
+        return {index: self._motion_px.get(index, 0.0) for index in self._image_sizes}
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        indices = sorted(self._frames)
+        def stack(part: int, size: int) -> np.ndarray:
+            return torch.stack([self._frames[i][part].detach() for i in indices]).numpy() if indices else np.zeros((0, size), np.float32)
+
+        applied = [i for i in indices if i in self._image_sizes]
+        return {"frames": np.array(indices, np.int64), "weights": stack(0, 2), "rotation": stack(1, 3), "translation": stack(2, 3),
+                "applied_frames": np.array(applied, np.int64),
+                "applied_sizes": np.array([self._image_sizes[i] for i in applied], np.int64).reshape(-1, 2),
+                "applied_motion_px": np.array([self._motion_px.get(i, 0.0) for i in applied], np.float64)}
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        self._frames = {int(i): tuple(torch.tensor(v, requires_grad=True) for v in values)
+                        for i, *values in zip(state["frames"], state["weights"], state["rotation"], state["translation"])}
+        self._image_sizes = {int(i): (int(w), int(h)) for i, (w, h) in zip(state["applied_frames"], state["applied_sizes"])}
+        self._motion_px = {int(i): float(m) for i, m in zip(state["applied_frames"], state["applied_motion_px"])}
+
+
+@hookimpl
+def omnimap_camera_models():
+    return [PluginSpec("motion_exposure", MotionExposureCamera, MotionExposureCameraConfig,
+                       "per-frame blur (the render warped by the camera's motion, with its depth) and exposure (weights)")]

@@ -1,0 +1,211 @@
+"""The ``motion_exposure`` camera model: the render warped by the camera's motion during the
+exposure, with the render's depth, against the synthetic room's own renders at moved poses."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+from omegaconf import OmegaConf
+from scipy.spatial.transform import Rotation
+
+from omnimap_core.registry import PluginRegistry
+from omnimap_plugins.cameras.blur_exposure import BlurExposureCamera, BlurExposureCameraConfig
+from omnimap_plugins.cameras.motion_exposure import MotionExposureCamera, MotionExposureCameraConfig, image_motion
+from omnimap_plugins.datasets.synthetic import SyntheticConfig, SyntheticSource
+
+#: a motion over one exposure of the size the sensor-effects room blurs by (~6 px at 160 px wide)
+ROTATION = np.array([0.01, -0.03, 0.005])
+TRANSLATION = np.array([0.04, -0.01, 0.02])
+#: a sideways move over one exposure: 6 px on the table ~1.8 m away, 4 px on the walls ~3 m away
+SIDEWAYS = np.array([0.12, 0.0, 0.0])
+
+
+def relative_pose(rotation, translation) -> np.ndarray:
+    """The moved camera's pose in the reference camera's frame."""
+    pose = np.eye(4)
+    pose[:3, :3] = Rotation.from_rotvec(rotation).as_matrix()
+    pose[:3, 3] = translation
+    return pose
+
+
+@pytest.fixture(scope="module")
+def room():
+    """The synthetic room at 160x120 seen from frame 30's pose, where the table and chairs stand
+    ~1.5 m in front of walls ~4 m away (parallax)."""
+    source = SyntheticSource(SyntheticConfig(width=160, height=120, focal=130.0))
+    return source, source.pose(30)
+
+
+def render(room, pose):
+    source, _ = room
+    view = source.renderer.render(source.K, pose, 160, 120)
+    return torch.tensor(view["rgb"], dtype=torch.float32), torch.tensor(view["depth"], dtype=torch.float32)
+
+
+def motion_camera(frame=0, weights=(0.5, 0.5), rotation=(0.0, 0.0, 0.0), translation=(0.0, 0.0, 0.0), **config):
+    camera = MotionExposureCamera(MotionExposureCameraConfig(**config))
+    params = [group["params"][0] for group in camera.param_groups(frame)]
+    with torch.no_grad():
+        for param, value in zip(params, (weights, rotation, translation)):
+            param.copy_(torch.tensor(value, dtype=torch.float32))
+    return camera
+
+
+def test_image_motion_is_where_the_moved_camera_sees_the_point():
+    """Hand computation in float64: the point at depth z along pixel u of the moved camera, taken
+    into the reference camera by the relative pose and projected there. The bugs it catches: R
+    against R^T, the translation not divided by depth, K applied in the wrong place."""
+    K = np.array([[130.0, 0.0, 79.5], [0.0, 128.0, 59.5], [0.0, 0.0, 1.0]])
+    pixels = np.array([[3.0, 7.0], [80.0, 60.0], [150.0, 110.0], [20.0, 100.0]])
+    depths = np.array([0.7, 1.5, 4.0, 2.2])
+    rays = np.c_[pixels, np.ones(4)] @ np.linalg.inv(K).T
+    pose = relative_pose(ROTATION, TRANSLATION)
+    points = (depths[:, None] * rays) @ pose[:3, :3].T + pose[:3, 3]
+    expected = (points @ K.T)[:, :2] / (points @ K.T)[:, 2:]
+    got = image_motion(torch.tensor(rays[:, None]), torch.tensor(1.0 / depths[:, None]), torch.tensor(K),
+                       torch.tensor(ROTATION), torch.tensor(TRANSLATION))[:, 0]
+    # torch's matrix_exp against scipy's Rodrigues formula: float64, within 1e-7 px (1e-9 of the image)
+    np.testing.assert_allclose(got.numpy(), expected, rtol=0, atol=1e-7)
+    at_infinity = image_motion(torch.tensor(rays[:, None]), torch.zeros(4, 1, dtype=torch.float64), torch.tensor(K),
+                               torch.tensor(ROTATION), torch.tensor(TRANSLATION))[:, 0]
+    directions = rays @ pose[:3, :3].T
+    np.testing.assert_allclose(at_infinity.numpy(), (directions @ K.T)[:, :2] / (directions @ K.T)[:, 2:], rtol=0, atol=1e-7)
+
+
+def test_the_warped_render_is_the_render_at_the_moved_pose(room):
+    """The render at the reference pose, warped with its depth by the whole motion (one copy,
+    ω_trans = 1), against the room rendered at the moved pose. Away from disocclusions and the
+    image border the two agree: the mean error falls to under a third of the unwarped render's,
+    and the inverse motion or the motion without depth (the translation then ignored) do not get
+    there. The bugs it catches: the motion's direction, depth unused."""
+    _, pose = room
+    image, depth = render(room, pose)
+    target, _ = render(room, pose @ relative_pose(ROTATION, TRANSLATION))
+    K = torch.tensor(room[0].K)
+
+    def error(rotation, translation, view_depth):
+        camera = motion_camera(weights=(0.0, 1.0), rotation=rotation, translation=translation, motion_samples=2)
+        with torch.no_grad():
+            return float((camera.apply_view(image, 0, view_depth, K) - target).abs().mean())
+
+    unwarped = float((image - target).abs().mean())
+    warped = error(ROTATION, TRANSLATION, depth)
+    assert warped < unwarped / 3, (warped, unwarped)
+    assert error(-ROTATION, -TRANSLATION, depth) > unwarped
+    assert error(ROTATION, TRANSLATION, torch.zeros_like(depth)) > 1.5 * warped
+
+
+def test_it_starts_as_the_raw_render_and_reports_frames_once_applied(room):
+    """At [0.5, 0.5] and no motion every copy is the render itself; ``state`` lists a frame once
+    the model was applied to it, with the median motion over the exposure in pixels."""
+    image, depth = render(room, room[1])
+    camera = MotionExposureCamera(MotionExposureCameraConfig())
+    camera.param_groups(0)
+    assert camera.state() == {}
+    torch.testing.assert_close(camera.apply_view(image, 0, depth, torch.tensor(room[0].K)), image, rtol=0, atol=1e-5)
+    assert camera.state() == {"0": [0.5, 0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]}
+    with pytest.raises(TypeError, match="apply_view"):
+        camera.apply(image, 0)
+
+
+def test_copies_sample_the_motion_uniformly(room):
+    """N samples: the render and N - 1 copies warped by 1/(N-1), ..., 1 of the motion, ω_trans
+    spread over them; the motion reported is the whole exposure's. Against copies warped one by
+    one through single-copy models, for a translation in the image plane (which moves each pixel
+    along a straight line, so the two agree to rounding). The bug it catches: the wrong
+    fractions, ω_trans per copy."""
+    image, depth = render(room, room[1])
+    K = torch.tensor(room[0].K)
+    in_plane = (0.04, -0.01, 0.0)
+    camera = motion_camera(weights=(0.3, 0.6), translation=in_plane, motion_samples=4)
+    copies = [motion_camera(weights=(0.0, 1.0), translation=[x * k / 3 for x in in_plane],
+                            motion_samples=2).apply_view(image, 0, depth, K) for k in (1, 2, 3)]
+    torch.testing.assert_close(camera.apply_view(image, 0, depth, K), 0.3 * image + 0.6 * sum(copies) / 3, rtol=0, atol=1e-5)
+    whole = motion_camera(translation=in_plane, motion_samples=2)
+    whole.apply_view(image, 0, depth, K)
+    assert camera.image_motion_px()[0] == pytest.approx(whole.image_motion_px()[0])
+    assert 1.0 < camera.image_motion_px()[0] < 10.0
+
+
+def fit(camera, image, depth, K, target, steps=100):
+    """Adam at the plugin's own (default) learning rates on the L1 loss, as the mapping trains
+    (~100 camera steps a keyframe in the main job)."""
+    optimiser = torch.optim.Adam(camera.param_groups(0))
+    for _ in range(steps):
+        optimiser.zero_grad()
+        (camera.apply_view(image, 0, depth, K) - target).abs().mean().backward()
+        optimiser.step()
+    with torch.no_grad():
+        return float((camera.apply_view(image, 0, depth, K) - target).abs().mean())
+
+
+@pytest.mark.parametrize("rotation, translation", [(ROTATION, np.zeros(3)), (np.zeros(3), SIDEWAYS)],
+                         ids=["turn", "sideways"])
+def test_default_learning_rates_recover_a_motion_blur(room, rotation, translation):
+    """A blurred frame as the synthetic sensor makes one: the mean of 8 renders along a camera
+    motion, times a gain; the model fitted from its start at its default learning rates and
+    samples, in the default schedule's ~100 steps. The fitted motion's image motion comes within
+    1 px of the true one (the same warp at the true motion, 4.5-6 px), the gain within 2 %; it
+    explains the blur better than the paper's one shift with as many samples. A turn moves near
+    and far alike, a sideways move with parallax. The bugs it catches: a learning rate in the
+    wrong unit, a motion that does not reach the loss, depth unused (the sideways move then only
+    as good as one shift)."""
+    source, pose = room
+    K = torch.tensor(source.K)
+    image, depth = render(room, pose)
+    gain = 1.1
+    samples = [render(room, pose @ relative_pose(rotation * s, translation * s))[0] for s in np.linspace(0, 1, 8)]
+    target = gain * torch.stack(samples).mean(0)
+    truth = motion_camera(rotation=rotation, translation=translation)
+    truth.apply_view(image, 0, depth, K)
+
+    camera = MotionExposureCamera(MotionExposureCameraConfig())
+    motion_error = fit(camera, image, depth, K, target)
+    assert camera.image_motion_px()[0] == pytest.approx(truth.image_motion_px()[0], abs=1.0)
+    assert sum(camera.state()["0"][:2]) == pytest.approx(gain, rel=0.02)
+
+    shift = BlurExposureCamera(BlurExposureCameraConfig(motion_samples=8))
+    optimiser = torch.optim.Adam(shift.param_groups(0))
+    for _ in range(100):
+        optimiser.zero_grad()
+        (shift.apply(image, 0) - target).abs().mean().backward()
+        optimiser.step()
+    with torch.no_grad():
+        shift_error = float((shift.apply(image, 0) - target).abs().mean())
+    assert motion_error < 0.8 * shift_error, (motion_error, shift_error)
+
+
+def test_state_round_trips_and_frames_are_separate(room):
+    image, depth = render(room, room[1])
+    K = torch.tensor(room[0].K)
+    camera = motion_camera(frame=2, weights=(0.4, 0.7), rotation=ROTATION, translation=TRANSLATION)
+    camera.param_groups(5)  # created, never applied: saved, not reported
+    out = camera.apply_view(image, 2, depth, K)
+    groups = camera.param_groups(2)
+    assert [g["lr"] for g in groups] == [0.01, 6e-4, 1.2e-3]
+    assert all(p not in {q for g in camera.param_groups(5) for q in g["params"]} for g in groups for p in g["params"])
+    restored = MotionExposureCamera(MotionExposureCameraConfig())
+    restored.load_state_dict(camera.state_dict())
+    assert restored.state() == camera.state() and list(restored.state()) == ["2"]
+    torch.testing.assert_close(restored.apply_view(image, 2, depth, K), out)
+    assert restored.normalise_exposure() == pytest.approx(1.1)
+
+
+def test_other_models_take_a_view_as_their_image():
+    """The interface's default ``apply_view`` is ``apply``: a model that needs no geometry ignores it."""
+    image = torch.rand(12, 16, 3, generator=torch.Generator().manual_seed(0))
+    camera = BlurExposureCamera(BlurExposureCameraConfig())
+    weights = camera.param_groups(0)[0]["params"][0]
+    with torch.no_grad():
+        weights.copy_(torch.tensor([0.6, 0.6]))
+    torch.testing.assert_close(camera.apply_view(image, 0, torch.ones(12, 16), torch.eye(3)), camera.apply(image, 0))
+
+
+def test_registered_and_composed_with_every_parameter_at_its_default(compose_config):
+    assert PluginRegistry().get("camera", "motion_exposure").spec.config is MotionExposureCameraConfig
+    section = OmegaConf.to_container(compose_config(["camera=motion_exposure"]).camera)
+    assert section.pop("name") == "motion_exposure"
+    assert section == dataclasses.asdict(MotionExposureCameraConfig())
