@@ -152,7 +152,9 @@ def test_default_learning_rates_recover_a_motion_blur(room, rotation, translatio
     explains the blur better than the paper's one shift with as many samples. A turn moves near
     and far alike, a sideways move with parallax. The bugs it catches: a learning rate in the
     wrong unit, a motion that does not reach the loss, depth unused (the sideways move then only
-    as good as one shift)."""
+    as good as one shift). A small turn and a sideways move look alike, so each part of the
+    motion can stand in for the other: learning rates too small in both parts fail (100x, 10x:
+    the sideways case), in one part only they need the learning rates' own test below."""
     source, pose = room
     K = torch.tensor(source.K)
     image, depth = render(room, pose)
@@ -185,7 +187,7 @@ def test_state_round_trips_and_frames_are_separate(room):
     camera.param_groups(5)  # created, never applied: saved, not reported
     out = camera.apply_view(image, 2, depth, K)
     groups = camera.param_groups(2)
-    assert [g["lr"] for g in groups] == [0.01, 6e-4, 1.2e-3]
+    assert [g["lr"] for g in groups] == [0.01, 1.8e-3, 3.6e-3]
     assert all(p not in {q for g in camera.param_groups(5) for q in g["params"]} for g in groups for p in g["params"])
     restored = MotionExposureCamera(MotionExposureCameraConfig())
     restored.load_state_dict(camera.state_dict())

@@ -46,13 +46,14 @@ MOTION_PROBE_STRIDE = 8
 class MotionExposureCameraConfig:
     #: Adam learning rate of ω_raw and ω_trans (the official OmniMap implementation's, as ``blur_exposure``)
     lr_weights: float = 0.01
-    #: Adam learning rate of the rotation r, radians: the official shift rate (1e-3 half-image
-    #: widths a step, ``blur_exposure``) as an angle at a 63° horizontal field of view
-    #: (1e-3 · tan 31.5° = 6.1e-4 rad)
-    lr_rotation: float = 6e-4
+    #: Adam learning rate of the rotation r, radians: three times the official shift rate (1e-3
+    #: half-image widths a step, ``blur_exposure``) as an angle at a 63° horizontal field of view
+    #: (1e-3 · tan 31.5° = 6.1e-4 rad), chosen on the sensor-effects room's selection seed
+    #: (benchmarks/RESULTS.md, "Camera model: the exposure's camera motion")
+    lr_rotation: float = 1.8e-3
     #: Adam learning rate of the translation t, metres: the same image motion a step as
     #: ``lr_rotation`` for a surface 2 m away
-    lr_translation: float = 1.2e-3
+    lr_translation: float = 3.6e-3
     #: samples of the exposure's motion (the raw render and N - 1 warped copies): the
     #: discretised integral of the paper's Eq. (blur); 2 is the paper's one copy
     motion_samples: int = 8
