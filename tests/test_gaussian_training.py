@@ -100,3 +100,31 @@ def test_withheld_frames_are_never_mapped_and_are_scored_against_the_tsdf_colour
     assert rendering["heldout_tsdf_mesh"]["views"] == 4
     assert rendering["heldout"]["psnr"] > rendering["heldout_tsdf_mesh"]["psnr"] + 1.0
     assert rendering["heldout"]["depth_l1_gt_cm"] > 0
+
+
+@pytest.fixture(scope="module")
+def motion_run(registry, tmp_path_factory):
+    from hydra import compose, initialize_config_module
+
+    with initialize_config_module(config_module="omnimap_configs", version_base="1.3"):
+        cfg = compose(config_name="config", overrides=[*SCENE, "camera=motion_exposure", "gaussians.post_iters=0"])
+    out = tmp_path_factory.mktemp("motion")
+    return MappingPipeline(cfg, registry).run(out), out
+
+
+@pytest.mark.slow
+def test_the_motion_camera_fits_the_blurred_frames_through_the_trainer(motion_run):
+    """``camera=motion_exposure`` in the per-frame schedule: the fitted image motion (the last of
+    each frame's parameters) on blurred frames is >= 1.5 px and twice that on sharp ones (2.6 and
+    0.8 px here; 0 with the loss on the raw render), and the train views scored through the model
+    beat the raw render by 1 dB (4.3 here). The bugs it catches: the trainer
+    or the evaluation calling ``apply`` (which raises for this model), the loss on the raw render
+    (nothing fitted)."""
+    result, out = motion_run
+    frames = json.loads((out / "camera_model.json").read_text())["frames"]
+    blurred = [v[-1] for k, v in frames.items() if int(k) % 3 == 0]
+    sharp = [v[-1] for k, v in frames.items() if int(k) % 3 != 0]
+    assert len(blurred) >= 3 and len(sharp) >= 3
+    assert np.median(blurred) >= 1.5 and np.median(blurred) >= 2 * np.median(sharp), (blurred, sharp)
+    rendering = result.metrics["rendering"]
+    assert rendering["train_camera_model"]["psnr"] > rendering["train"]["psnr"] + 1.0, rendering

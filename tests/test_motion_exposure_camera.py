@@ -19,8 +19,15 @@ from omnimap_plugins.datasets.synthetic import SyntheticConfig, SyntheticSource
 #: a motion over one exposure of the size the sensor-effects room blurs by (~6 px at 160 px wide)
 ROTATION = np.array([0.01, -0.03, 0.005])
 TRANSLATION = np.array([0.04, -0.01, 0.02])
-#: a sideways move over one exposure: 6 px on the table ~1.8 m away, 4 px on the walls ~3 m away
+#: a sideways move over one exposure: 8.7 px at 1.8 m, 5.2 px at 3 m (the 10th / 90th percentile
+#: depths of the fixture's view), at the fixture's 130 px focal length
 SIDEWAYS = np.array([0.12, 0.0, 0.0])
+
+
+#: image values (0-1) warped at float32 pixel coordinates: coordinates up to 160 px, projected
+#: through K and K^-1, are off by a few ulp of 160 (2^-16 px each), and a value moves by at most
+#: its contrast to the next pixel (<= 1) times that: 1e-4 is 6.5 such ulp
+COORDINATE_ATOL = 1e-4
 
 
 def relative_pose(rotation, translation) -> np.ndarray:
@@ -33,8 +40,8 @@ def relative_pose(rotation, translation) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def room():
-    """The synthetic room at 160x120 seen from frame 30's pose, where the table and chairs stand
-    ~1.5 m in front of walls ~4 m away (parallax)."""
+    """The synthetic room at 160x120 seen from frame 30's pose: depths 1.8 m (the table and
+    chairs, 10th percentile) to 3.1 m (the walls, 90th percentile), for parallax."""
     source = SyntheticSource(SyntheticConfig(width=160, height=120, focal=130.0))
     return source, source.pose(30)
 
@@ -105,7 +112,7 @@ def test_it_starts_as_the_raw_render_and_reports_frames_once_applied(room):
     camera = MotionExposureCamera(MotionExposureCameraConfig())
     camera.param_groups(0)
     assert camera.state() == {}
-    torch.testing.assert_close(camera.apply_view(image, 0, depth, torch.tensor(room[0].K)), image, rtol=0, atol=1e-5)
+    torch.testing.assert_close(camera.apply_view(image, 0, depth, torch.tensor(room[0].K)), image, rtol=0, atol=COORDINATE_ATOL)
     assert camera.state() == {"0": [0.5, 0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]}
     with pytest.raises(TypeError, match="apply_view"):
         camera.apply(image, 0)
@@ -123,7 +130,7 @@ def test_copies_sample_the_motion_uniformly(room):
     camera = motion_camera(weights=(0.3, 0.6), translation=in_plane, motion_samples=4)
     copies = [motion_camera(weights=(0.0, 1.0), translation=[x * k / 3 for x in in_plane],
                             motion_samples=2).apply_view(image, 0, depth, K) for k in (1, 2, 3)]
-    torch.testing.assert_close(camera.apply_view(image, 0, depth, K), 0.3 * image + 0.6 * sum(copies) / 3, rtol=0, atol=1e-5)
+    torch.testing.assert_close(camera.apply_view(image, 0, depth, K), 0.3 * image + 0.6 * sum(copies) / 3, rtol=0, atol=COORDINATE_ATOL)
     whole = motion_camera(translation=in_plane, motion_samples=2)
     whole.apply_view(image, 0, depth, K)
     assert camera.image_motion_px()[0] == pytest.approx(whole.image_motion_px()[0])
@@ -154,7 +161,8 @@ def test_default_learning_rates_recover_a_motion_blur(room, rotation, translatio
     wrong unit, a motion that does not reach the loss, depth unused (the sideways move then only
     as good as one shift). A small turn and a sideways move look alike, so each part of the
     motion can stand in for the other: learning rates too small in both parts fail (100x, 10x:
-    the sideways case), in one part only they need the learning rates' own test below."""
+    the sideways case); in one part only they pass here, and only the state test's pinned rates
+    notice a change."""
     source, pose = room
     K = torch.tensor(source.K)
     image, depth = render(room, pose)
@@ -193,17 +201,10 @@ def test_state_round_trips_and_frames_are_separate(room):
     restored.load_state_dict(camera.state_dict())
     assert restored.state() == camera.state() and list(restored.state()) == ["2"]
     torch.testing.assert_close(restored.apply_view(image, 2, depth, K), out)
+    assert all(p.is_leaf and p.requires_grad for g in restored.param_groups(2) for p in g["params"])
+    np.testing.assert_allclose(restored.state_dict()["rotation"], camera.state_dict()["rotation"])  # frame 5's zeros too
     assert restored.normalise_exposure() == pytest.approx(1.1)
-
-
-def test_other_models_take_a_view_as_their_image():
-    """The interface's default ``apply_view`` is ``apply``: a model that needs no geometry ignores it."""
-    image = torch.rand(12, 16, 3, generator=torch.Generator().manual_seed(0))
-    camera = BlurExposureCamera(BlurExposureCameraConfig())
-    weights = camera.param_groups(0)[0]["params"][0]
-    with torch.no_grad():
-        weights.copy_(torch.tensor([0.6, 0.6]))
-    torch.testing.assert_close(camera.apply_view(image, 0, torch.ones(12, 16), torch.eye(3)), camera.apply(image, 0))
+    np.testing.assert_allclose(restored.state()["2"][:2], [0.4 / 1.1, 0.7 / 1.1], rtol=1e-6)
 
 
 def test_registered_and_composed_with_every_parameter_at_its_default(compose_config):

@@ -10,7 +10,10 @@ exposure, from the render's own depth: the pixel u with ray d(u) = K⁻¹ (u, 1)
 ρ(u) moves to u + f(u) = π(R(r) d(u) + ρ(u) t) (sampled bilinearly, border pixels repeated; pixel
 centres at integer coordinates). Where the render holds no surface ρ = 0: only the rotation moves
 it. The samples between lie along the straight line to u + f(u), which is the motion's path to
-first order (a blur's motion is a few degrees and centimetres).
+first order (a blur's motion is a few degrees and centimetres). The frame's pose is taken as the
+exposure's end, as the synthetic sensor makes its blur (the average of renders up to the frame's
+pose): the image of a sensor whose pose stamps the exposure's middle is blurred both ways about
+it, which this one-sided form does not express exactly.
 
 Why: a motion blur is the average of the images along the camera's path during the exposure.
 A rotation moves every pixel about alike, which the paper's one shift T(x, y) expresses; a
@@ -18,9 +21,9 @@ translation moves near surfaces further than far ones, which no single shift can
 sensor-effects room, where the camera orbits the room looking across it, the best single shift
 leaves 2.8 px of a frame's ~10 px blur unexplained (benchmarks/RESULTS.md, "Camera model: the
 room's blur is not one shift"). The render's depth stands for the depth of what each pixel saw
-during the exposure (the warp is backward: exact for the rotation, to first order in the motion
-for the translation away from depth edges), and is taken as it is: the camera model fits the
-motion, not the geometry.
+during the exposure (the warp is backward: for the whole motion exact for the rotation, to
+first order in the motion for the translation away from depth edges), and is taken as it is: the
+camera model fits the motion, not the geometry.
 
 Per frame: [ω_raw, ω_trans] from the paper's [0.5, 0.5], r (radians, axis-angle) and t (metres,
 camera axes) from 0.
