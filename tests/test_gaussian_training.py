@@ -2,9 +2,9 @@
 the same frames' initialisation, so a dead or miswired optimiser fails (absolute PSNR floors do
 not: the voxel-coloured initialisation alone renders the room at ~22 dB).
 
-Three runs of the first 20 frames of ``experiment=sensor_effects`` at 160x120, every 5th frame
+Four runs of the first 20 frames of ``experiment=sensor_effects`` at 160x120, every 5th frame
 withheld: initialisation only (no iteration), the paper's per-frame schedule without the final
-refinement, and the same with it.
+refinement, the same with it, and the schedule without refinement through ``motion_exposure``.
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ RUNS = {
     "initialisation": ["gaussians.warmup_iters=0", "gaussians.frame_iters=0", "gaussians.post_iters=0"],
     "mapped": ["gaussians.post_iters=0"],
     "refined": ["gaussians.post_iters=200"],
+    "motion_camera": ["camera=motion_exposure", "gaussians.post_iters=0"],
 }
 
 
@@ -102,25 +103,15 @@ def test_withheld_frames_are_never_mapped_and_are_scored_against_the_tsdf_colour
     assert rendering["heldout"]["depth_l1_gt_cm"] > 0
 
 
-@pytest.fixture(scope="module")
-def motion_run(registry, tmp_path_factory):
-    from hydra import compose, initialize_config_module
-
-    with initialize_config_module(config_module="omnimap_configs", version_base="1.3"):
-        cfg = compose(config_name="config", overrides=[*SCENE, "camera=motion_exposure", "gaussians.post_iters=0"])
-    out = tmp_path_factory.mktemp("motion")
-    return MappingPipeline(cfg, registry).run(out), out
-
-
 @pytest.mark.slow
-def test_the_motion_camera_fits_the_blurred_frames_through_the_trainer(motion_run):
+def test_the_motion_camera_fits_the_blurred_frames_through_the_trainer(runs):
     """``camera=motion_exposure`` in the per-frame schedule: the fitted image motion (the last of
     each frame's parameters) on blurred frames is >= 1.5 px and twice that on sharp ones (2.6 and
     0.8 px here; 0 with the loss on the raw render), and the train views scored through the model
     beat the raw render by 1 dB (4.3 here). The bugs it catches: the trainer
     or the evaluation calling ``apply`` (which raises for this model), the loss on the raw render
     (nothing fitted)."""
-    result, out = motion_run
+    result, out = runs["motion_camera"]
     frames = json.loads((out / "camera_model.json").read_text())["frames"]
     blurred = [v[-1] for k, v in frames.items() if int(k) % 3 == 0]
     sharp = [v[-1] for k, v in frames.items() if int(k) % 3 != 0]

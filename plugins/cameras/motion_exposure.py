@@ -90,7 +90,8 @@ class MotionExposureCamera(BlurExposureCamera):
         self._frames: dict[int, tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = {}
         #: frame index -> median image motion over the whole exposure (pixels) at the last application
         self._motion_px: dict[int, float] = {}
-        self._rays: dict[tuple, torch.Tensor] = {}
+        #: (view size, device, dtype, K) -> each pixel's ray K⁻¹ (u, v, 1) and its coordinates (u, v)
+        self._grids: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
 
     def _parameters(self, frame_index: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         frame_index = int(frame_index)
@@ -103,32 +104,32 @@ class MotionExposureCamera(BlurExposureCamera):
         raise TypeError("camera 'motion_exposure' warps the render by the camera's motion, which needs the view's depth "
                         "and intrinsics: call apply_view(image, frame_index, depth, K)")
 
-    def _view_rays(self, K: torch.Tensor, height: int, width: int, like: torch.Tensor) -> torch.Tensor:
+    def _view_grid(self, K: torch.Tensor, height: int, width: int, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         key = (height, width, like.device, like.dtype, *K.flatten().tolist())
-        if key not in self._rays:
+        if key not in self._grids:
             v, u = torch.meshgrid(torch.arange(height, dtype=torch.float64), torch.arange(width, dtype=torch.float64), indexing="ij")
             pixels = torch.stack([u, v, torch.ones_like(u)], -1)
-            self._rays = {key: (pixels @ torch.linalg.inv(K.double().cpu()).T).to(like)}  # one view size at a time
-        return self._rays[key]
+            rays = pixels @ torch.linalg.inv(K.double().cpu()).T
+            self._grids = {key: (rays.to(like), pixels[..., :2].to(like))}  # one view size at a time
+        return self._grids[key]
 
     def apply_view(self, image: torch.Tensor, frame_index: int, depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
         weights, rotation, translation = (p.to(image) for p in self._parameters(frame_index))
         height, width = image.shape[:2]
         self._image_sizes[int(frame_index)] = (width, height)
         K = K.to(image)
-        rays = self._view_rays(K, height, width, image)
+        rays, start = self._view_grid(K, height, width, image)
         inverse_depth = torch.where(depth > 0, 1.0 / depth.clamp_min(1e-6), torch.zeros_like(depth)).to(image)
-        start = rays @ K.T  # each pixel's own coordinates (x, y, 1)
         end = image_motion(rays, inverse_depth, K, rotation, translation)
         copies = self.config.motion_samples - 1
         fractions = torch.arange(1, copies + 1, dtype=image.dtype, device=image.device)[:, None, None, None] / copies
-        pixels = start[..., :2] + fractions * (end - start[..., :2])
+        pixels = start + fractions * (end - start)
         scale = torch.tensor([2.0 / max(width - 1, 1), 2.0 / max(height - 1, 1)], dtype=image.dtype, device=image.device)
         grid = (pixels * scale - 1.0).reshape(1, copies * height, width, 2)  # the copies stacked along the height
         moved = F.grid_sample(image.permute(2, 0, 1)[None], grid, mode="bilinear", padding_mode="border", align_corners=True)
         moved = moved.reshape(3, copies, height, width).mean(dim=1).permute(1, 2, 0)
         with torch.no_grad():
-            probe = (end - start[..., :2])[::MOTION_PROBE_STRIDE, ::MOTION_PROBE_STRIDE]
+            probe = (end - start)[::MOTION_PROBE_STRIDE, ::MOTION_PROBE_STRIDE]
             self._motion_px[int(frame_index)] = float(probe.norm(dim=-1).median())
         return weights[1] * moved + weights[0] * image
 
