@@ -34,6 +34,7 @@ def main() -> None:
     parser.add_argument("--extra", nargs="*", default=[], metavar="KEY=VALUE")
     parser.add_argument("--out", default=None)
     parser.add_argument("--write", action="store_true")
+    parser.add_argument("--map", default=None, metavar="DIR", help="keep the map in DIR (default: a temporary directory)")
     args = parser.parse_args()
     if not DATA.is_dir():
         raise SystemExit(f"{DATA} is not present (the shared real data lives in ../shared/data beside the checkout)")
@@ -43,7 +44,7 @@ def main() -> None:
                  f"dataset.resize=[{args.resize[0]},{args.resize[1]}]", "gaussians=incremental", "mapping.holdout_every=10",
                  *args.extra]
     start = time.perf_counter()
-    result = run_pipeline(registry, overrides)
+    result = run_pipeline(registry, overrides, args.map)
     seconds = time.perf_counter() - start
     r = result.metrics["rendering"]
     row = {"overrides": overrides, "seconds": seconds, "frames": result.metrics["frames"], "commit": commit(), "machine": machine(),

@@ -270,6 +270,7 @@ class Mapper:
             self.masks_per_semantic_frame.append(self._fuse_semantics(frame, update.pixel_keys))
         if self.gaussians is not None:
             with timer.frame("gaussians"):
+                self.camera.observe_pose(frame.index, frame.T_world_cam)
                 self.gaussians.step(frame, update, self.volume)
         self.frames_integrated += 1
         self.stream_position += 1

@@ -53,7 +53,7 @@ def render(room, pose):
 
 
 def motion_camera(frame=0, weights=(0.5, 0.5), rotation=(0.0, 0.0, 0.0), translation=(0.0, 0.0, 0.0), **config):
-    camera = MotionExposureCamera(MotionExposureCameraConfig(**config))
+    camera = MotionExposureCamera(MotionExposureCameraConfig(**{"motion": "free", **config}))
     params = [group["params"][0] for group in camera.param_groups(frame)]
     with torch.no_grad():
         for param, value in zip(params, (weights, rotation, translation)):
@@ -172,7 +172,7 @@ def test_default_learning_rates_recover_a_motion_blur(room, rotation, translatio
     truth = motion_camera(rotation=rotation, translation=translation)
     truth.apply_view(image, 0, depth, K)
 
-    camera = MotionExposureCamera(MotionExposureCameraConfig())
+    camera = MotionExposureCamera(MotionExposureCameraConfig(motion="free"))
     motion_error = fit(camera, image, depth, K, target)
     assert camera.image_motion_px()[0] == pytest.approx(truth.image_motion_px()[0], abs=1.0)
     assert sum(camera.state()["0"][:2]) == pytest.approx(gain, rel=0.02)
@@ -197,7 +197,7 @@ def test_state_round_trips_and_frames_are_separate(room):
     groups = camera.param_groups(2)
     assert [g["lr"] for g in groups] == [0.01, 1.8e-3, 3.6e-3]
     assert all(p not in {q for g in camera.param_groups(5) for q in g["params"]} for g in groups for p in g["params"])
-    restored = MotionExposureCamera(MotionExposureCameraConfig())
+    restored = MotionExposureCamera(MotionExposureCameraConfig(motion="free"))
     restored.load_state_dict(camera.state_dict())
     assert restored.state() == camera.state() and list(restored.state()) == ["2"]
     torch.testing.assert_close(restored.apply_view(image, 2, depth, K), out)
@@ -212,3 +212,83 @@ def test_registered_and_composed_with_every_parameter_at_its_default(compose_con
     section = OmegaConf.to_container(compose_config(["camera=motion_exposure"]).camera)
     assert section.pop("name") == "motion_exposure"
     assert section == dataclasses.asdict(MotionExposureCameraConfig())
+
+
+def trajectory_camera(*poses, **config):
+    """A ``trajectory`` model that has observed ``poses`` as frames 0, 1, ..."""
+    camera = MotionExposureCamera(MotionExposureCameraConfig(motion="trajectory", **config))
+    for index, pose in enumerate(poses):
+        camera.observe_pose(index, pose)
+    return camera
+
+
+def test_trajectory_motion_is_a_fraction_of_the_motion_since_the_previous_frame(room):
+    """With the previous frame at ``pose @ relative_pose(r, t)`` and a fraction s, frame 1's warp
+    is the free model's at (s r, s t); frame 0, the first observed, has no motion (its warp is the
+    render). The bugs it catches: the relative pose inverted (T_previous⁻¹ T_frame), the
+    fraction not applied, a frame's path taken from another frame."""
+    _, pose = room
+    image, depth = render(room, pose)
+    K = torch.tensor(room[0].K)
+    camera = trajectory_camera(pose @ relative_pose(ROTATION, TRANSLATION), pose)
+    weights, fraction = (group["params"][0] for group in camera.param_groups(1))
+    with torch.no_grad():
+        weights.copy_(torch.tensor([0.3, 0.6]))
+        fraction.fill_(0.5)
+    free = motion_camera(frame=1, weights=(0.3, 0.6), rotation=0.5 * ROTATION, translation=0.5 * TRANSLATION)
+    torch.testing.assert_close(camera.apply_view(image, 1, depth, K), free.apply_view(image, 1, depth, K), rtol=0, atol=COORDINATE_ATOL)
+    np.testing.assert_allclose(camera.state()["1"][2:8], np.r_[0.5 * ROTATION, 0.5 * TRANSLATION], rtol=1e-5, atol=1e-7)
+    first = camera.param_groups(0)[1]["params"][0]
+    with torch.no_grad():
+        first.fill_(0.5)
+    torch.testing.assert_close(camera.apply_view(image, 0, depth, K), image, rtol=0, atol=COORDINATE_ATOL)
+
+
+def test_the_default_fraction_rate_recovers_the_synthetic_sensors_shutter(room):
+    """The synthetic sensor's blur (the mean of 8 renders over the last 0.8 of the frame interval,
+    along its curved orbit), times a gain, fitted from the previous frame's pose in the default
+    schedule's ~100 steps at the default learning rates: the fraction comes within 0.05 of the
+    shutter 0.8 (the straight path between the two poses against the orbit's arc), the gain within
+    2 %; the same frame taken sharp keeps its fraction within 0.05 of 0. The bugs it catches: a
+    learning rate too small to get there (10x), the motion's direction (the fit then goes
+    negative or stalls)."""
+    source, _ = room
+    K = torch.tensor(source.K)
+    image, depth = render(room, source.pose(30))
+    gain = 1.1
+    blurred = gain * torch.stack([render(room, source.pose(s))[0] for s in np.linspace(29.2, 30.0, 8)]).mean(0)
+    for target, shutter in ((blurred, 0.8), (gain * image, 0.0)):
+        camera = trajectory_camera(source.pose(29), source.pose(30))
+        camera.state_dict()  # the path is recorded at observation, before any parameter exists
+        optimiser = torch.optim.Adam(camera.param_groups(1))
+        for _ in range(100):
+            optimiser.zero_grad()
+            (camera.apply_view(image, 1, depth, K) - target).abs().mean().backward()
+            optimiser.step()
+        fraction = float(camera.param_groups(1)[1]["params"][0].detach())
+        assert fraction == pytest.approx(shutter, abs=0.05), (fraction, shutter)
+        assert sum(camera.state()["1"][:2]) == pytest.approx(gain, rel=0.02)
+
+
+def test_trajectory_state_round_trips_and_resumes_the_path(room):
+    """A restored ``trajectory`` model applies the same motion and, at the next frame's pose,
+    records the path from the last pose saved (a resumed run continues the trajectory)."""
+    source, pose = room
+    image, depth = render(room, pose)
+    K = torch.tensor(source.K)
+    camera = trajectory_camera(source.pose(28), source.pose(29))
+    with torch.no_grad():
+        camera.param_groups(1)[1]["params"][0].fill_(0.7)
+    out = camera.apply_view(image, 1, depth, K)
+    restored = MotionExposureCamera(MotionExposureCameraConfig(motion="trajectory"))
+    restored.load_state_dict(camera.state_dict())
+    torch.testing.assert_close(restored.apply_view(image, 1, depth, K), out)
+    assert [g["lr"] for g in restored.param_groups(1)] == [0.01, 0.06]
+    for model in (camera, restored):
+        model.observe_pose(2, source.pose(30))
+        with torch.no_grad():
+            model.param_groups(2)[1]["params"][0].fill_(1.0)
+    torch.testing.assert_close(restored.apply_view(image, 2, depth, K), camera.apply_view(image, 2, depth, K))
+    assert restored.state()["2"][-1] > 5.0  # a whole frame interval's motion: ~16 px at 320 px, ~8 here
+    with pytest.raises(ValueError, match="camera.motion"):
+        MotionExposureCamera(MotionExposureCameraConfig(motion="path"))

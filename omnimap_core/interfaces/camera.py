@@ -28,6 +28,11 @@ class CameraModel(ABC):
         which ignores the geometry."""
         return self.apply(image, frame_index)
 
+    def observe_pose(self, frame_index: int, T_world_cam: np.ndarray) -> None:
+        """Every mapped frame's pose (camera-to-world, [4, 4]) as it arrives, in stream order, before
+        the frame trains. A model whose image formation follows the camera's path between frames
+        (the motion during an exposure) records what it needs; the others ignore it."""
+
     @abstractmethod
     def param_groups(self, frame_index: int) -> list[dict]:
         """torch.optim parameter groups (``{"params": [...], "lr": ...}``) of ``frame_index``'s

@@ -25,8 +25,15 @@ during the exposure (the warp is backward: for the whole motion exact for the ro
 first order in the motion for the translation away from depth edges), and is taken as it is: the
 camera model fits the motion, not the geometry.
 
-Per frame: [ω_raw, ω_trans] from the paper's [0.5, 0.5], r (radians, axis-angle) and t (metres,
-camera axes) from 0.
+Per frame: [ω_raw, ω_trans] from the paper's [0.5, 0.5], and the motion, in one of two forms
+(``motion``): ``free``, r (radians, axis-angle) and t (metres, camera axes) from 0; or
+``trajectory``, one fraction s from 0 of the camera's motion from the previous mapped frame's
+pose to this frame's, (r, t) = s · (log R_rel, t_rel) with T_rel = T_frame⁻¹ T_previous (first
+order in the motion, as the samples' straight path). The poses are known (the map's input), and
+an exposure's motion is a fraction of the way between frames, its shutter time over the frame
+interval, for a camera that moves smoothly: one value a frame where ``free`` fits six, and a
+sharp frame's is one value to keep at 0. The first mapped frame, with no previous pose, gets
+no motion in that form (its gains still fit).
 """
 
 from __future__ import annotations
@@ -36,6 +43,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 import torch.nn.functional as F
+from scipy.spatial.transform import Rotation
 
 from omnimap_core.interfaces import PluginSpec, hookimpl
 
@@ -43,6 +51,8 @@ from .blur_exposure import INITIAL_WEIGHTS, BlurExposureCamera
 
 #: every this many pixels along each axis, the image motion behind ``state``'s ``motion_px``
 MOTION_PROBE_STRIDE = 8
+#: the forms of a frame's motion during its exposure (module docstring)
+MOTIONS = ("free", "trajectory")
 
 
 @dataclass
@@ -60,6 +70,13 @@ class MotionExposureCameraConfig:
     #: samples of the exposure's motion (the raw render and N - 1 warped copies): the
     #: discretised integral of the paper's Eq. (blur); 2 is the paper's one copy
     motion_samples: int = 8
+    #: the motion's form: "free" (r, t per frame) or "trajectory" (a fraction per frame of the
+    #: camera's motion since the previous mapped frame; module docstring)
+    motion: str = "free"
+    #: Adam learning rate of the fraction s ("trajectory"): chosen on the sensor-effects room's
+    #: selection seed over 0.02 (s = 1 within 50 steps, the lower end of the camera steps a keyframe
+    #: gets) and 0.06 (benchmarks/RESULTS.md, "Camera model: the exposure's motion along the trajectory")
+    lr_fraction: float = 0.06
 
 
 def _skew(vectors: torch.Tensor) -> torch.Tensor:
@@ -80,25 +97,53 @@ def image_motion(rays: torch.Tensor, inverse_depth: torch.Tensor, K: torch.Tenso
 
 
 class MotionExposureCamera(BlurExposureCamera):
-    """Per-frame [ω_raw, ω_trans], rotation r [3] and translation t [3], created the first time a
-    frame index is seen; on the CPU like ``blur_exposure``'s, moved to the image's device in
+    """Per-frame [ω_raw, ω_trans] and the motion's parameters (rotation r [3] and translation t [3],
+    or the fraction s [1] of the motion since the previous frame), created the first time a frame
+    index is seen; on the CPU like ``blur_exposure``'s, moved to the image's device in
     :meth:`apply_view`. Needs the view's geometry: :meth:`apply` alone raises."""
 
     def __init__(self, config: MotionExposureCameraConfig):
+        if config.motion not in MOTIONS:
+            raise ValueError(f"camera.motion: one of {', '.join(MOTIONS)}, got {config.motion!r}")
         super().__init__(config)
-        #: frame index -> (weights, rotation, translation), leaf tensors
-        self._frames: dict[int, tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = {}
+        #: frame index -> (weights, rotation, translation) or (weights, fraction), leaf tensors
+        self._frames: dict[int, tuple[torch.Tensor, ...]] = {}
+        #: "trajectory": frame index -> (log R_rel, t_rel) [6] of the motion since the previous frame
+        self._paths: dict[int, torch.Tensor] = {}
+        #: "trajectory": the last observed frame's pose, float64 [4, 4]
+        self._last_pose: np.ndarray | None = None
         #: frame index -> median image motion over the whole exposure (pixels) at the last application
         self._motion_px: dict[int, float] = {}
         #: (view size, device, dtype, K) -> each pixel's ray K⁻¹ (u, v, 1) and its coordinates (u, v)
         self._grids: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
 
-    def _parameters(self, frame_index: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _parameters(self, frame_index: int) -> tuple[torch.Tensor, ...]:
         frame_index = int(frame_index)
         if frame_index not in self._frames:
-            self._frames[frame_index] = (torch.tensor(INITIAL_WEIGHTS, dtype=torch.float32, requires_grad=True),
-                                         torch.zeros(3, requires_grad=True), torch.zeros(3, requires_grad=True))
+            weights = torch.tensor(INITIAL_WEIGHTS, dtype=torch.float32, requires_grad=True)
+            motion = (torch.zeros(3, requires_grad=True), torch.zeros(3, requires_grad=True)) if self.config.motion == "free" \
+                else (torch.zeros(1, requires_grad=True),)
+            self._frames[frame_index] = (weights, *motion)
         return self._frames[frame_index]
+
+    def _motion(self, frame_index: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The frame's exposure motion (rotation [3], translation [3]), differentiable."""
+        weights, *motion = self._parameters(frame_index)
+        if self.config.motion == "free":
+            return motion[0], motion[1]
+        path = self._paths.get(int(frame_index), torch.zeros(6)) * motion[0]
+        return path[:3], path[3:]
+
+    def observe_pose(self, frame_index: int, T_world_cam: np.ndarray) -> None:
+        """"trajectory": record the motion from the previous observed frame's pose to this one's."""
+        if self.config.motion != "trajectory":
+            return
+        pose = np.asarray(T_world_cam, dtype=np.float64)
+        if self._last_pose is not None:
+            relative = np.linalg.solve(pose, self._last_pose)  # T_frame⁻¹ T_previous
+            rotation = Rotation.from_matrix(relative[:3, :3]).as_rotvec()
+            self._paths[int(frame_index)] = torch.tensor(np.r_[rotation, relative[:3, 3]], dtype=torch.float32)
+        self._last_pose = pose
 
     def apply(self, image: torch.Tensor, frame_index: int) -> torch.Tensor:
         raise TypeError("camera 'motion_exposure' warps the render by the camera's motion, which needs the view's depth "
@@ -114,7 +159,8 @@ class MotionExposureCamera(BlurExposureCamera):
         return self._grids[key]
 
     def apply_view(self, image: torch.Tensor, frame_index: int, depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
-        weights, rotation, translation = (p.to(image) for p in self._parameters(frame_index))
+        weights = self._parameters(frame_index)[0].to(image)
+        rotation, translation = (p.to(image) for p in self._motion(frame_index))
         height, width = image.shape[:2]
         self._image_sizes[int(frame_index)] = (width, height)
         K = K.to(image)
@@ -134,17 +180,19 @@ class MotionExposureCamera(BlurExposureCamera):
         return weights[1] * moved + weights[0] * image
 
     def param_groups(self, frame_index: int) -> list[dict]:
-        weights, rotation, translation = self._parameters(frame_index)
+        weights, *motion = self._parameters(frame_index)
+        if self.config.motion == "trajectory":
+            return [{"params": [weights], "lr": self.config.lr_weights}, {"params": motion, "lr": self.config.lr_fraction}]
         return [{"params": [weights], "lr": self.config.lr_weights},
-                {"params": [rotation], "lr": self.config.lr_rotation},
-                {"params": [translation], "lr": self.config.lr_translation}]
+                {"params": [motion[0]], "lr": self.config.lr_rotation},
+                {"params": [motion[1]], "lr": self.config.lr_translation}]
 
     def state(self) -> dict[str, list[float]]:
         """[ω_raw, ω_trans, r (3, radians), t (3, metres), motion_px] for every frame the model was
         applied to: motion_px is the median image motion over the whole exposure, in pixels, at
         the frame's last application (on a grid of every MOTION_PROBE_STRIDE-th pixel)."""
-        return {str(index): [float(x) for x in torch.cat([p.detach() for p in self._frames[index]])] + [self._motion_px.get(index, 0.0)]
-                for index in sorted(self._frames) if index in self._image_sizes}
+        return {str(index): [float(x) for x in torch.cat([self._frames[index][0], *self._motion(index)]).detach()]
+                + [self._motion_px.get(index, 0.0)] for index in sorted(self._frames) if index in self._image_sizes}
 
     def image_motion_px(self) -> dict[int, float]:
         """Frame index -> the median image motion (pixels) over its exposure, for the frames applied."""
@@ -156,16 +204,26 @@ class MotionExposureCamera(BlurExposureCamera):
             return torch.stack([self._frames[i][part].detach() for i in indices]).numpy() if indices else np.zeros((0, size), np.float32)
 
         applied = [i for i in indices if i in self._image_sizes]
-        return {"frames": np.array(indices, np.int64), "weights": stack(0, 2), "rotation": stack(1, 3), "translation": stack(2, 3),
-                "applied_frames": np.array(applied, np.int64),
-                "applied_sizes": np.array([self._image_sizes[i] for i in applied], np.int64).reshape(-1, 2),
-                "applied_motion_px": np.array([self._motion_px.get(i, 0.0) for i in applied], np.float64)}
+        state = {"frames": np.array(indices, np.int64), "weights": stack(0, 2),
+                 "applied_frames": np.array(applied, np.int64),
+                 "applied_sizes": np.array([self._image_sizes[i] for i in applied], np.int64).reshape(-1, 2),
+                 "applied_motion_px": np.array([self._motion_px.get(i, 0.0) for i in applied], np.float64)}
+        if self.config.motion == "free":
+            return {**state, "rotation": stack(1, 3), "translation": stack(2, 3)}
+        paths = sorted(self._paths)
+        return {**state, "fraction": stack(1, 1), "path_frames": np.array(paths, np.int64),
+                "paths": torch.stack([self._paths[i] for i in paths]).numpy() if paths else np.zeros((0, 6), np.float32),
+                "last_pose": np.zeros((0, 4, 4)) if self._last_pose is None else self._last_pose[None]}
 
     def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        motion = [state["rotation"], state["translation"]] if self.config.motion == "free" else [state["fraction"]]
         self._frames = {int(i): tuple(torch.tensor(v, requires_grad=True) for v in values)
-                        for i, *values in zip(state["frames"], state["weights"], state["rotation"], state["translation"])}
+                        for i, *values in zip(state["frames"], state["weights"], *motion)}
         self._image_sizes = {int(i): (int(w), int(h)) for i, (w, h) in zip(state["applied_frames"], state["applied_sizes"])}
         self._motion_px = {int(i): float(m) for i, m in zip(state["applied_frames"], state["applied_motion_px"])}
+        if self.config.motion == "trajectory":
+            self._paths = {int(i): torch.tensor(p) for i, p in zip(state["path_frames"], state["paths"])}
+            self._last_pose = np.array(state["last_pose"][0], np.float64) if len(state["last_pose"]) else None
 
 
 @hookimpl
