@@ -221,8 +221,10 @@ def evaluate_rendering(directory: Path, splats: Gaussians, dataset: DatasetSourc
     train, heldout = stream_views(dataset, trajectory, holdout_every)
     result = {}
     for split, views, through in (("train", train, None), ("train_camera_model", train, sensor),
-                                  ("novel", novel, None), ("heldout", heldout, None)):
-        if split == "train_camera_model" and sensor is None:
+                                  ("novel", novel, None), ("heldout", heldout, None), ("heldout_camera_model", heldout, sensor)):
+        if split == "heldout_camera_model" and not heldout:
+            continue
+        if split.endswith("_camera_model") and sensor is None:
             result[split], result[f"{split}_reason"] = None, sensor_reason
             continue
         scorer = _ScoreLPIPS(rasterizer, lpips, views) if lpips and through is None else None
@@ -242,7 +244,7 @@ def evaluate_rendering(directory: Path, splats: Gaussians, dataset: DatasetSourc
     result.update(train_view_stride=TRAIN_VIEW_STRIDE, holdout_every=holdout_every, rasterizer=name)
     if lpips is None:
         result["lpips_reason"] = f"no LPIPS weights: {LPIPS_HINT}"
-    for split in ("train", "train_camera_model", "novel", "heldout", "heldout_tsdf_mesh"):
+    for split in ("train", "train_camera_model", "novel", "heldout", "heldout_camera_model", "heldout_tsdf_mesh"):
         if result.get(split):
             log.info("rendering (%s, %d views): PSNR %.2f dB, SSIM %.3f, depth L1 %.2f cm", split, result[split]["views"],
                      result[split]["psnr"], result[split]["ssim"], result[split]["depth_l1_cm"])

@@ -48,7 +48,7 @@ def main() -> None:
     seconds = time.perf_counter() - start
     r = result.metrics["rendering"]
     row = {"overrides": overrides, "seconds": seconds, "frames": result.metrics["frames"], "commit": commit(), "machine": machine(),
-           **{f"{split}_{key}": (r[split] or {}).get(key) for split in ("heldout", "heldout_tsdf_mesh", "train", "train_camera_model")
+           **{f"{split}_{key}": (r.get(split) or {}).get(key) for split in ("heldout", "heldout_camera_model", "heldout_tsdf_mesh", "train", "train_camera_model")
               for key in ("views", "psnr", "psnr_valid_depth", "ssim", "depth_l1_cm")},
            "gaussians": result.metrics["gaussians"]["count"], "coverage": result.metrics["gaussians"]["surface_coverage"],
            # the per-frame stages' time (the stream's mapping) and the final refinement's, apart

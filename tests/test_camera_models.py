@@ -299,20 +299,20 @@ def test_registered_and_composed_with_every_parameter_at_its_default(name, confi
 
 
 # --- the exposure gauge ---------------------------------------------------------------------
-def _trained_models():
-    """A blur_exposure and an affine_exposure model with four trained frames of known gains."""
+def _trained_models(indices=(0, 1, 2, 3)):
+    """A blur_exposure and an affine_exposure model with four trained frames (``indices``) of known gains."""
     blur = BlurExposureCamera(BlurExposureCameraConfig())
     affine = AffineExposureCamera(AffineExposureCameraConfig())
     gains = [0.8, 1.1, 1.3, 0.95]  # median (1.1 + 0.95) / 2 = 1.025
     image = random_image()
-    for frame, gain in enumerate(gains):
+    for number, (frame, gain) in enumerate(zip(indices, gains)):
         weights, shift = blur.param_groups(frame)[0]["params"][0], blur.param_groups(frame)[1]["params"][0]
         log_gain, offset = affine.param_groups(frame)[0]["params"]
         with torch.no_grad():
             weights.copy_(torch.tensor([0.3 * gain, 0.7 * gain]))
-            shift.copy_(torch.tensor([0.1 * frame, -0.05]))
+            shift.copy_(torch.tensor([0.1 * number, -0.05]))
             log_gain.fill_(math.log(gain))
-            offset.copy_(torch.tensor([0.01, -0.02, 0.03]) * frame)
+            offset.copy_(torch.tensor([0.01, -0.02, 0.03]) * number)
         blur.apply(image, frame), affine.apply(image, frame)
     return (blur, affine), gains, image
 
@@ -331,6 +331,30 @@ def test_normalising_the_exposure_keeps_every_training_image_and_centres_the_gai
         assert camera.normalise_exposure() == pytest.approx(1.0, rel=1e-6)  # already centred
     blur, affine = models
     assert [v[1] / v[0] for v in blur.state().values()] == pytest.approx([0.7 / 0.3] * 4, rel=1e-6)
+
+
+def test_stream_neighbours_weigh_the_trained_frames_around_a_frame_by_index_distance():
+    from omnimap_core.interfaces.camera import stream_neighbours
+
+    trained = [2, 6, 10]
+    assert stream_neighbours(5, trained) == [(2, 0.25), (6, 0.75)]
+    assert stream_neighbours(6, trained) == [(6, 1.0)]
+    assert stream_neighbours(0, trained) == [(2, 1.0)] and stream_neighbours(12, trained) == [(10, 1.0)]
+    assert stream_neighbours(5, []) == []
+
+
+def test_a_held_out_frame_gets_the_exposure_of_its_neighbours_interpolated():
+    """Trained frames 0, 2, 4, 6 (gains 0.8, 1.1, 1.3, 0.95) and frame 3 withheld between 2 and 4:
+    blur_exposure's gain is the geometric mean of 1.1 and 1.3 (interpolated in log),
+    affine_exposure's a and b the mean of the two frames'; no blur is applied. The bugs it
+    catches: the raw render for a withheld frame, one neighbour's exposure, a neighbour's blur
+    applied."""
+    (blur, affine), gains, image = _trained_models(indices=(0, 2, 4, 6))
+    expected = image * math.sqrt(gains[1] * gains[2])
+    torch.testing.assert_close(blur.predict_exposure(image, 3), expected, rtol=1e-6, atol=1e-6)
+    offset = torch.tensor([0.01, -0.02, 0.03]) * 1.5  # frames 2 and 4 hold offsets 1 and 2 times that
+    torch.testing.assert_close(affine.predict_exposure(image, 3), expected + offset, rtol=1e-6, atol=1e-6)
+    assert BlurExposureCamera(BlurExposureCameraConfig()).predict_exposure(image, 3) is image
 
 
 def test_a_model_without_gains_or_frames_leaves_the_field_alone():

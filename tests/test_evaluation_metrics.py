@@ -70,25 +70,29 @@ def test_render_quality_applies_the_valid_pixel_and_alpha_rules():
 
 def test_render_quality_scores_input_frames_through_their_fitted_camera_model():
     """A training view of a frame the camera model was applied to is scored through it (the
-    paper's Ĉ); a view without a frame index, or of a frame the model never saw, raw."""
+    paper's Ĉ); a view of an input frame the model never trained (a held-out frame) through the
+    exposure it predicts from the trained frames before and after it (frames 2 and 6 with gains
+    1 and 2: frame 4 gets √2, frame 5 2^(3/4)); a view without a frame index (a novel view) raw.
+    The bugs it catches: held-out frames scored raw or at a neighbour's gain, the interpolation
+    weights swapped (frame 5 would get 2^(1/4))."""
     from omnimap_plugins.cameras.blur_exposure import BlurExposureCamera, BlurExposureCameraConfig
 
     h, w = 8, 8
     K = np.array([[10.0, 0, 3.5], [0, 10.0, 3.5], [0, 0, 1]])
     rgb = torch.full((h, w, 3), 0.4)
     camera = BlurExposureCamera(BlurExposureCameraConfig())
-    weights = camera.param_groups(3)[0]["params"][0]
-    with torch.no_grad():
-        weights.copy_(torch.tensor([0.75, 0.75]))  # gain 1.5: 0.4 -> 0.6
-    camera.apply(rgb, 3)
-    target = np.full((h, w, 3), 0.6, np.float32)
+    for frame, gain in ((2, 1.0), (6, 2.0)):
+        with torch.no_grad():
+            camera.param_groups(frame)[0]["params"][0].copy_(torch.tensor([gain / 2, gain / 2]))
+        camera.apply(rgb, frame)
     depth = np.ones((h, w), np.float32)
-    views = [ReferenceView("fitted", K, np.eye(4), target, depth, frame_index=3),
-             ReferenceView("unseen", K, np.eye(4), target, depth, frame_index=4),
-             ReferenceView("novel", K, np.eye(4), target, depth)]
+    view = lambda name, value, index=None: ReferenceView(name, K, np.eye(4), np.full((h, w, 3), value, np.float32), depth,
+                                                         frame_index=index)
+    views = [view("fitted", 0.8, 6), view("between", 0.4 * 2 ** 0.5, 4), view("three_quarters", 0.4 * 2 ** 0.75, 5),
+             view("beyond", 0.8, 9), view("novel", 0.6)]
     result = render_quality(FixedRender(rgb, torch.ones(h, w), torch.ones(h, w)), None, views, torch.zeros(3), sensor=camera)
-    assert result["per_view"]["fitted"]["psnr"] == math.inf
-    assert result["per_view"]["unseen"]["psnr"] == pytest.approx(20 * math.log10(1 / 0.2), abs=1e-4)
+    for name in ("fitted", "between", "three_quarters", "beyond"):
+        assert result["per_view"][name]["psnr"] > 100, name  # float32 rounding only
     assert result["per_view"]["novel"]["psnr"] == pytest.approx(20 * math.log10(1 / 0.2), abs=1e-4)
 
 

@@ -82,7 +82,8 @@ def render_quality(rasterizer: Rasterizer, gaussians: Gaussians, views: list[Ref
 
     The raw render C̄ is compared, as the peers evaluate; with ``sensor``, views of input frames
     for which the camera model holds parameters are compared through it (the image the map
-    predicts the sensor recorded: the paper's Ĉ).
+    predicts the sensor recorded: the paper's Ĉ), and views of input frames it never trained
+    (held-out frames) through the exposure it predicts for them (``predict_exposure``).
     """
     fitted = set(sensor.state()) if sensor is not None else set()
 
@@ -92,6 +93,8 @@ def render_quality(rasterizer: Rasterizer, gaussians: Gaussians, views: list[Ref
         rgb = out.rgb.cpu()  # the camera model's parameters live on the CPU
         if view.frame_index is not None and str(view.frame_index) in fitted:
             rgb = sensor.apply_view(rgb, view.frame_index, out.opaque_depth().cpu(), torch.as_tensor(view.K))
+        elif view.frame_index is not None and sensor is not None:
+            rgb = sensor.predict_exposure(rgb, view.frame_index)
         return rgb, out.depth.cpu(), out.alpha.cpu()
 
     return score_views(views, render)
@@ -122,7 +125,8 @@ def stream_views(dataset: DatasetSource, trajectory: Trajectory, holdout_every: 
     mapped = 0
     for position, frame in enumerate(dataset):
         if is_withheld(position, holdout_every):
-            heldout.append(ReferenceView(f"frame_{frame.index}", frame.K, frame.T_world_cam, frame.rgb, frame.depth))
+            heldout.append(ReferenceView(f"frame_{frame.index}", frame.K, frame.T_world_cam, frame.rgb, frame.depth,
+                                         frame_index=frame.index))
             continue
         mapped += 1
         if (mapped - 1) % TRAIN_VIEW_STRIDE:

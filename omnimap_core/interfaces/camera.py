@@ -38,6 +38,14 @@ class CameraModel(ABC):
         """torch.optim parameter groups (``{"params": [...], "lr": ...}``) of ``frame_index``'s
         parameters, to be added to the optimiser once when the frame first trains (possibly empty)."""
 
+    def predict_exposure(self, image: torch.Tensor, frame_index: int) -> torch.Tensor:
+        """The exposure a frame the model never trained (a held-out frame) is predicted to have,
+        applied to ``image`` [H, W, 3]: the exposure of the trained frames nearest before and
+        after it in the stream, interpolated by frame index (:func:`stream_neighbours`). Only the
+        exposure: a frame's blur follows its own motion, which nothing fitted predicts. Models
+        without an exposure return ``image``."""
+        return image
+
     def normalise_exposure(self) -> float:
         """Fix the brightness gauge, and return the factor for the field's colours.
 
@@ -63,3 +71,18 @@ class CameraModel(ABC):
         Gaussian optimiser's)."""
         if state:
             raise NotImplementedError(f"{type(self).__name__} cannot load saved parameters: implement load_state_dict")
+
+
+def stream_neighbours(frame_index: int, trained: list[int]) -> list[tuple[int, float]]:
+    """(trained frame index, weight) of the trained frames nearest before and after
+    ``frame_index``, weighted linearly by their index distance (weights sum to 1); the nearest
+    one alone where the frame lies beyond either end; [] without trained frames."""
+    below = [i for i in trained if i <= frame_index]
+    above = [i for i in trained if i >= frame_index]
+    if not below or not above:
+        return [(max(below), 1.0)] if below else [(min(above), 1.0)] if above else []
+    before, after = max(below), min(above)
+    if before == after:
+        return [(before, 1.0)]
+    share = (frame_index - before) / (after - before)
+    return [(before, 1.0 - share), (after, share)]

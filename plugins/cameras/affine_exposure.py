@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from omnimap_core.interfaces import CameraModel, PluginSpec, hookimpl
+from omnimap_core.interfaces.camera import stream_neighbours
 
 
 @dataclass
@@ -46,6 +47,15 @@ class AffineExposureCamera(CameraModel):
 
     def param_groups(self, frame_index: int) -> list[dict]:
         return [{"params": list(self._parameters(frame_index)), "lr": self.config.lr}]
+
+    def predict_exposure(self, image: torch.Tensor, frame_index: int) -> torch.Tensor:
+        """a and b of the trained neighbours, interpolated."""
+        neighbours = stream_neighbours(int(frame_index), sorted(self._frames))
+        if not neighbours:
+            return image
+        log_gain = sum(weight * self._frames[i][0].detach() for i, weight in neighbours)
+        offset = sum(weight * self._frames[i][1].detach() for i, weight in neighbours)
+        return torch.exp(log_gain.to(image)) * image + offset.to(image)
 
     def normalise_exposure(self) -> float:
         """The gain is exp(a): every frame's a is lowered by the log of the median gain."""

@@ -20,12 +20,14 @@ reports the shift in pixels.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from omnimap_core.interfaces import CameraModel, PluginSpec, hookimpl
+from omnimap_core.interfaces.camera import stream_neighbours
 
 #: the paper's initial [ω_raw, ω_trans] and [x_trans, y_trans]
 INITIAL_WEIGHTS = (0.5, 0.5)
@@ -123,6 +125,14 @@ class BlurExposureCamera(CameraModel):
             {"params": [weights], "lr": self.config.lr_weights},
             {"params": [shift], "lr": self.config.lr_shift},
         ]
+
+    def predict_exposure(self, image: torch.Tensor, frame_index: int) -> torch.Tensor:
+        """The gain ω_raw + ω_trans of the trained neighbours, interpolated in its log."""
+        neighbours = stream_neighbours(int(frame_index), sorted(self._image_sizes))
+        if not neighbours:
+            return image
+        log_gain = sum(weight * math.log(float(self._frames[i][0].detach().sum())) for i, weight in neighbours)
+        return image * math.exp(log_gain)
 
     def normalise_exposure(self) -> float:
         """The gain is ω_raw + ω_trans: both weights of every trained frame are divided by the

@@ -26,14 +26,14 @@ first order in the motion for the translation away from depth edges), and is tak
 camera model fits the motion, not the geometry.
 
 Per frame: [ω_raw, ω_trans] from the paper's [0.5, 0.5], and the motion, in one of two forms
-(``motion``): ``free``, r (radians, axis-angle) and t (metres, camera axes) from 0; or
-``trajectory``, one fraction s from 0 of the camera's motion from the previous mapped frame's
-pose to this frame's, (r, t) = s · (log R_rel, t_rel) with T_rel = T_frame⁻¹ T_previous (first
-order in the motion, as the samples' straight path). The poses are known (the map's input), and
-an exposure's motion is a fraction of the way between frames, its shutter time over the frame
-interval, for a camera that moves smoothly: one value a frame where ``free`` fits six, and a
-sharp frame's is one value to keep at 0. The first mapped frame, with no previous pose, gets
-no motion in that form (its gains still fit).
+(``motion``): ``trajectory`` (the default), one fraction s from 0 of the camera's motion from
+the previous mapped frame's pose to this frame's, (r, t) = s · (log R_rel, t_rel) with
+T_rel = T_frame⁻¹ T_previous (first order in the motion, as the samples' straight path); or
+``free``, r (radians, axis-angle) and t (metres, camera axes) from 0. The poses are known (the
+map's input), and an exposure's motion is a fraction of the way between frames, its shutter time
+over the frame interval, for a camera that moves smoothly: one value a frame where ``free`` fits
+six, and a sharp frame's is one value to keep at 0. The first mapped frame, with no previous
+pose, gets no motion in that form (its gains still fit).
 """
 
 from __future__ import annotations
@@ -70,9 +70,11 @@ class MotionExposureCameraConfig:
     #: samples of the exposure's motion (the raw render and N - 1 warped copies): the
     #: discretised integral of the paper's Eq. (blur); 2 is the paper's one copy
     motion_samples: int = 8
-    #: the motion's form: "free" (r, t per frame) or "trajectory" (a fraction per frame of the
-    #: camera's motion since the previous mapped frame; module docstring)
-    motion: str = "free"
+    #: the motion's form: "trajectory" (a fraction per frame of the camera's motion since the
+    #: previous mapped frame) or "free" (r, t per frame; module docstring); "trajectory" scored
+    #: higher on all four seeds of the sensor-effects room (benchmarks/RESULTS.md, "Camera model:
+    #: the exposure's motion along the trajectory")
+    motion: str = "trajectory"
     #: Adam learning rate of the fraction s ("trajectory"): chosen on the sensor-effects room's
     #: selection seed over 0.02 (s = 1 within 50 steps, the lower end of the camera steps a keyframe
     #: gets) and 0.06 (benchmarks/RESULTS.md, "Camera model: the exposure's motion along the trajectory")
