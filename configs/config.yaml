@@ -13,7 +13,7 @@ defaults:
   - dataset: synthetic
   - volumetric: open3d_tsdf
   - gaussians: incremental  # the 3DGS field (gaussians=none: TSDF + instances only)
-  - camera: identity
+  - camera: motion_exposure  # the paper's blur and exposure model, the blur from the camera's motion (camera=identity: none)
   - viz: none               # viz=rerun: a live view / .rrd recording of the map being built
   - fusion: probabilistic
   - experiment: null

@@ -105,12 +105,13 @@ def test_withheld_frames_are_never_mapped_and_are_scored_against_the_tsdf_colour
 
 @pytest.mark.slow
 def test_the_motion_camera_fits_the_blurred_frames_through_the_trainer(runs):
-    """``camera=motion_exposure`` in the per-frame schedule: the fitted image motion (the last of
-    each frame's parameters) on blurred frames is >= 1.5 px and twice that on sharp ones (2.6 and
-    0.8 px here; 0 with the loss on the raw render), and the train views scored through the model
-    beat the raw render by 1 dB (4.3 here). The bugs it catches: the trainer
-    or the evaluation calling ``apply`` (which raises for this model), the loss on the raw render
-    (nothing fitted)."""
+    """``camera=motion_exposure`` (its default trajectory form) in the per-frame schedule: the
+    fitted image motion (the last of each frame's parameters) on blurred frames is >= 1.5 px and
+    twice that on sharp ones (2.1 and 0.5 px here; 0 with the loss on the raw render or without
+    the frames' poses), and the train views scored through the model beat the raw render by 1 dB
+    (3.6 here). The bugs it catches: the trainer or the evaluation calling ``apply`` (which
+    raises for this model), the loss on the raw render (nothing fitted), the Mapper not passing
+    the frames' poses to the model (``observe_pose``: no motion to scale)."""
     result, out = runs["motion_camera"]
     frames = json.loads((out / "camera_model.json").read_text())["frames"]
     blurred = [v[-1] for k, v in frames.items() if int(k) % 3 == 0]
