@@ -61,12 +61,14 @@ def main() -> None:
     if args.write:
         rows = [json.loads(line) for line in open(args.out)] if args.out else [row]
         lines = ["| run (overrides beyond `dataset=sevenscenes gaussians=incremental mapping.holdout_every=10`) | mapped / held-out frames "
-                 "| held-out PSNR | held-out PSNR, TSDF colours | gain dB | held-out PSNR on pixels with sensor depth (field / TSDF) "
+                 "| held-out PSNR | held-out PSNR through the camera model | held-out PSNR, TSDF colours | gain dB | held-out PSNR on pixels with sensor depth (field / TSDF) "
                  "| held-out SSIM (field / TSDF) | held-out depth L1 cm (field / TSDF) | train PSNR raw / Ĉ | minutes | commit |",
-                 "|---|---|---|---|---|---|---|---|---|---|---|"]
+                 "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for x in rows:
             extra = " ".join(o for o in x["overrides"] if not o.startswith(("dataset=", "dataset.root", "gaussians=", "mapping.holdout")))
-            lines.append(f"| `{extra}` | {x['frames']} / {x['heldout_views']} | {x['heldout_psnr']:.2f} | {x['heldout_tsdf_mesh_psnr']:.2f} | "
+            through = x.get("heldout_camera_model_psnr")  # rows written before the metric existed lack it
+            lines.append(f"| `{extra}` | {x['frames']} / {x['heldout_views']} | {x['heldout_psnr']:.2f} | "
+                         f"{'-' if through is None else f'{through:.2f}'} | {x['heldout_tsdf_mesh_psnr']:.2f} | "
                          f"{x['heldout_psnr'] - x['heldout_tsdf_mesh_psnr']:+.2f} | "
                          f"{x['heldout_psnr_valid_depth']:.2f} / {x['heldout_tsdf_mesh_psnr_valid_depth']:.2f} | "
                          f"{x['heldout_ssim']:.3f} / {x['heldout_tsdf_mesh_ssim']:.3f} | "
@@ -75,7 +77,8 @@ def main() -> None:
         lines.append(f"\nMachine: {rows[-1]['machine']}. Every 10th mapped frame withheld. PSNR on all pixels of the withheld "
                      "frames (black where nothing is mapped: the sensor's depth holes, and once registered the ring of the colour "
                      "image the depth camera does not see) and on the pixels with sensor depth; depth L1 where the sensor has "
-                     "depth and the render covers the pixel.")
+                     "depth and the render covers the pixel. Through the camera model: each withheld frame at the "
+                     "exposure the model predicts from the mapped frames around it (`rendering.heldout_camera_model`).")
         write_section("bench_sevenscenes", "Real data: 7-Scenes redkitchen 0-399", "\n".join(lines))
 
 

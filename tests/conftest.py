@@ -97,7 +97,9 @@ def room_map(registry, tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def gaussian_map(registry, tmp_path_factory):
-    """The 30-frame 160x120 room (``experiment=tiny``) with the oracle masks and a short Gaussian schedule."""
+    """The 30-frame 160x120 room (``experiment=tiny``) with the oracle masks and a short Gaussian
+    schedule, without a camera model (``camera=identity``): the applications read the field
+    whichever model trained it, and its frames are sharp and evenly exposed."""
     from hydra import compose, initialize_config_module
     from hydra.core.global_hydra import GlobalHydra
 
@@ -108,7 +110,7 @@ def gaussian_map(registry, tmp_path_factory):
         cfg = compose(config_name="config", overrides=[
             "experiment=tiny", "segmenter=dataset_masks", "encoder=sbert", "segmenter.miss_prob=0", "segmenter.split_prob=0",
             "segmenter.merge_prob=0", "segmenter.boundary_jitter=0", "segmenter.wrong_caption_prob=0", "segmenter.captions=class_names",
-            "fusion.cadence=frames", "fusion.instance_skip=1", "gaussians=incremental",
+            "fusion.cadence=frames", "fusion.instance_skip=1", "gaussians=incremental", "camera=identity",
             "gaussians.rasterizer=cpu_kernel", "gaussians.warmup_iters=100", "gaussians.window_size=4", "gaussians.post_iters=200",
             "eval.enabled=false", "mapping.render_mesh_voxel_size=0.03"])
     GlobalHydra.instance().clear()
