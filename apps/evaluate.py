@@ -37,7 +37,7 @@ import torch
 import trimesh
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
-from omnimap_core.config import EvalConfig, validate
+from omnimap_core.config import EvalConfig, upgrade_saved_config, validate
 from omnimap_core.gaussians.evaluation import TRAIN_VIEW_STRIDE, ReferenceView, novel_reference, render_quality, score_views, stream_views
 from omnimap_core.gaussians.lpips import AlexLPIPS
 from omnimap_core.gaussians.ply import read_gaussians_ply
@@ -150,7 +150,8 @@ def load_run_config(directory: Path, overrides: list[str]) -> DictConfig:
     if not config_path.is_file():
         raise OmniMapError(f"eval: {config_path} is missing (map= must name an `omnimap run` output directory)")
     try:
-        cfg = OmegaConf.merge(OmegaConf.load(config_path), {"eval": EVAL_ONLY_OPTIONS}, OmegaConf.from_dotlist(list(overrides)))
+        cfg = OmegaConf.merge(upgrade_saved_config(OmegaConf.load(config_path)), {"eval": EVAL_ONLY_OPTIONS},
+                              OmegaConf.from_dotlist(list(overrides)))
     except Exception as exc:
         raise ConfigError(f"eval: cannot apply overrides {list(overrides)} ({exc})") from exc
     known = [f.name for f in fields(EvalConfig)] + list(EVAL_ONLY_OPTIONS)
@@ -223,6 +224,7 @@ def evaluate_rendering(directory: Path, splats: Gaussians, dataset: DatasetSourc
     for split, views, through in (("train", train, None), ("train_camera_model", train, sensor),
                                   ("novel", novel, None), ("heldout", heldout, None), ("heldout_camera_model", heldout, sensor)):
         if split == "heldout_camera_model" and not heldout:
+            result[split] = None
             continue
         if split.endswith("_camera_model") and sensor is None:
             result[split], result[f"{split}_reason"] = None, sensor_reason

@@ -186,6 +186,16 @@ def reject_targets(cfg: DictConfig | ListConfig) -> None:
     walk(OmegaConf.to_container(cfg, resolve=False, throw_on_missing=False), "")
 
 
+def upgrade_saved_config(cfg: DictConfig) -> DictConfig:
+    """A run's saved config.yaml with the keys added since it was written set to what its map
+    was built with (in place; returned): ``camera.motion`` of ``motion_exposure``, which fitted
+    the free motion before the key existed."""
+    camera = cfg.get("camera") if isinstance(cfg, DictConfig) else None
+    if isinstance(camera, DictConfig) and camera.get("name") == "motion_exposure" and "motion" not in camera:
+        camera.motion = "free"
+    return cfg
+
+
 def validate(cfg: DictConfig, registry: PluginRegistry) -> dict[str, tuple[str, Any]]:
     """Validate every stage section; return stage -> (plugin name, config dataclass or None)."""
     reject_targets(cfg)

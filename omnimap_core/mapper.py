@@ -33,7 +33,7 @@ import trimesh
 from omegaconf import DictConfig, OmegaConf
 
 from . import OPENMP_LOADED_BEFORE, OPENMP_WAIT_POLICY
-from .config import FusionSettings, validate
+from .config import FusionSettings, upgrade_saved_config, validate
 from .geometry import pixel_voxel_keys
 from .interfaces.errors import ConfigError
 from .gaussians.labels import gaussian_instance_labels
@@ -115,6 +115,7 @@ def _saved_config(state_dir: Path) -> DictConfig:
         raise StateError(f"{state_dir / 'config.yaml'}: not a readable run config ({type(exc).__name__}: {exc})") from None
     if not isinstance(cfg, DictConfig):
         raise StateError(f"{state_dir / 'config.yaml'}: not a run config")
+    upgrade_saved_config(cfg)
     if OmegaConf.select(cfg, "fusion.mask_erosion_px") is not None:
         raise StateError(f"{state_dir / 'config.yaml'}: written by an omnimap that filtered masks in pixels "
                          "(fusion.mask_erosion_px / min_mask_area); this one filters them relative to the image "

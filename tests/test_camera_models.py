@@ -344,15 +344,15 @@ def test_stream_neighbours_weigh_the_trained_frames_around_a_frame_by_index_dist
 
 
 def test_a_held_out_frame_gets_the_exposure_of_its_neighbours_interpolated():
-    """Trained frames 0, 2, 4, 6 (gains 0.8, 1.1, 1.3, 0.95) and frame 3 withheld between 2 and 4:
-    blur_exposure's gain is the geometric mean of 1.1 and 1.3 (interpolated in log),
-    affine_exposure's a and b the mean of the two frames'; no blur is applied. The bugs it
-    catches: the raw render for a withheld frame, one neighbour's exposure, a neighbour's blur
-    applied."""
-    (blur, affine), gains, image = _trained_models(indices=(0, 2, 4, 6))
-    expected = image * math.sqrt(gains[1] * gains[2])
+    """Trained frames 0, 2, 6, 8 (gains 0.8, 1.1, 1.3, 0.95) and frame 3 withheld between 2 and 6,
+    a quarter of the way: blur_exposure's gain is 1.1^(3/4) 1.3^(1/4) (interpolated in log),
+    affine_exposure's a and b the same weighted means of the two frames'; no blur is applied.
+    The bugs it catches: the raw render for a withheld frame, one neighbour's exposure, the
+    weights swapped, a neighbour's blur applied."""
+    (blur, affine), gains, image = _trained_models(indices=(0, 2, 6, 8))
+    expected = image * gains[1] ** 0.75 * gains[2] ** 0.25
     torch.testing.assert_close(blur.predict_exposure(image, 3), expected, rtol=1e-6, atol=1e-6)
-    offset = torch.tensor([0.01, -0.02, 0.03]) * 1.5  # frames 2 and 4 hold offsets 1 and 2 times that
+    offset = torch.tensor([0.01, -0.02, 0.03]) * 1.25  # frames 2 and 6 hold offsets 1 and 2 times that
     torch.testing.assert_close(affine.predict_exposure(image, 3), expected + offset, rtol=1e-6, atol=1e-6)
     assert BlurExposureCamera(BlurExposureCameraConfig()).predict_exposure(image, 3) is image
 

@@ -70,30 +70,34 @@ def test_render_quality_applies_the_valid_pixel_and_alpha_rules():
 
 def test_render_quality_scores_input_frames_through_their_fitted_camera_model():
     """A training view of a frame the camera model was applied to is scored through it (the
-    paper's Ĉ); a view of an input frame the model never trained (a held-out frame) through the
-    exposure it predicts from the trained frames before and after it (frames 2 and 6 with gains
-    1 and 2: frame 4 gets √2, frame 5 2^(3/4)); a view without a frame index (a novel view) raw.
-    The bugs it catches: held-out frames scored raw or at a neighbour's gain, the interpolation
-    weights swapped (frame 5 would get 2^(1/4))."""
+    paper's Ĉ, its blur included); a view of an input frame the model never trained (a held-out
+    frame) through the exposure it predicts from the trained frames before and after it (frames
+    2 and 6 with gains 1 and 2: frame 4 gets √2, frame 5 2^(3/4); no blur); a view without a
+    frame index (a novel view) raw. The bugs it catches: held-out frames scored raw or at a
+    neighbour's gain, the interpolation weights swapped (frame 5 would get 2^(1/4)), fitted
+    frames scored by the prediction (their blur lost)."""
     from omnimap_plugins.cameras.blur_exposure import BlurExposureCamera, BlurExposureCameraConfig
 
     h, w = 8, 8
     K = np.array([[10.0, 0, 3.5], [0, 10.0, 3.5], [0, 0, 1]])
-    rgb = torch.full((h, w, 3), 0.4)
+    rgb = 0.1 + 0.35 * torch.rand((h, w, 3), generator=torch.Generator().manual_seed(0))  # under 1 at gain 2: no clipping
     camera = BlurExposureCamera(BlurExposureCameraConfig())
-    for frame, gain in ((2, 1.0), (6, 2.0)):
+    for frame, gain, shift in ((2, 1.0, 0.0), (6, 2.0, 0.5)):  # frame 6: a 2 px shift (half-image units)
+        weights, offset = (group["params"][0] for group in camera.param_groups(frame))
         with torch.no_grad():
-            camera.param_groups(frame)[0]["params"][0].copy_(torch.tensor([gain / 2, gain / 2]))
+            weights.copy_(torch.tensor([gain / 2, gain / 2]))
+            offset.copy_(torch.tensor([shift, 0.0]))
         camera.apply(rgb, frame)
+    fitted = camera.apply(rgb, 6).detach().numpy()
     depth = np.ones((h, w), np.float32)
-    view = lambda name, value, index=None: ReferenceView(name, K, np.eye(4), np.full((h, w, 3), value, np.float32), depth,
+    view = lambda name, image, index=None: ReferenceView(name, K, np.eye(4), np.asarray(image, np.float32), depth,
                                                          frame_index=index)
-    views = [view("fitted", 0.8, 6), view("between", 0.4 * 2 ** 0.5, 4), view("three_quarters", 0.4 * 2 ** 0.75, 5),
-             view("beyond", 0.8, 9), view("novel", 0.6)]
+    views = [view("fitted", fitted, 6), view("between", rgb * 2 ** 0.5, 4), view("three_quarters", rgb * 2 ** 0.75, 5),
+             view("beyond", rgb * 2.0, 9), view("novel", rgb)]
     result = render_quality(FixedRender(rgb, torch.ones(h, w), torch.ones(h, w)), None, views, torch.zeros(3), sensor=camera)
-    for name in ("fitted", "between", "three_quarters", "beyond"):
+    for name in ("fitted", "between", "three_quarters", "beyond", "novel"):
         assert result["per_view"][name]["psnr"] > 100, name  # float32 rounding only
-    assert result["per_view"]["novel"]["psnr"] == pytest.approx(20 * math.log10(1 / 0.2), abs=1e-4)
+    assert float(np.abs(fitted - 2.0 * rgb.numpy()).max()) > 0.05  # the blur is visible in the fitted view
 
 
 def test_mesh_renderer_interpolates_vertex_colours_and_gives_depth():

@@ -91,7 +91,10 @@ def test_every_surface_voxel_holds_a_gaussian_with_noisy_depth(runs):
 def test_withheld_frames_are_never_mapped_and_are_scored_against_the_tsdf_colours(runs):
     """Stream positions 4, 9, 14, 19 (``holdout_every=5``) are withheld: no camera, no Gaussian
     step, no TSDF integration; they are scored with the field and with the TSDF mesh's colours,
-    which the field beats. The bug it catches: held-out frames leaking into the map."""
+    which the field beats; ``heldout_camera_model`` scores the same frames at the exposure the
+    camera model predicts (the room's exposure is drawn anew every frame, so it differs from the
+    raw score). The bugs it catches: held-out frames leaking into the map; the camera model not
+    passed to the held-out frames' second score."""
     result, out = runs["mapped"]
     cameras = json.loads((out / "trajectory.json").read_text())
     rendering = result.metrics["rendering"]
@@ -101,6 +104,9 @@ def test_withheld_frames_are_never_mapped_and_are_scored_against_the_tsdf_colour
     assert rendering["heldout_tsdf_mesh"]["views"] == 4
     assert rendering["heldout"]["psnr"] > rendering["heldout_tsdf_mesh"]["psnr"] + 1.0
     assert rendering["heldout"]["depth_l1_gt_cm"] > 0
+    through = rendering["heldout_camera_model"]
+    assert sorted(through["per_view"]) == sorted(rendering["heldout"]["per_view"])
+    assert abs(through["psnr"] - rendering["heldout"]["psnr"]) > 0.01
 
 
 @pytest.mark.slow

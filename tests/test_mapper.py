@@ -33,7 +33,7 @@ from .test_cli import omnimap
 FRAMES = 10
 MAP = ["experiment=tiny", f"dataset.num_frames={FRAMES}", "segmenter=dataset_masks", "encoder=sbert", "fusion.cadence=frames", "fusion.instance_skip=2",
        "gaussians=incremental", "gaussians.rasterizer=cpu_kernel", "gaussians.warmup_iters=20", "gaussians.window_size=1",
-       "gaussians.post_iters=10", "camera=blur_exposure", "mapping.num_threads=1", "mapping.render_mesh_voxel_size=0.03",
+       "gaussians.post_iters=10", "camera=motion_exposure", "mapping.num_threads=1", "mapping.render_mesh_voxel_size=0.03",
        "eval.enabled=false"]
 
 
@@ -314,6 +314,22 @@ def test_an_old_saved_config_gets_the_export_keys_its_map_was_built_with(tmp_pat
                                                              "fusion": {"min_observations": min_observations, "min_voxels": 15}}))
     fusion = _saved_config(tmp_path).fusion
     assert (fusion.min_observed_share, fusion.min_observations_floor, fusion.view_fraction) == (share, floor, 0.25)
+
+
+@pytest.mark.parametrize("camera, motion", [({"name": "motion_exposure"}, "free"),
+                                           ({"name": "motion_exposure", "motion": "trajectory"}, "trajectory"),
+                                           ({"name": "identity"}, None)])
+def test_an_old_saved_config_gets_the_camera_motion_its_map_was_built_with(tmp_path, camera, motion):
+    """A motion_exposure map saved before ``camera.motion`` existed fitted the free motion: the
+    Mapper's resume and ``omnimap eval`` read its config with motion=free (the default,
+    trajectory, would not load its saved parameters). Bugs caught: the key left to the
+    default; an explicit form overwritten; the key added to another camera model."""
+    from omnimap_apps.evaluate import load_run_config
+    from omnimap_core.mapper import _saved_config
+
+    (tmp_path / "config.yaml").write_text(OmegaConf.to_yaml({"camera": camera, "eval": {}}))
+    for cfg in (_saved_config(tmp_path), load_run_config(tmp_path, [])):
+        assert cfg.camera.get("motion") == motion
 
 
 BLOCK_OPEN3D = """

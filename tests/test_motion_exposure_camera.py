@@ -259,7 +259,8 @@ def test_the_default_fraction_rate_recovers_the_synthetic_sensors_shutter(room):
     blurred = gain * torch.stack([render(room, source.pose(s))[0] for s in np.linspace(29.2, 30.0, 8)]).mean(0)
     for target, shutter in ((blurred, 0.8), (gain * image, 0.0)):
         camera = trajectory_camera(source.pose(29), source.pose(30))
-        camera.state_dict()  # the path is recorded at observation, before any parameter exists
+        recorded = camera.state_dict()  # the path is recorded at observation, before any parameter exists
+        assert list(recorded["path_frames"]) == [1] and len(recorded["frames"]) == 0
         optimiser = torch.optim.Adam(camera.param_groups(1))
         for _ in range(100):
             optimiser.zero_grad()

@@ -191,14 +191,14 @@ def test_ablation_presets_change_one_component_of_the_full_model(compose_config)
     assert full["dataset.motion_blur"] is True
     assert {k: v for k, v in full.items() if k.startswith("gaussians.")} == {k: v for k, v in default_gaussians.items() if k.startswith("gaussians.")}
     assert (full["camera.name"], full["fusion.strategy"], full["segmenter.name"], full["encoder.name"]) == \
-        ("blur_exposure", "probabilistic", "dataset_masks", "sbert")
+        ("motion_exposure", "probabilistic", "dataset_masks", "sbert")
     for name, changes in ABLATIONS.items():
         ablated = _flat(compose_config([f"experiment=ablation/{name}"]))
         differing = {k for k in full.keys() | ablated.keys() if full.get(k) != ablated.get(k)}
         if name == "no_camera_model":  # the blur / exposure model's own parameters go with it
-            from omnimap_plugins.cameras.blur_exposure import BlurExposureCameraConfig
+            from omnimap_plugins.cameras.motion_exposure import MotionExposureCameraConfig
 
-            differing -= {f"camera.{field.name}" for field in dataclasses.fields(BlurExposureCameraConfig)}
+            differing -= {f"camera.{field.name}" for field in dataclasses.fields(MotionExposureCameraConfig)}
         assert differing == set(changes), name
         assert {key: ablated[key] for key in changes} == changes
     assert _flat(compose_config(["experiment=ablation/no_camera_model", "dataset.max_frames=4"]))["dataset.max_frames"] == 4

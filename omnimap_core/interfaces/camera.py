@@ -11,8 +11,9 @@ import torch
 class CameraModel(ABC):
     """Per-frame differentiable image formation applied after rasterization.
 
-    Novel-view renders and evaluation use the raw render C̄; only the training loss sees
-    :meth:`apply`'s output. Parameters are per input frame (the paper's four per-frame values);
+    Novel-view renders use the raw render C̄; the training loss sees :meth:`apply_view`'s
+    output, and the evaluation scores input frames both raw and through the model (held-out
+    frames through :meth:`predict_exposure`). Parameters are per input frame (the paper's four per-frame values);
     the model creates them the first time a frame index is seen.
     """
 

@@ -131,8 +131,11 @@ class BlurExposureCamera(CameraModel):
         neighbours = stream_neighbours(int(frame_index), sorted(self._image_sizes))
         if not neighbours:
             return image
-        log_gain = sum(weight * math.log(float(self._frames[i][0].detach().sum())) for i, weight in neighbours)
-        return image * math.exp(log_gain)
+        gains = {i: float(self._frames[i][0].detach().sum()) for i, _ in neighbours}
+        if min(gains.values()) <= 0:
+            raise ValueError(f"camera: frames {sorted(i for i, g in gains.items() if g <= 0)} have gains ω_raw + ω_trans <= 0 "
+                             f"({gains}); no exposure can be predicted from them for frame {frame_index}")
+        return image * math.exp(sum(weight * math.log(gains[i]) for i, weight in neighbours))
 
     def normalise_exposure(self) -> float:
         """The gain is ω_raw + ω_trans: both weights of every trained frame are divided by the

@@ -32,7 +32,9 @@ T_rel = T_frame⁻¹ T_previous (first order in the motion, as the samples' stra
 ``free``, r (radians, axis-angle) and t (metres, camera axes) from 0. The poses are known (the
 map's input), and an exposure's motion is a fraction of the way between frames, its shutter time
 over the frame interval, for a camera that moves smoothly: one value a frame where ``free`` fits
-six, and a sharp frame's is one value to keep at 0. The first mapped frame, with no previous
+six, and a sharp frame's is one value to keep at 0. The previous frame is the previous *mapped*
+one: with ``dataset.stride`` > 1, or after a frame withheld from mapping, the path spans several
+frame intervals and the same shutter fits a proportionally smaller s. The first mapped frame, with no previous
 pose, gets no motion in that form (its gains still fit).
 """
 
