@@ -13,8 +13,8 @@ class CameraModel(ABC):
 
     Novel-view renders use the raw render C̄; the training loss sees :meth:`apply_view`'s
     output, and the evaluation scores input frames both raw and through the model (held-out
-    frames through :meth:`predict_exposure`). Parameters are per input frame (the paper's four per-frame values);
-    the model creates them the first time a frame index is seen.
+    frames through :meth:`predict_exposure`). Parameters are per input frame (the paper's four
+    per-frame values); the model creates them the first time a frame index is seen.
     """
 
     @abstractmethod
