@@ -22,10 +22,9 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import time
 
 import torch
-from results import commit, machine, run_pipeline, write_section
+from results import commit, machine, median_ms, run_pipeline, write_section
 
 from omnimap_core.gaussians.fused_ssim import TargetStatistics, fused_ssim, unavailable_reason
 from omnimap_core.gaussians.fused_geometry import fused_geometry_loss
@@ -34,17 +33,6 @@ from omnimap_core.gaussians.normals import normals_from_depth
 
 NAME, TITLE = "bench_loss", "Mapping loss: fused SSIM vs torch"
 SIZES = [(320, 240), (640, 480)]
-
-
-def median_ms(function, repeats: int) -> float:
-    for _ in range(2):
-        function()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        function()
-        times.append(time.perf_counter() - start)
-    return 1e3 * statistics.median(times)
 
 
 def loss_step(width: int, height: int, impl: str, geometry: str = "torch"):

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import platform
 import re
+import statistics
 import subprocess
+import time
 from pathlib import Path
 
 import torch
@@ -70,3 +72,15 @@ def write_section(name: str, title: str, body: str) -> None:
     else:
         text += f"\n## {title}\n\n`benchmarks/{name}.py --write`.\n\n{block}\n"
     results.write_text(text)
+
+
+def median_ms(function, repeats: int) -> float:
+    """Median milliseconds of ``repeats`` calls of ``function`` after two warm-up calls."""
+    for _ in range(2):
+        function()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        function()
+        times.append(time.perf_counter() - start)
+    return 1e3 * statistics.median(times)

@@ -251,14 +251,16 @@ def test_the_default_fraction_rate_recovers_the_synthetic_sensors_shutter(room):
     shutter 0.8 (the straight path between the two poses against the orbit's arc), the gain within
     2 %; the same frame taken sharp keeps its fraction within 0.05 of 0. The bugs it catches: a
     learning rate too small to get there (10x), the motion's direction (the fit then goes
-    negative or stalls)."""
+    negative or stalls). The model samples the motion 8 times here, as the sensor does, so the
+    fraction is the shutter; the default 4 samples spread an image wider over the same path and
+    fit a shorter one (~0.73 here)."""
     source, _ = room
     K = torch.tensor(source.K)
     image, depth = render(room, source.pose(30))
     gain = 1.1
     blurred = gain * torch.stack([render(room, source.pose(s))[0] for s in np.linspace(29.2, 30.0, 8)]).mean(0)
     for target, shutter in ((blurred, 0.8), (gain * image, 0.0)):
-        camera = trajectory_camera(source.pose(29), source.pose(30))
+        camera = trajectory_camera(source.pose(29), source.pose(30), motion_samples=8)
         recorded = camera.state_dict()  # the path is recorded at observation, before any parameter exists
         assert list(recorded["path_frames"]) == [1] and len(recorded["frames"]) == 0
         optimiser = torch.optim.Adam(camera.param_groups(1))

@@ -70,8 +70,10 @@ class MotionExposureCameraConfig:
     #: ``lr_rotation`` for a surface 2 m away
     lr_translation: float = 3.6e-3
     #: samples of the exposure's motion (the raw render and N - 1 warped copies): the
-    #: discretised integral of the paper's Eq. (blur); 2 is the paper's one copy
-    motion_samples: int = 8
+    #: discretised integral of the paper's Eq. (blur); 2 is the paper's one copy. 4 scored as 8
+    #: on the selection seed and the three reported seeds of the sensor-effects room and on the
+    #: clean room, at less cost (benchmarks/RESULTS.md, "Camera model: fewer motion samples")
+    motion_samples: int = 4
     #: the motion's form: "trajectory" (a fraction per frame of the camera's motion since the
     #: previous mapped frame) or "free" (r, t per frame; module docstring); "trajectory" scored
     #: higher on all four seeds of the sensor-effects room (benchmarks/RESULTS.md, "Camera model:
