@@ -10,11 +10,21 @@ refinement, the same with it, and the schedule without refinement through ``moti
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
+import torch
 
 from omnimap_apps.run import MappingPipeline
+from omnimap_plugins.cameras.identity import IdentityCamera, IdentityCameraConfig
+from omnimap_plugins.gaussians.incremental import IncrementalGaussians, IncrementalGaussiansConfig
+from omnimap_plugins.rasterizers.cpu_kernel import CpuKernelRasterizer, CpuKernelRasterizerConfig
+
+from omnimap_core.gaussians.keyframe_store import TrainingView
+from omnimap_core.gaussians.normals import normals_from_depth
+from omnimap_core.interfaces import RenderCamera
+from omnimap_core.interfaces.errors import ConfigError
 
 SCENE = ["experiment=sensor_effects", "dataset.width=160", "dataset.height=120", "dataset.focal=130.0",
          "dataset.num_frames=100", "dataset.max_frames=20", "dataset.novel_views=2", "mapping.holdout_every=5",
@@ -126,3 +136,70 @@ def test_the_motion_camera_fits_the_blurred_frames_through_the_trainer(runs):
     assert np.median(blurred) >= 1.5 and np.median(blurred) >= 2 * np.median(sharp), (blurred, sharp)
     rendering = result.metrics["rendering"]
     assert rendering["train_camera_model"]["psnr"] > rendering["train"]["psnr"] + 1.0, rendering
+
+
+def translucent_wall_trained(loss_depth: str, geometry_impl: str, train: str = "depths",
+                             missing_opacity: float = 1.0) -> tuple[float, float]:
+    """A white wall of Gaussians 5 cm behind the sensor's wall at 2 m, with an accumulated opacity
+    of ~0.85, trained 300 steps; the image centre's mean (accumulated opacity α, Σwz / α) at the
+    end. ``train="depths"``: only their depths, on the depth term alone. ``"opacities"``: only
+    their opacities, on the depth term and, at a small weight, the colour against a grey of 0.7 on
+    black (where the colour alone would settle α)."""
+    width, height, wall = 48, 40, 2.0
+    K = torch.tensor([[40.0, 0.0, 23.5], [0.0, 40.0, 19.5], [0.0, 0.0, 1.0]])
+    camera = RenderCamera(K, torch.eye(4), width, height)
+    u, v = torch.meshgrid(torch.linspace(-1.6, 1.6, 17), torch.linspace(-1.4, 1.4, 15), indexing="ij")
+    means = torch.stack([u.flatten(), v.flatten(), torch.full((u.numel(),), wall + 0.05)], dim=1)
+    n = len(means)
+    start = {"means": means, "quats": torch.tensor([[1.0, 0.0, 0.0, 0.0]]).repeat(n, 1),
+             "log_scales": torch.full((n, 3), math.log(0.12)), "opacity_logits": torch.full((n,), 0.5),
+             "sh_dc": torch.full((n, 1, 3), 0.5 / 0.28209479177387814), "sh_rest": torch.zeros(n, 0, 3)}
+    optimizer = IncrementalGaussians(IncrementalGaussiansConfig(
+        loss_depth=loss_depth, loss_missing_opacity=missing_opacity, loss_geometry_impl=geometry_impl,
+        loss_alpha=0.0 if train == "depths" else 0.02,
+        loss_ssim=0.0, loss_normal=0.0, lr_means=2e-3 if train == "depths" else 0.0,
+        lr_opacity=0.01 if train == "opacities" else 0.0, lr_colors=0.0, lr_scaling=0.0, lr_rotation=0.0,
+        cull_cell_size=None))
+    optimizer.bind(CpuKernelRasterizer(CpuKernelRasterizerConfig(threads=1)), IdentityCamera(IdentityCameraConfig()))
+    optimizer._replace_parameters(lambda name, old, state: start[name].clone())
+    depth = torch.full((height, width), wall)
+    view = TrainingView(0, camera, torch.full((height, width, 3), 0.7), depth, normals_from_depth(depth, K))
+    for _ in range(300):
+        optimizer._iterate([view], "all")
+        with torch.no_grad():  # the depths alone: sideways the Gaussians would open or close the wall's gaps
+            optimizer.params["means"][:, :2] = means[:, :2]
+    with torch.no_grad():
+        out = optimizer.rasterizer.render(optimizer.gaussians(), camera, torch.zeros(3))
+    centre = (slice(15, 25), slice(18, 30))
+    return out.alpha[centre].mean().item(), out.opaque_depth()[centre].mean().item()
+
+
+@pytest.mark.parametrize("geometry_impl", ["torch", "auto"])
+def test_the_separated_depth_loss_puts_translucent_gaussians_on_the_surface(geometry_impl):
+    """The depth term on Σwz (the paper's D̂) is met only with the Gaussians z (1 − α) / α behind
+    the surface where the accumulated opacity α is short of 1; ``loss_depth=separated`` is met on
+    it. Catches the option ignored (the wall then ends near 2 / α) and Σwz in place of D̄ in the
+    left-over transmittance's share (Σwz (2 − α) = 2 m: the wall then ends ~5 cm behind)."""
+    alpha, expected = translucent_wall_trained("expected", geometry_impl)
+    assert 0.8 < alpha < 0.97
+    behind = 2.0 / alpha  # where Σwz = 2 m with the Gaussians at one depth
+    assert expected == pytest.approx(behind, abs=0.25 * (behind - 2.0))
+    assert translucent_wall_trained("separated", geometry_impl)[1] == pytest.approx(2.0, abs=0.01)
+
+
+def test_the_separated_depth_loss_charges_a_missing_opacity_as_the_papers_does():
+    """Gaussians that cannot move and sit 5 cm behind the surface, their opacities trained: on Σwz
+    the depth term pays for more opacity (Σwz = 2.05 α falls short of 2 m below α = 0.98) and
+    drives α past what the colour asks (0.7); the separated form's (1 − α) z does the same, and
+    with its weight λ = 0 the colour alone settles α. Catches that part left out or its weight
+    ignored (the field then turns translucent, or stays opaque at λ = 0)."""
+    for loss_depth in ("expected", "separated"):
+        assert translucent_wall_trained(loss_depth, "auto", train="opacities")[0] > 0.9, loss_depth
+    assert translucent_wall_trained("separated", "auto", train="opacities", missing_opacity=0.0)[0] == pytest.approx(0.7, abs=0.05)
+
+
+def test_a_bad_depth_term_is_refused_by_name():
+    with pytest.raises(ConfigError, match="gaussians.loss_depth"):
+        IncrementalGaussians(IncrementalGaussiansConfig(loss_depth="normalised"))
+    with pytest.raises(ConfigError, match="gaussians.loss_missing_opacity"):
+        IncrementalGaussians(IncrementalGaussiansConfig(loss_depth="separated", loss_missing_opacity=-1.0))

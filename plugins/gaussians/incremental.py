@@ -57,6 +57,7 @@ log = logging.getLogger(__name__)
 SH_C0 = 0.28209479177387814  # degree-0 spherical-harmonics constant: rgb = 0.5 + C0 * f_dc
 PARAMETERS = ("means", "sh_dc", "sh_rest", "opacity_logits", "log_scales", "quats")
 ADAM_ROWS = ("all", "visible")
+LOSS_DEPTHS = ("expected", "separated")
 
 
 @dataclass
@@ -127,6 +128,19 @@ class IncrementalGaussiansConfig:
     #: the depth and normal terms' implementation: auto (compiled, omnimap_core.gaussians.fused_geometry,
     #: where it builds and the device is the CPU, else torch), fused (an error where unavailable) or torch
     loss_geometry_impl: str = "auto"
+    #: the depth term, per pixel with sensor depth z: "expected", |Σ w z − z| (the paper's D̂ and the
+    #: official code's), or "separated", |D̄ − z| + λ (1 − α) z with D̄ = Σ w z / α (the opaque part's
+    #: depth, which the meshes and depth maps use), α the accumulated opacity and λ
+    #: ``loss_missing_opacity``. Where α stays short of 1, "expected" is met with the Gaussians
+    #: z (1 − α) / α behind the surface (2-5 mm on the synthetic rooms); "separated" at λ = 1 is an
+    #: upper bound of it, equal where D̄ = z: a missing opacity is charged as there, but no depth
+    #: offset pays for it. D̄'s error takes the gradient of Σ w z (α's share held constant: no 1/α
+    #: at faint pixels); the normal term is on D̄. The paper's form stays the default: "separated"
+    #: makes the rendered-depth mesh more accurate, not more than the TSDF's on noisy depth, and a
+    #: smaller λ turns the field translucent (benchmarks/RESULTS.md, "The depth term")
+    loss_depth: str = "expected"
+    #: λ of "separated" (>= 0)
+    loss_missing_opacity: float = 1.0
     #: visible-set culling (:mod:`omnimap_core.gaussians.culling`): each training view renders only
     #: the Gaussians of the cells (cubes of this side, metres) that may reach its image, with the
     #: same image and gradients as rendering all of them; one-view steps of every row (the
@@ -192,6 +206,10 @@ class IncrementalGaussians(GaussianOptimizer):
         self.cells = CellIndex(config.cull_cell_size) if config.cull_cell_size else None
         #: the centres' and scales' (tensor, version) when the cell index last knew them
         self._indexed_geometry: tuple = ()
+        if config.loss_depth not in LOSS_DEPTHS:
+            raise ConfigError(f"gaussians.loss_depth: one of {', '.join(LOSS_DEPTHS)}, got {config.loss_depth!r}")
+        if not config.loss_missing_opacity >= 0:
+            raise ConfigError(f"gaussians.loss_missing_opacity: must be >= 0, got {config.loss_missing_opacity}")
         for key in ("adam_rows", "post_adam_rows"):
             if getattr(config, key) not in ADAM_ROWS:
                 raise ConfigError(f"gaussians.{key}: one of {', '.join(ADAM_ROWS)}, got {getattr(config, key)!r}")
@@ -469,10 +487,21 @@ class IncrementalGaussians(GaussianOptimizer):
             with record_function("gaussians.loss"):
                 # the fused SSIM filters the keyframe's image once, on its first iteration
                 ssim_target = view.ssim_target if self.ssim_impl == "fused" else None
+                render_depth, missing_opacity = render.depth, None
+                if self.config.loss_depth == "separated":
+                    opaque_depth = (render.depth / render.alpha.clamp_min(1e-6)).detach()
+                    render_depth = render.depth + (1.0 - render.alpha) * opaque_depth  # the value of D̄
+                    has_depth = view.depth > 0
+                    missing_opacity = ((1.0 - render.alpha) * view.depth)[has_depth].mean() if bool(has_depth.any()) else None
                 # the fused depth / normal terms derive the render's normals themselves: not computed here then
-                render_normals = None if self.geometry_impl == "fused" else render.normals
-                loss, parts = mapping_loss(sensor_rgb, render.depth, render_normals, view.rgb, view.depth, view.normals,
+                render_normals = None
+                if self.geometry_impl != "fused":
+                    render_normals = render.normals if render_depth is render.depth else normals_from_depth(render_depth, view.camera.K)
+                loss, parts = mapping_loss(sensor_rgb, render_depth, render_normals, view.rgb, view.depth, view.normals,
                                            self.loss_weights, self.ssim_impl, ssim_target, self.geometry_impl, view.camera.K)
+                if missing_opacity is not None:  # the separated depth term's λ (1 − α) z, at the depth term's weight
+                    loss = loss + (1.0 - self.loss_weights.alpha) * self.config.loss_missing_opacity * missing_opacity
+                    parts["missing_opacity"], parts["total"] = float(missing_opacity.detach()), float(loss.detach())
             with record_function("gaussians.backward"):
                 loss.backward()
                 if active is None:
