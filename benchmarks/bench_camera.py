@@ -28,7 +28,7 @@ MOTION_SAMPLES = (2, 4, 8)
 
 
 def models() -> dict[str, object]:
-    """Each model after it has seen frame 1 move 2 cm and 0.5° from frame 0 (the trajectory's path)."""
+    """Fresh models; the trajectory-form ones have seen frame 1 move 2 cm and 0.5° from frame 0."""
     step = np.eye(4)
     angle = math.radians(0.5)
     step[:3, :3] = [[math.cos(angle), 0.0, math.sin(angle)], [0.0, 1.0, 0.0], [-math.sin(angle), 0.0, math.cos(angle)]]
@@ -70,10 +70,12 @@ def main() -> None:
     parser.add_argument("--write", action="store_true")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    rows = []
-    for name, camera in models().items():
-        rows.append((name, *(time_model(camera, w, h, args.repeats) for w, h in SIZES)))
-        print(f"{name}: " + ", ".join(f"{ms:.1f} ms at {w}x{h}" for ms, (w, h) in zip(rows[-1][1:], SIZES)), flush=True)
+    times: dict[str, list[float]] = {}
+    for width, height in SIZES:  # fresh models for each size: time_model moves their parameters once
+        for name, camera in models().items():
+            times.setdefault(name, []).append(time_model(camera, width, height, args.repeats))
+            print(f"{name}: {times[name][-1]:.1f} ms at {width}x{height}", flush=True)
+    rows = [(name, *values) for name, values in times.items()]
     header = "| camera model | " + " | ".join(f"{w}x{h} ms" for w, h in SIZES) + " |"
     table = [header, "|" + "---|" * (len(SIZES) + 1)]
     table += [f"| {name} | " + " | ".join(f"{ms:.1f}" for ms in times) + " |" for name, *times in rows]

@@ -5,6 +5,7 @@ not: the voxel-coloured initialisation alone renders the room at ~22 dB).
 Four runs of the first 20 frames of ``experiment=sensor_effects`` at 160x120, every 5th frame
 withheld: initialisation only (no iteration), the paper's per-frame schedule without the final
 refinement, the same with it, and the schedule without refinement through ``motion_exposure``.
+Then the depth term's forms (``gaussians.loss_depth``) on a wall of Gaussians in front of one camera.
 """
 
 from __future__ import annotations
@@ -18,9 +19,10 @@ import torch
 
 from omnimap_apps.run import MappingPipeline
 from omnimap_plugins.cameras.identity import IdentityCamera, IdentityCameraConfig
-from omnimap_plugins.gaussians.incremental import IncrementalGaussians, IncrementalGaussiansConfig
+from omnimap_plugins.gaussians.incremental import SH_C0, IncrementalGaussians, IncrementalGaussiansConfig
 from omnimap_plugins.rasterizers.cpu_kernel import CpuKernelRasterizer, CpuKernelRasterizerConfig
 
+from omnimap_core.gaussians.fused_geometry import unavailable_reason as fused_geometry_unavailable
 from omnimap_core.gaussians.keyframe_store import TrainingView
 from omnimap_core.gaussians.normals import normals_from_depth
 from omnimap_core.interfaces import RenderCamera
@@ -153,7 +155,7 @@ def translucent_wall_trained(loss_depth: str, geometry_impl: str, train: str = "
     n = len(means)
     start = {"means": means, "quats": torch.tensor([[1.0, 0.0, 0.0, 0.0]]).repeat(n, 1),
              "log_scales": torch.full((n, 3), math.log(0.12)), "opacity_logits": torch.full((n,), 0.5),
-             "sh_dc": torch.full((n, 1, 3), 0.5 / 0.28209479177387814), "sh_rest": torch.zeros(n, 0, 3)}
+             "sh_dc": torch.full((n, 1, 3), 0.5 / SH_C0), "sh_rest": torch.zeros(n, 0, 3)}
     optimizer = IncrementalGaussians(IncrementalGaussiansConfig(
         loss_depth=loss_depth, loss_missing_opacity=missing_opacity, loss_geometry_impl=geometry_impl,
         loss_alpha=0.0 if train == "depths" else 0.02,
@@ -181,7 +183,7 @@ def test_the_separated_depth_loss_puts_translucent_gaussians_on_the_surface(geom
     it. Catches the option ignored (the wall then ends near 2 / α) and Σwz in place of D̄ in the
     left-over transmittance's share (Σwz (2 − α) = 2 m: the wall then ends ~5 cm behind)."""
     alpha, expected = translucent_wall_trained("expected", geometry_impl)
-    assert 0.8 < alpha < 0.97
+    assert 0.8 < alpha < 0.9  # where Σwz (2 − α) = 2 m ends > 1 cm behind: 2 / (α (2 − α)) > 2.01 below α = 0.93
     behind = 2.0 / alpha  # where Σwz = 2 m with the Gaussians at one depth
     assert expected == pytest.approx(behind, abs=0.25 * (behind - 2.0))
     assert translucent_wall_trained("separated", geometry_impl)[1] == pytest.approx(2.0, abs=0.01)
@@ -203,3 +205,37 @@ def test_a_bad_depth_term_is_refused_by_name():
         IncrementalGaussians(IncrementalGaussiansConfig(loss_depth="normalised"))
     with pytest.raises(ConfigError, match="gaussians.loss_missing_opacity"):
         IncrementalGaussians(IncrementalGaussiansConfig(loss_depth="separated", loss_missing_opacity=-1.0))
+
+
+@pytest.mark.skipif(fused_geometry_unavailable() is not None, reason=f"fused depth / normal terms: {fused_geometry_unavailable()}")
+def test_the_separated_depth_and_normal_terms_agree_between_torch_and_fused():
+    """The separated term's normal term compares the normals of D̄; the torch path computes them
+    from the depth it is given, the fused one derives them itself. On a wall whose opacity varies
+    from Gaussian to Gaussian (so D̄ and Σwz have different normals), both give the first step's
+    gradient of the means (Adam's first moment / (1 − β1)) to float32 rounding. Catches the torch
+    path fed the render's own normals (those of Σwz)."""
+    width, height = 48, 40
+    K = torch.tensor([[40.0, 0.0, 23.5], [0.0, 40.0, 19.5], [0.0, 0.0, 1.0]])
+    camera = RenderCamera(K, torch.eye(4), width, height)
+    generator = torch.Generator().manual_seed(0)
+    u, v = torch.meshgrid(torch.linspace(-1.6, 1.6, 17), torch.linspace(-1.4, 1.4, 15), indexing="ij")
+    means = torch.stack([u.flatten(), v.flatten(), 2.0 + 0.3 * u.flatten()], dim=1)  # a wall slanted in x
+    n = len(means)
+    start = {"means": means, "quats": torch.tensor([[1.0, 0.0, 0.0, 0.0]]).repeat(n, 1),
+             "log_scales": torch.full((n, 3), math.log(0.12)), "opacity_logits": 2.0 * torch.randn(n, generator=generator),
+             "sh_dc": torch.zeros(n, 1, 3), "sh_rest": torch.zeros(n, 0, 3)}
+    depth = 2.0 + 0.01 * torch.randn(height, width, generator=generator)
+    view = TrainingView(0, camera, torch.zeros(height, width, 3), depth, normals_from_depth(depth, K))
+    gradients = {}
+    for impl in ("torch", "fused"):
+        optimizer = IncrementalGaussians(IncrementalGaussiansConfig(
+            loss_depth="separated", loss_geometry_impl=impl, loss_alpha=0.5, loss_ssim=0.0, loss_normal=1.0,
+            cull_cell_size=None))
+        optimizer.bind(CpuKernelRasterizer(CpuKernelRasterizerConfig(threads=1)), IdentityCamera(IdentityCameraConfig()))
+        optimizer._replace_parameters(lambda name, old, state: start[name].clone())
+        optimizer._iterate([view], "all")
+        moment = optimizer.optimizer.state[optimizer.params["means"]]["exp_avg"]
+        gradients[impl] = moment / (1.0 - optimizer.optimizer.param_groups[0]["betas"][0])
+    scale = gradients["torch"].abs().max()
+    assert scale > 0
+    torch.testing.assert_close(gradients["fused"], gradients["torch"], rtol=0.0, atol=1e-4 * float(scale))

@@ -130,12 +130,12 @@ class IncrementalGaussiansConfig:
     loss_geometry_impl: str = "auto"
     #: the depth term, per pixel with sensor depth z: "expected", |Σ w z − z| (the paper's D̂ and the
     #: official code's), or "separated", |D̄ − z| + λ (1 − α) z with D̄ = Σ w z / α (the opaque part's
-    #: depth, which the meshes and depth maps use), α the accumulated opacity and λ
+    #: depth, which the meshes and depth maps use where α >= 0.5), α the accumulated opacity and λ
     #: ``loss_missing_opacity``. Where α stays short of 1, "expected" is met with the Gaussians
-    #: z (1 − α) / α behind the surface (2-5 mm on the synthetic rooms); "separated" at λ = 1 is an
+    #: z (1 − α) / α behind the surface (4-5 mm on the synthetic rooms); "separated" at λ = 1 is an
     #: upper bound of it, equal where D̄ = z: a missing opacity is charged as there, but no depth
-    #: offset pays for it. D̄'s error takes the gradient of Σ w z (α's share held constant: no 1/α
-    #: at faint pixels); the normal term is on D̄. The paper's form stays the default: "separated"
+    #: offset pays for it. D̄'s error takes α times D̄'s gradient (no 1/α at faint pixels); the
+    #: normal term is on D̄. The paper's form stays the default: "separated"
     #: makes the rendered-depth mesh more accurate, not more than the TSDF's on noisy depth, and a
     #: smaller λ turns the field translucent (benchmarks/RESULTS.md, "The depth term")
     loss_depth: str = "expected"
@@ -487,19 +487,21 @@ class IncrementalGaussians(GaussianOptimizer):
             with record_function("gaussians.loss"):
                 # the fused SSIM filters the keyframe's image once, on its first iteration
                 ssim_target = view.ssim_target if self.ssim_impl == "fused" else None
-                render_depth, missing_opacity = render.depth, None
-                if self.config.loss_depth == "separated":
-                    opaque_depth = (render.depth / render.alpha.clamp_min(1e-6)).detach()
-                    render_depth = render.depth + (1.0 - render.alpha) * opaque_depth  # the value of D̄
-                    has_depth = view.depth > 0
-                    missing_opacity = ((1.0 - render.alpha) * view.depth)[has_depth].mean() if bool(has_depth.any()) else None
+                separated = self.config.loss_depth == "separated"
+                render_depth = render.depth
+                if separated:
+                    # Σwz + (1 − α) D̄ with D̄ constant: the value of D̄, α times its gradient
+                    depth_given_hit = (render.depth / render.alpha.clamp_min(1e-6)).detach()
+                    render_depth = render.depth + (1.0 - render.alpha) * depth_given_hit
+                    # mean over the pixels with sensor depth (0 elsewhere, so the sum needs no mask)
+                    missing_opacity = ((1.0 - render.alpha) * view.depth).sum() / (view.depth > 0).sum().clamp_min(1)
                 # the fused depth / normal terms derive the render's normals themselves: not computed here then
                 render_normals = None
                 if self.geometry_impl != "fused":
-                    render_normals = render.normals if render_depth is render.depth else normals_from_depth(render_depth, view.camera.K)
+                    render_normals = normals_from_depth(render_depth, view.camera.K) if separated else render.normals
                 loss, parts = mapping_loss(sensor_rgb, render_depth, render_normals, view.rgb, view.depth, view.normals,
                                            self.loss_weights, self.ssim_impl, ssim_target, self.geometry_impl, view.camera.K)
-                if missing_opacity is not None:  # the separated depth term's λ (1 − α) z, at the depth term's weight
+                if separated:  # the separated depth term's λ (1 − α) z, at the depth term's weight
                     loss = loss + (1.0 - self.loss_weights.alpha) * self.config.loss_missing_opacity * missing_opacity
                     parts["missing_opacity"], parts["total"] = float(missing_opacity.detach()), float(loss.detach())
             with record_function("gaussians.backward"):
