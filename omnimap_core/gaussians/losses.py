@@ -4,7 +4,10 @@
 
 The rgb terms compare the render after the camera model (Ĉ^cam) with the observed image; the
 normal term compares normals from the rendered depth with normals from the sensor depth (both
-from :func:`omnimap_core.gaussians.normals.normals_from_depth`).
+from :func:`omnimap_core.gaussians.normals.normals_from_depth`). "The rendered depth" is the
+caller's choice: the paper's Σwz, or with ``gaussians.loss_depth=separated`` the opaque depth
+Σwz / α, to which the trainer then adds λ (1 − α) z at the depth term's weight
+(:class:`omnimap_plugins.gaussians.incremental.IncrementalGaussiansConfig`).
 
 The SSIM has two implementations with the same value and gradient: ``pytorch_msssim`` under torch
 autograd (:func:`ssim_rgb`, any device and dtype) and the compiled one of
