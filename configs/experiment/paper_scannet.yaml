@@ -23,6 +23,7 @@ gaussians:
   loss_alpha: 0.8           # official on ScanNet
   loss_ssim: null           # 0.25 * alpha
   loss_normal: 0.05
+  loss_depth: expected       # the paper's depth term on Σwz, as the official code
 volumetric:
   voxel_size: 0.03          # paper
   trunc_voxel_multiplier: 8 # Open3D's default (VoxelBlockGrid.integrate): these presets' recorded rows used it

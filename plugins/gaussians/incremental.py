@@ -135,10 +135,11 @@ class IncrementalGaussiansConfig:
     #: z (1 − α) / α behind the surface (4-5 mm on the synthetic rooms); "separated" at λ = 1 is an
     #: upper bound of it, equal where D̄ = z: a missing opacity is charged as there, but no depth
     #: offset pays for it. D̄'s error takes α times D̄'s gradient (no 1/α at faint pixels); the
-    #: normal term is on D̄. The paper's form stays the default: "separated"
-    #: makes the rendered-depth mesh more accurate, not more than the TSDF's on noisy depth, and a
-    #: smaller λ turns the field translucent (benchmarks/RESULTS.md, "The depth term")
-    loss_depth: str = "expected"
+    #: normal term is on D̄. "separated" is the default: the rendered-depth mesh and depth maps
+    #: come out more accurate on every map measured, at the same PSNR; a smaller λ turns the field
+    #: translucent (benchmarks/RESULTS.md, "The depth term"). A saved map without this key was
+    #: trained with "expected" and keeps it (omnimap_core/config.py upgrade_saved_config)
+    loss_depth: str = "separated"
     #: λ of "separated" (>= 0)
     loss_missing_opacity: float = 1.0
     #: visible-set culling (:mod:`omnimap_core.gaussians.culling`): each training view renders only
