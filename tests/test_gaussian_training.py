@@ -239,3 +239,42 @@ def test_the_separated_depth_and_normal_terms_agree_between_torch_and_fused():
     scale = gradients["torch"].abs().max()
     assert scale > 0
     torch.testing.assert_close(gradients["fused"], gradients["torch"], rtol=0.0, atol=1e-4 * float(scale))
+
+
+def test_the_flattening_term_adds_its_weight_times_the_mean_smallest_scale_to_the_loss():
+    """``loss_flatten`` = w adds w · mean over the rendered Gaussians of their smallest standard
+    deviation: the first step's gradient of the log-scales (Adam's first moment / (1 − β1)) differs
+    from the same step without it by w · s_min / N on each Gaussian's smallest axis and by nothing
+    on the others. Catches the largest axis flattened, a sum for the mean, the term on log-scales
+    rather than scales, and the option ignored."""
+    width, height = 48, 40
+    K = torch.tensor([[40.0, 0.0, 23.5], [0.0, 40.0, 19.5], [0.0, 0.0, 1.0]])
+    camera = RenderCamera(K, torch.eye(4), width, height)
+    generator = torch.Generator().manual_seed(0)
+    u, v = torch.meshgrid(torch.linspace(-1.6, 1.6, 17), torch.linspace(-1.4, 1.4, 15), indexing="ij")
+    means = torch.stack([u.flatten(), v.flatten(), 2.0 + 0.3 * u.flatten()], dim=1)
+    n = len(means)
+    log_scales = math.log(0.1) + 0.3 * torch.randn(n, 3, generator=generator)
+    start = {"means": means, "quats": torch.nn.functional.normalize(torch.randn(n, 4, generator=generator), dim=1),
+             "log_scales": log_scales, "opacity_logits": torch.randn(n, generator=generator),
+             "sh_dc": torch.randn(n, 1, 3, generator=generator), "sh_rest": torch.zeros(n, 0, 3)}
+    depth = 2.0 + 0.01 * torch.randn(height, width, generator=generator)
+    view = TrainingView(0, camera, torch.rand(height, width, 3, generator=generator), depth, normals_from_depth(depth, K))
+    weight, gradients = 100.0, {}
+    for flatten in (0.0, weight):
+        optimizer = IncrementalGaussians(IncrementalGaussiansConfig(loss_flatten=flatten, cull_cell_size=None))
+        optimizer.bind(CpuKernelRasterizer(CpuKernelRasterizerConfig(threads=1)), IdentityCamera(IdentityCameraConfig()))
+        optimizer._replace_parameters(lambda name, old, state: start[name].clone())
+        optimizer._iterate([view], "all")
+        moment = optimizer.optimizer.state[optimizer.params["log_scales"]]["exp_avg"]
+        gradients[flatten] = moment.double() / (1.0 - optimizer.optimizer.param_groups[0]["betas"][0])
+    expected = torch.zeros(n, 3, dtype=torch.float64)
+    smallest = log_scales.argmin(dim=1)
+    expected[torch.arange(n), smallest] = weight * torch.exp(log_scales.double()).min(dim=1).values / n
+    scale = float(gradients[0.0].abs().max() + expected.abs().max())
+    torch.testing.assert_close(gradients[weight] - gradients[0.0], expected, rtol=0.0, atol=1e-5 * scale)
+
+
+def test_a_negative_flattening_weight_is_refused_by_name():
+    with pytest.raises(ConfigError, match="gaussians.loss_flatten"):
+        IncrementalGaussians(IncrementalGaussiansConfig(loss_flatten=-1.0))

@@ -142,6 +142,10 @@ class IncrementalGaussiansConfig:
     loss_depth: str = "separated"
     #: λ of "separated" (>= 0)
     loss_missing_opacity: float = 1.0
+    #: weight of the flattening term: the mean smallest standard deviation (m) of the Gaussians each
+    #: view is rendered with (PGSR's scale term |min(s1, s2, s3)|, weight 100 there; Chen et al.
+    #: 2024). Not the paper's: 0 leaves the Gaussians round (benchmarks/RESULTS.md "Flattening")
+    loss_flatten: float = 0.0
     #: visible-set culling (:mod:`omnimap_core.gaussians.culling`): each training view renders only
     #: the Gaussians of the cells (cubes of this side, metres) that may reach its image, with the
     #: same image and gradients as rendering all of them; one-view steps of every row (the
@@ -211,6 +215,8 @@ class IncrementalGaussians(GaussianOptimizer):
             raise ConfigError(f"gaussians.loss_depth: one of {', '.join(LOSS_DEPTHS)}, got {config.loss_depth!r}")
         if not config.loss_missing_opacity >= 0:
             raise ConfigError(f"gaussians.loss_missing_opacity: must be >= 0, got {config.loss_missing_opacity}")
+        if not config.loss_flatten >= 0:
+            raise ConfigError(f"gaussians.loss_flatten: must be >= 0, got {config.loss_flatten}")
         for key in ("adam_rows", "post_adam_rows"):
             if getattr(config, key) not in ADAM_ROWS:
                 raise ConfigError(f"gaussians.{key}: one of {', '.join(ADAM_ROWS)}, got {getattr(config, key)!r}")
@@ -473,7 +479,7 @@ class IncrementalGaussians(GaussianOptimizer):
         for i, view in enumerate(views):  # backward per view: the sum's gradient without holding every graph
             with record_function("gaussians.render"):
                 if active is None:
-                    render = self.rasterizer.render(self._as_gaussians(self.params), view.camera, self.background)
+                    rendered = self._as_gaussians(self.params)
                 else:
                     if torch.equal(kept_cells[i], seen_cells):  # the view's rows are all of `active`
                         local = None
@@ -482,7 +488,8 @@ class IncrementalGaussians(GaussianOptimizer):
                         # the view's rows as positions in `active`, ascending as the rows
                         local = torch.nonzero(kept_cells[i].index_select(0, cell_of_active)).squeeze(1).to(self.device)
                         subset = {name: value.index_select(0, local).requires_grad_() for name, value in values.items()}
-                    render = self.rasterizer.render(self._as_gaussians(subset), view.camera, self.background)
+                    rendered = self._as_gaussians(subset)
+                render = self.rasterizer.render(rendered, view.camera, self.background)
             with record_function("gaussians.camera_model"):
                 sensor_rgb = self.camera.apply_view(render.rgb, view.frame_index, render.opaque_depth().detach(), view.camera.K)
             with record_function("gaussians.loss"):
@@ -505,6 +512,10 @@ class IncrementalGaussians(GaussianOptimizer):
                 if separated:  # the separated depth term's λ (1 − α) z, at the depth term's weight
                     loss = loss + (1.0 - self.loss_weights.alpha) * self.config.loss_missing_opacity * missing_opacity
                     parts["missing_opacity"], parts["total"] = float(missing_opacity.detach()), float(loss.detach())
+                if self.config.loss_flatten > 0:
+                    flatness = torch.exp(rendered.log_scales.min(dim=1).values).mean()
+                    loss = loss + self.config.loss_flatten * flatness
+                    parts["flatness"], parts["total"] = float(flatness.detach()), float(loss.detach())
             with record_function("gaussians.backward"):
                 loss.backward()
                 if active is None:
