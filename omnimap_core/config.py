@@ -189,14 +189,17 @@ def reject_targets(cfg: DictConfig | ListConfig) -> None:
 def upgrade_saved_config(cfg: DictConfig) -> DictConfig:
     """A run's saved config.yaml with the keys added since it was written set to what its map
     was built with (in place; returned): ``camera.motion`` of ``motion_exposure``, which fitted
-    the free motion before the key existed, and ``gaussians.loss_depth`` of ``incremental``,
-    trained with the paper's depth term before there was a choice."""
+    the free motion before the key existed, and of ``incremental`` ``gaussians.loss_depth``,
+    trained with the paper's depth term before there was a choice, and ``gaussians.loss_flatten``,
+    trained without the flattening term before it existed."""
     camera = cfg.get("camera") if isinstance(cfg, DictConfig) else None
     if isinstance(camera, DictConfig) and camera.get("name") == "motion_exposure" and "motion" not in camera:
         camera.motion = "free"
     gaussians = cfg.get("gaussians") if isinstance(cfg, DictConfig) else None
     if isinstance(gaussians, DictConfig) and gaussians.get("name") == "incremental" and "loss_depth" not in gaussians:
         gaussians.loss_depth = "expected"
+    if isinstance(gaussians, DictConfig) and gaussians.get("name") == "incremental" and "loss_flatten" not in gaussians:
+        gaussians.loss_flatten = 0.0
     return cfg
 
 

@@ -333,20 +333,23 @@ def test_an_old_saved_config_gets_the_camera_motion_its_map_was_built_with(tmp_p
 
 
 
-@pytest.mark.parametrize("gaussians, loss_depth", [({"name": "incremental"}, "expected"),
-                                                   ({"name": "incremental", "loss_depth": "separated"}, "separated"),
-                                                   ({"name": "none"}, None)])
-def test_an_old_saved_config_keeps_the_depth_term_its_map_was_trained_with(tmp_path, gaussians, loss_depth):
-    """A map saved before ``gaussians.loss_depth`` existed was trained with the paper's term: its
-    config reads as ``expected`` whatever today's default, so a resumed map does not switch terms.
-    Bugs caught: the key left to the default; an explicit choice overwritten; the key added to a
-    run without the Gaussian stage."""
+@pytest.mark.parametrize("gaussians, loss_depth, loss_flatten", [
+    ({"name": "incremental"}, "expected", 0.0),
+    ({"name": "incremental", "loss_depth": "separated", "loss_flatten": 100.0}, "separated", 100.0),
+    ({"name": "none"}, None, None)])
+def test_an_old_saved_config_keeps_the_depth_term_its_map_was_trained_with(tmp_path, gaussians, loss_depth, loss_flatten):
+    """A map saved before ``gaussians.loss_depth`` existed was trained with the paper's term, one
+    saved before ``gaussians.loss_flatten`` without flattening: its config reads as ``expected``
+    and 0 whatever today's defaults, so a resumed map does not switch terms. Bugs caught: a key
+    left to the default; an explicit choice overwritten; the keys added to a run without the
+    Gaussian stage."""
     from omnimap_apps.evaluate import load_run_config
     from omnimap_core.mapper import _saved_config
 
     (tmp_path / "config.yaml").write_text(OmegaConf.to_yaml({"gaussians": gaussians, "eval": {}}))
     for cfg in (_saved_config(tmp_path), load_run_config(tmp_path, [])):
         assert cfg.gaussians.get("loss_depth") == loss_depth
+        assert cfg.gaussians.get("loss_flatten") == loss_flatten
 
 BLOCK_OPEN3D = """
 import importlib.abc, sys
