@@ -144,7 +144,8 @@ class IncrementalGaussiansConfig:
     loss_missing_opacity: float = 1.0
     #: weight of the flattening term: the mean smallest standard deviation (m) of the Gaussians each
     #: view is rendered with (PGSR's scale term |min(s1, s2, s3)|, weight 100 there; Chen et al.
-    #: 2024). Not the paper's: 0 leaves the Gaussians round (benchmarks/RESULTS.md "Flattening")
+    #: 2024). Not the paper's; 0 leaves the Gaussians round (benchmarks/RESULTS.md "Why the
+    #: rendered-depth mesh stays behind the TSDF's in accuracy")
     loss_flatten: float = 0.0
     #: visible-set culling (:mod:`omnimap_core.gaussians.culling`): each training view renders only
     #: the Gaussians of the cells (cubes of this side, metres) that may reach its image, with the
