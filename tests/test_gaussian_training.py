@@ -241,38 +241,69 @@ def test_the_separated_depth_and_normal_terms_agree_between_torch_and_fused():
     torch.testing.assert_close(gradients["fused"], gradients["torch"], rtol=0.0, atol=1e-4 * float(scale))
 
 
-def test_the_flattening_term_adds_its_weight_times_the_mean_smallest_scale_to_the_loss():
-    """``loss_flatten`` = w adds w · mean over the rendered Gaussians of their smallest standard
-    deviation: the first step's gradient of the log-scales (Adam's first moment / (1 − β1)) differs
-    from the same step without it by w · s_min / N on each Gaussian's smallest axis and by nothing
-    on the others. Catches the largest axis flattened, a sum for the mean, the term on log-scales
-    rather than scales, and the option ignored."""
+def flattening_gradients(weight: float, cull_cell_size: float | None, views: int) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
+    """The first step's gradient of the log-scales (Adam's first moment / (1 − β1)) on a slanted
+    wall of random Gaussians plus a row behind the cameras that no view shows, trained on ``views``
+    views side by side (culled into cells of ``cull_cell_size`` or not); also the start's
+    log-scales and which Gaussians each view shows."""
     width, height = 48, 40
     K = torch.tensor([[40.0, 0.0, 23.5], [0.0, 40.0, 19.5], [0.0, 0.0, 1.0]])
-    camera = RenderCamera(K, torch.eye(4), width, height)
     generator = torch.Generator().manual_seed(0)
     u, v = torch.meshgrid(torch.linspace(-1.6, 1.6, 17), torch.linspace(-1.4, 1.4, 15), indexing="ij")
-    means = torch.stack([u.flatten(), v.flatten(), 2.0 + 0.3 * u.flatten()], dim=1)
+    wall = torch.stack([u.flatten(), v.flatten(), 2.0 + 0.3 * u.flatten()], dim=1)
+    hidden = torch.stack([torch.linspace(-1.0, 1.0, 20), torch.zeros(20), torch.full((20,), -3.0)], dim=1)
+    means = torch.cat([wall, hidden])
     n = len(means)
     log_scales = math.log(0.1) + 0.3 * torch.randn(n, 3, generator=generator)
     start = {"means": means, "quats": torch.nn.functional.normalize(torch.randn(n, 4, generator=generator), dim=1),
              "log_scales": log_scales, "opacity_logits": torch.randn(n, generator=generator),
              "sh_dc": torch.randn(n, 1, 3, generator=generator), "sh_rest": torch.zeros(n, 0, 3)}
-    depth = 2.0 + 0.01 * torch.randn(height, width, generator=generator)
-    view = TrainingView(0, camera, torch.rand(height, width, 3, generator=generator), depth, normals_from_depth(depth, K))
-    weight, gradients = 100.0, {}
-    for flatten in (0.0, weight):
-        optimizer = IncrementalGaussians(IncrementalGaussiansConfig(loss_flatten=flatten, cull_cell_size=None))
-        optimizer.bind(CpuKernelRasterizer(CpuKernelRasterizerConfig(threads=1)), IdentityCamera(IdentityCameraConfig()))
-        optimizer._replace_parameters(lambda name, old, state: start[name].clone())
-        optimizer._iterate([view], "all")
-        moment = optimizer.optimizer.state[optimizer.params["log_scales"]]["exp_avg"]
-        gradients[flatten] = moment.double() / (1.0 - optimizer.optimizer.param_groups[0]["betas"][0])
+    training_views, shown = [], []
+    for i in range(views):
+        T = torch.eye(4)
+        T[0, 3] = 0.8 * i  # the second view sees part of the wall the first does not, and less of it
+        camera = RenderCamera(K, T, width, height)
+        depth = 2.0 + 0.01 * torch.randn(height, width, generator=generator)
+        training_views.append(TrainingView(i, camera, torch.rand(height, width, 3, generator=generator), depth,
+                                           normals_from_depth(depth, K)))
+    optimizer = IncrementalGaussians(IncrementalGaussiansConfig(loss_flatten=weight, cull_cell_size=cull_cell_size))
+    optimizer.bind(CpuKernelRasterizer(CpuKernelRasterizerConfig(threads=1)), IdentityCamera(IdentityCameraConfig()))
+    optimizer._replace_parameters(lambda name, old, state: start[name].clone())
+    with torch.no_grad():
+        for view in training_views:
+            shown.append(optimizer.rasterizer.render(optimizer.gaussians(), view.camera, torch.zeros(3)).radii > 0)
+    optimizer._iterate(training_views, "all")
+    moment = optimizer.optimizer.state[optimizer.params["log_scales"]]["exp_avg"]
+    return moment.double() / (1.0 - optimizer.optimizer.param_groups[0]["betas"][0]), log_scales, shown
+
+
+def test_the_flattening_term_adds_its_weight_times_the_mean_smallest_scale_of_the_shown_gaussians():
+    """``loss_flatten`` = w adds w · mean over the Gaussians the view shows of their smallest
+    standard deviation: the first step's gradient of the log-scales differs from the same step
+    without it by w · s_min / N_shown on each shown Gaussian's smallest axis and by nothing
+    elsewhere (the row behind the camera and the wall's edge outside the image). Catches the largest axis flattened, a sum for
+    the mean, the term on log-scales rather than scales, every rendered Gaussian flattened (the
+    hidden row then moves), and the option ignored."""
+    weight = 100.0
+    with_term, log_scales, shown = flattening_gradients(weight, None, views=1)
+    without, _, _ = flattening_gradients(0.0, None, views=1)
+    n = len(log_scales)
+    assert not shown[0][-20:].any() and 0 < int(shown[0].sum()) < n - 20  # the hidden row and some of the wall's edge
     expected = torch.zeros(n, 3, dtype=torch.float64)
-    smallest = log_scales.argmin(dim=1)
-    expected[torch.arange(n), smallest] = weight * torch.exp(log_scales.double()).min(dim=1).values / n
-    scale = float(gradients[0.0].abs().max() + expected.abs().max())
-    torch.testing.assert_close(gradients[weight] - gradients[0.0], expected, rtol=0.0, atol=1e-5 * scale)
+    expected[torch.arange(n), log_scales.argmin(dim=1)] = weight * torch.exp(log_scales.double()).min(dim=1).values / int(shown[0].sum())
+    expected[~shown[0]] = 0.0
+    # two float32 gradients subtracted: rounding of the larger, a few ulps of it
+    scale = float(without.abs().max() + expected.abs().max())
+    torch.testing.assert_close(with_term - without, expected, rtol=0.0, atol=1e-5 * scale)
+
+
+def test_the_flattening_term_is_the_same_with_and_without_culling():
+    """Two views a step, culled into 0.5 m cells or not: the same gradient of the log-scales with
+    the flattening term on, as culling promises for the rest of the loss. Catches the term taken
+    over the Gaussians a view is rendered with (the whole map unculled, the view's cells culled)."""
+    culled, _, _ = flattening_gradients(100.0, 0.5, views=2)
+    unculled, _, _ = flattening_gradients(100.0, None, views=2)
+    torch.testing.assert_close(culled, unculled, rtol=0.0, atol=1e-5 * float(unculled.abs().max()))
 
 
 def test_a_negative_flattening_weight_is_refused_by_name():

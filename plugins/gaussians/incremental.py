@@ -143,9 +143,9 @@ class IncrementalGaussiansConfig:
     #: λ of "separated" (>= 0)
     loss_missing_opacity: float = 1.0
     #: weight of the flattening term: the mean smallest standard deviation (m) of the Gaussians each
-    #: view is rendered with (PGSR's scale term |min(s1, s2, s3)|, weight 100 there; Chen et al.
-    #: 2024). Not the paper's; 0 leaves the Gaussians round (benchmarks/RESULTS.md "Why the
-    #: rendered-depth mesh stays behind the TSDF's in accuracy")
+    #: view shows (PGSR's scale term |min(s1, s2, s3)| over the visible Gaussians, weight 100 there;
+    #: Chen et al. 2024). Not the paper's; 0 leaves the Gaussians round (benchmarks/RESULTS.md "Why
+    #: the rendered-depth mesh stays behind the TSDF's in accuracy")
     loss_flatten: float = 0.0
     #: visible-set culling (:mod:`omnimap_core.gaussians.culling`): each training view renders only
     #: the Gaussians of the cells (cubes of this side, metres) that may reach its image, with the
@@ -513,8 +513,10 @@ class IncrementalGaussians(GaussianOptimizer):
                 if separated:  # the separated depth term's λ (1 − α) z, at the depth term's weight
                     loss = loss + (1.0 - self.loss_weights.alpha) * self.config.loss_missing_opacity * missing_opacity
                     parts["missing_opacity"], parts["total"] = float(missing_opacity.detach()), float(loss.detach())
-                if self.config.loss_flatten > 0:
-                    flatness = torch.exp(rendered.log_scales.min(dim=1).values).mean()
+                # over the Gaussians the view shows, so that culling leaves it as it is
+                shown_here = torch.nonzero(render.radii > 0).squeeze(1) if self.config.loss_flatten > 0 else None
+                if shown_here is not None and len(shown_here):
+                    flatness = torch.exp(rendered.log_scales.index_select(0, shown_here).min(dim=1).values).mean()
                     loss = loss + self.config.loss_flatten * flatness
                     parts["flatness"], parts["total"] = float(flatness.detach()), float(loss.detach())
             with record_function("gaussians.backward"):
