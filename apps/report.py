@@ -31,7 +31,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from omegaconf import OmegaConf
 
-from omnimap_core.config import FusionSettings
+from omnimap_core.config import FusionSettings, upgrade_saved_config
 from omnimap_core.interfaces.errors import ConfigError
 from omnimap_core.io import atomic_write, read_json, write_text
 from omnimap_core.semantics.cadence import SemanticCadence
@@ -132,7 +132,7 @@ def find_runs(paths: list[str | Path]) -> tuple[list[Run], list[str]]:
         timings_path = directory / "timings.json"
         name = directory.name if len(paths) == 1 and directory.parent == Path(paths[0]) else str(directory)
         runs.append(Run(name=name, directory=directory,
-                        config=_flatten(OmegaConf.to_container(OmegaConf.load(directory / "config.yaml"))),
+                        config=_flatten(OmegaConf.to_container(upgrade_saved_config(OmegaConf.load(directory / "config.yaml")))),
                         overrides=_read_overrides(directory),
                         metrics=read_json(directory / "metrics.json"),
                         timings=read_json(timings_path) if timings_path.is_file() else {}))

@@ -10,6 +10,7 @@ import subprocess
 import sys
 
 import numpy as np
+import yaml
 import pytest
 from omegaconf import OmegaConf
 
@@ -109,6 +110,21 @@ def test_report_of_run_directories_compares_their_configs(compose_config, regist
     assert (out / "metrics_vs_volumetric.voxel_size.png").stat().st_size > 0
     assert "no metrics.json" in (out / "report.md").read_text()
     assert write_report([sweep])["skipped"] == [f"{sweep / '2'}: no metrics.json (the job failed or has not finished)"]
+
+
+def test_report_reads_an_old_config_as_the_map_was_built(tmp_path):
+    """A run saved before ``gaussians.loss_depth`` existed was trained with the paper's term: the
+    report compares it with a newer run as ``expected`` against ``separated``, not as a key that
+    one run lacks. Catches the report reading config.yaml without the saved-config upgrade."""
+    from omnimap_apps.report import find_runs, swept_parameters
+
+    for name, gaussians in (("old", {"name": "incremental"}), ("new", {"name": "incremental", "loss_depth": "separated", "loss_flatten": 0.0})):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "config.yaml").write_text(yaml.safe_dump({"gaussians": gaussians}))
+        (tmp_path / name / "metrics.json").write_text("{}")
+    runs, _ = find_runs([tmp_path / "old", tmp_path / "new"])
+    assert swept_parameters(runs) == ["gaussians.loss_depth"]
+    assert [run.config["gaussians.loss_depth"] for run in runs] == ["expected", "separated"]
 
 
 def fused_positions(trajectory: dict, cadence: str) -> list[int]:
