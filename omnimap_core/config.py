@@ -196,10 +196,10 @@ def upgrade_saved_config(cfg: DictConfig) -> DictConfig:
     if isinstance(camera, DictConfig) and camera.get("name") == "motion_exposure" and "motion" not in camera:
         camera.motion = "free"
     gaussians = cfg.get("gaussians") if isinstance(cfg, DictConfig) else None
-    if isinstance(gaussians, DictConfig) and gaussians.get("name") == "incremental" and "loss_depth" not in gaussians:
-        gaussians.loss_depth = "expected"
-    if isinstance(gaussians, DictConfig) and gaussians.get("name") == "incremental" and "loss_flatten" not in gaussians:
-        gaussians.loss_flatten = 0.0
+    if isinstance(gaussians, DictConfig) and gaussians.get("name") == "incremental":
+        for key, trained_with in (("loss_depth", "expected"), ("loss_flatten", 0.0)):
+            if key not in gaussians:
+                gaussians[key] = trained_with
     return cfg
 
 

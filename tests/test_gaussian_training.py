@@ -281,9 +281,9 @@ def test_the_flattening_term_adds_its_weight_times_the_mean_smallest_scale_of_th
     """``loss_flatten`` = w adds w · mean over the Gaussians the view shows of their smallest
     standard deviation: the first step's gradient of the log-scales differs from the same step
     without it by w · s_min / N_shown on each shown Gaussian's smallest axis and by nothing
-    elsewhere (the row behind the camera and the wall's edge outside the image). Catches the largest axis flattened, a sum for
-    the mean, the term on log-scales rather than scales, every rendered Gaussian flattened (the
-    hidden row then moves), and the option ignored."""
+    elsewhere (the row behind the camera and the wall's edge outside the image). Catches the
+    largest axis flattened, a sum for the mean, the term on log-scales rather than scales, every
+    rendered Gaussian flattened (the hidden row then moves), and the option ignored."""
     weight = 100.0
     with_term, log_scales, shown = flattening_gradients(weight, None, views=1)
     without, _, _ = flattening_gradients(0.0, None, views=1)

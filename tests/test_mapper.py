@@ -332,7 +332,6 @@ def test_an_old_saved_config_gets_the_camera_motion_its_map_was_built_with(tmp_p
         assert cfg.camera.get("motion") == motion
 
 
-
 @pytest.mark.parametrize("gaussians, loss_depth, loss_flatten", [
     ({"name": "incremental"}, "expected", 0.0),
     ({"name": "incremental", "loss_depth": "separated", "loss_flatten": 100.0}, "separated", 100.0),
@@ -350,6 +349,7 @@ def test_an_old_saved_config_keeps_the_depth_term_its_map_was_trained_with(tmp_p
     for cfg in (_saved_config(tmp_path), load_run_config(tmp_path, [])):
         assert cfg.gaussians.get("loss_depth") == loss_depth
         assert cfg.gaussians.get("loss_flatten") == loss_flatten
+
 
 BLOCK_OPEN3D = """
 import importlib.abc, sys

@@ -10,8 +10,8 @@ import subprocess
 import sys
 
 import numpy as np
-import yaml
 import pytest
+import yaml
 from omegaconf import OmegaConf
 
 from omnimap_apps.cli import main

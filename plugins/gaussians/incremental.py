@@ -513,12 +513,12 @@ class IncrementalGaussians(GaussianOptimizer):
                 if separated:  # the separated depth term's λ (1 − α) z, at the depth term's weight
                     loss = loss + (1.0 - self.loss_weights.alpha) * self.config.loss_missing_opacity * missing_opacity
                     parts["missing_opacity"], parts["total"] = float(missing_opacity.detach()), float(loss.detach())
-                # over the Gaussians the view shows, so that culling leaves it as it is
-                shown_here = torch.nonzero(render.radii > 0).squeeze(1) if self.config.loss_flatten > 0 else None
-                if shown_here is not None and len(shown_here):
-                    flatness = torch.exp(rendered.log_scales.index_select(0, shown_here).min(dim=1).values).mean()
-                    loss = loss + self.config.loss_flatten * flatness
-                    parts["flatness"], parts["total"] = float(flatness.detach()), float(loss.detach())
+                if self.config.loss_flatten > 0:  # over the Gaussians the view shows, so that culling leaves it as it is
+                    shown_here = torch.nonzero(render.radii > 0).squeeze(1)
+                    if len(shown_here):
+                        flatness = torch.exp(rendered.log_scales.index_select(0, shown_here).min(dim=1).values).mean()
+                        loss = loss + self.config.loss_flatten * flatness
+                        parts["flatness"], parts["total"] = float(flatness.detach()), float(loss.detach())
             with record_function("gaussians.backward"):
                 loss.backward()
                 if active is None:
