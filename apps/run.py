@@ -6,7 +6,8 @@ Build the dataset and the mapper, hand it every frame (withheld ones skipped, a 
 Output directory (a public contract; see README "Outputs"):
     config.yaml    the resolved run configuration
     mesh.ply       mesh with vertex colours: the TSDF mesh, or with the Gaussian stage the one
-                   ``mapping.mesh_source`` names
+                   ``mapping.mesh_source`` names (default: the keyframes' sensor depth fused at
+                   ``mapping.render_mesh_voxel_size``)
     mesh_tsdf.ply  with the Gaussian stage: the TSDF-only mesh
     mesh_rendered.ply  with the Gaussian stage: the paper's protocol (rendered keyframe depth
                    fused at ``mapping.render_mesh_voxel_size``)

@@ -38,16 +38,22 @@ class MappingConfig:
     #: TSDF voxels need an integration weight above this to be meshed. 3.0 is Open3D
     #: VoxelBlockGrid.extract_triangle_mesh's default.
     mesh_weight_threshold: float = 3.0
-    #: with the Gaussian stage, mesh.ply fuses the keyframes' rendered depth into a TSDF of this
+    #: with the Gaussian stage, mesh.ply fuses one depth image per keyframe into a TSDF of this
     #: voxel size (m): the paper's mesh protocol uses 1 cm
     render_mesh_voxel_size: float = 0.01
     #: ... dropping rendered pixels at depth edges: a 4-neighbour deeper or shallower by more
     #: than this fraction of the pixel's depth, or without depth (null = keep every pixel, the
     #: paper's protocol as written). 0.05 measured on the tiny room (benchmarks/RESULTS.md)
     render_mesh_max_depth_jump: Optional[float] = 0.05
-    #: with the Gaussian stage, what mesh.ply is: "tsdf" (the TSDF map's mesh) or
-    #: "rendered_depth" (the paper's protocol); both are written (mesh_tsdf.ply, mesh_rendered.ply)
-    mesh_source: str = "rendered_depth"
+    #: with the Gaussian stage, what mesh.ply is: "keyframe_depth" (the keyframes' sensor depth),
+    #: "rendered_depth" (the paper's protocol: the field's rendered depth; also written as
+    #: mesh_rendered.ply) or "tsdf" (the TSDF map's mesh, also mesh_tsdf.ply). keyframe_depth is the
+    #: most accurate of the three on the synthetic rooms, clean and noisy, and on real 7-Scenes
+    #: frames (benchmarks/RESULTS.md "The default mesh: the keyframes' sensor depth")
+    mesh_source: str = "keyframe_depth"
+    #: with mesh_source=keyframe_depth, fill the sensor's depth holes with the field's rendered
+    #: depth: on 7-Scenes more of the held-out frames covered, less of it within 5 cm (RESULTS.md, same section)
+    mesh_fill_holes: bool = False
     #: withhold every N-th frame of the stream from mapping (stream positions N-1, 2N-1, ...) and
     #: score renders of it at the end (metrics.json ``rendering.heldout``); 0 = map every frame
     holdout_every: int = 0
@@ -191,7 +197,8 @@ def upgrade_saved_config(cfg: DictConfig) -> DictConfig:
     was built with (in place; returned): ``camera.motion`` of ``motion_exposure``, which fitted
     the free motion before the key existed, and of ``incremental`` ``gaussians.loss_depth``,
     trained with the paper's depth term before there was a choice, and ``gaussians.loss_flatten``,
-    trained without the flattening term before it existed."""
+    trained without the flattening term before it existed; ``mapping.mesh_fill_holes``: no mesh
+    was filled before it existed."""
     camera = cfg.get("camera") if isinstance(cfg, DictConfig) else None
     if isinstance(camera, DictConfig) and camera.get("name") == "motion_exposure" and "motion" not in camera:
         camera.motion = "free"
@@ -200,6 +207,9 @@ def upgrade_saved_config(cfg: DictConfig) -> DictConfig:
         for key, trained_with in (("loss_depth", "expected"), ("loss_flatten", 0.0)):
             if key not in gaussians:
                 gaussians[key] = trained_with
+    mapping = cfg.get("mapping") if isinstance(cfg, DictConfig) else None
+    if isinstance(mapping, DictConfig) and "mesh_fill_holes" not in mapping:
+        mapping.mesh_fill_holes = False
     return cfg
 
 

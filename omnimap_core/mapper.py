@@ -37,7 +37,7 @@ from .config import FusionSettings, upgrade_saved_config, validate
 from .geometry import pixel_voxel_keys
 from .interfaces.errors import ConfigError
 from .gaussians.labels import gaussian_instance_labels
-from .gaussians.mesh import rendered_depth_mesh
+from .gaussians.mesh import fused_keyframe_mesh
 from .gaussians.ply import write_gaussians_ply
 from .gaussians.projection import base_colours
 from .interfaces import Frame, GaussianOptimizer, Gaussians, MapSnapshot, VolumetricBackend
@@ -59,12 +59,13 @@ log = logging.getLogger(__name__)
 #: one costs 5-15 ms here, so this bounds its share of the mapping time to about 1 %
 RELEASE_MEMORY_EVERY_S = 1.0
 #: what mesh.ply can be with the Gaussian stage (mapping.mesh_source)
-MESH_SOURCES = ("tsdf", "rendered_depth")
+MESH_SOURCES = ("tsdf", "rendered_depth", "keyframe_depth")
 #: config keys that may differ between a saved map and the run continuing it: how the run goes,
 #: not what the map is
 RUN_ONLY_KEYS = ("output_dir", "overwrite", "resume", "eval", "viz", "mapping.num_threads", "mapping.progress_bar",
                  "mapping.retain_freed_memory_mb", "mapping.checkpoint_every", "gaussians.keyframe_memory_mb",
                  "gaussians.keyframe_spill_dir",
+                 "mapping.mesh_source", "mapping.mesh_fill_holes",  # which mesh mesh.ply is: each is made from the map at the end
                  # implementations of one computation (tested against each other): a map saved with
                  # one continues with another, e.g. a GPU's rasterizer then a CPU's
                  "gaussians.rasterizer", "gaussians.loss_ssim_impl", "gaussians.loss_geometry_impl",
@@ -196,6 +197,9 @@ class Mapper:
             self.rasterizer_name, rasterizer = self.registry.build_default("rasterizer", requested)
             log.info("gaussians: rasterizer %s", self.rasterizer_name)
             self.gaussians.bind(rasterizer, self.camera)
+            if m.mesh_source == "keyframe_depth" and type(self.gaussians).keyframe_depth is GaussianOptimizer.keyframe_depth:
+                raise ConfigError(f"mapping.mesh_source=keyframe_depth: gaussians={self.plugins['gaussians'][0]} keeps no keyframe "
+                                  "depth; set mapping.mesh_source=rendered_depth or tsdf")
         self.fusion: InstanceFusion | None = None
         self.class_names = dict(class_names or {})
         if self.segmenter is not None:
@@ -346,16 +350,23 @@ class Mapper:
         if self.camera.state():  # the frames the model was applied to in training
             write_json(directory / "camera_model.json", {"model": self.plugins["camera"][0], "frames": self.camera.state()})
         mesh = tsdf_mesh
-        if rendered_mesh and self.gaussians.keyframe_indices():
-            with timer.run_once("rendered_mesh"):
-                rendered = rendered_depth_mesh(
-                    self.gaussians.rasterizer, splats, [self.cameras[i] for i in self.gaussians.keyframe_indices()],
-                    self.registry.build("volumetric", {**OmegaConf.to_container(self.cfg.volumetric, resolve=True),
-                                                       "voxel_size": m.render_mesh_voxel_size}),
-                    background=torch.zeros(3), weight_threshold=0.0, max_depth_jump=m.render_mesh_max_depth_jump)
+        keyframes = self.gaussians.keyframe_indices()
+        if rendered_mesh and keyframes:
+            def fused(name: str, sensor_depth: bool) -> trimesh.Trimesh:
+                with timer.run_once(name):
+                    views = ((self.gaussians.keyframe_depth(i) if sensor_depth else (self.cameras[i], None)) for i in keyframes)
+                    return fused_keyframe_mesh(
+                        self.gaussians.rasterizer, splats, views,
+                        self.registry.build("volumetric", {**OmegaConf.to_container(self.cfg.volumetric, resolve=True),
+                                                           "voxel_size": m.render_mesh_voxel_size}),
+                        background=torch.zeros(3), weight_threshold=0.0, max_depth_jump=m.render_mesh_max_depth_jump,
+                        fill_holes=m.mesh_fill_holes)
+            rendered = fused("rendered_mesh", sensor_depth=False)
             write_mesh(directory / "mesh_rendered.ply", rendered)
             if m.mesh_source == "rendered_depth":
                 mesh = rendered
+            elif m.mesh_source == "keyframe_depth":
+                mesh = fused("keyframe_depth_mesh", sensor_depth=True)
         write_mesh(directory / "mesh.ply", mesh)
         return stats
 

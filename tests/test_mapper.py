@@ -351,6 +351,19 @@ def test_an_old_saved_config_keeps_the_depth_term_its_map_was_trained_with(tmp_p
         assert cfg.gaussians.get("loss_flatten") == loss_flatten
 
 
+@pytest.mark.parametrize("mapping, filled", [({"mesh_source": "rendered_depth"}, False), ({"mesh_fill_holes": True}, True)])
+def test_an_old_saved_config_reads_as_an_unfilled_mesh(tmp_path, mapping, filled):
+    """A map saved before ``mapping.mesh_fill_holes`` existed made no filled mesh: the key reads as
+    false, an explicit choice as saved. Bugs caught: the key missing (an error loading the map), an
+    explicit true overwritten."""
+    from omnimap_apps.evaluate import load_run_config
+    from omnimap_core.mapper import _saved_config
+
+    (tmp_path / "config.yaml").write_text(OmegaConf.to_yaml({"mapping": mapping, "eval": {}}))
+    for cfg in (_saved_config(tmp_path), load_run_config(tmp_path, [])):
+        assert cfg.mapping.get("mesh_fill_holes") is filled
+
+
 BLOCK_OPEN3D = """
 import importlib.abc, sys
 class NoOpen3D(importlib.abc.MetaPathFinder):

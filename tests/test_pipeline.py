@@ -138,10 +138,14 @@ def test_gaussian_stage_outputs(compose_config, registry, tmp_path):
     assert rendering["train"]["views"] == rendering["train_camera_model"]["views"] == 3 and rendering["novel"]["views"] == 2
     assert rendering["heldout"] is None and rendering["holdout_every"] == 0 and "heldout_tsdf_mesh" not in rendering
     assert 0 < metrics["gaussians"]["surface_coverage"] <= 1
-    # 12 frames around the room: the TSDF mesh (weight > 3) is sparse, the rendered-depth mesh is not
-    assert metrics["mesh_source"] == "rendered_depth" and metrics["mesh"] == metrics["mesh_rendered"]
-    assert metrics["mesh"]["f_score"] > 0.7 and metrics["mesh_tsdf"]["f_score"] > 0.15
-    assert "gaussians" in result.timings["per_frame"] and "rendered_mesh" in result.timings["per_run_s"]
+    # 12 frames around the room: the TSDF mesh (weight > 3) is sparse, the keyframe meshes are not;
+    # mesh.ply fuses the keyframes' (clean) sensor depth, nearer the GT than the field's 15-iteration
+    # depth and more complete than the TSDF's mesh: fusing the rendered depth for it, or the TSDF's
+    # mesh, fails here
+    assert metrics["mesh_source"] == "keyframe_depth"
+    assert metrics["mesh"]["f_score"] > max(0.7, metrics["mesh_tsdf"]["f_score"] + 0.2) and metrics["mesh_rendered"]["f_score"] > 0.7
+    assert metrics["mesh"]["accuracy_cm"] < 0.5 * metrics["mesh_rendered"]["accuracy_cm"]
+    assert {"rendered_mesh", "keyframe_depth_mesh"} <= set(result.timings["per_run_s"]) and "gaussians" in result.timings["per_frame"]
 
 
 def torch_equal(a, b) -> bool:

@@ -268,6 +268,8 @@ class FakeFrontEndPlugin:
     "overrides, message",
     [
         (["gaussians.name=fake_gaussians", "camera=none"], "camera: the gaussians stage renders through a camera model"),
+        (["gaussians.name=fake_gaussians", "camera=identity"],
+         "mapping.mesh_source=keyframe_depth: gaussians=fake_gaussians keeps no keyframe depth; set mapping.mesh_source=rendered_depth"),
         (["gaussians=incremental", "gaussians.rasterizer=nonexistent"], "gaussians.rasterizer: unknown rasterizer 'nonexistent'. Available: auto,"),
         pytest.param(["gaussians=incremental", "gaussians.rasterizer=gsplat"], "gaussians.rasterizer: 'gsplat' cannot run here",
                      marks=pytest.mark.skipif(GsplatRasterizer.unavailable_reason() is None, reason="gsplat runs here")),

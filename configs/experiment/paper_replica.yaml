@@ -24,6 +24,8 @@ gaussians:
   loss_ssim: null           # 0.25 * alpha
   loss_normal: 0.05
   loss_depth: expected       # the paper's depth term on Σwz, as the official code
+mapping:
+  mesh_source: rendered_depth  # the paper's mesh: rendered keyframe depth fused at 1 cm
 volumetric:
   voxel_size: 0.03          # paper
   trunc_voxel_multiplier: 8 # Open3D's default (VoxelBlockGrid.integrate): these presets' recorded rows used it

@@ -1,6 +1,9 @@
-"""The paper's mesh protocol: rendered keyframe depth fused into a fine TSDF, then meshed."""
+"""Meshes from the keyframes fused into a fine TSDF: the paper's protocol (the field's rendered
+depth) and the keyframes' sensor depth."""
 
 from __future__ import annotations
+
+from collections.abc import Iterable
 
 import numpy as np
 import torch
@@ -20,17 +23,23 @@ def drop_depth_edges(depth: torch.Tensor, max_jump: float) -> torch.Tensor:
 
 
 @torch.no_grad()
-def rendered_depth_mesh(rasterizer: Rasterizer, gaussians: Gaussians, cameras: list[RenderCamera],
+def fused_keyframe_mesh(rasterizer: Rasterizer, gaussians: Gaussians, keyframes: Iterable[tuple[RenderCamera, torch.Tensor | None]],
                         backend: VolumetricBackend, background: torch.Tensor, weight_threshold: float,
-                        max_depth_jump: float | None = None) -> trimesh.Trimesh:
-    """Render each camera's colour and depth (Σwz / α where α >= 0.5; with ``max_depth_jump``,
-    pixels at depth edges dropped, :func:`drop_depth_edges`), integrate into ``backend`` (a fresh
-    TSDF, e.g. at 1 cm) and extract its mesh."""
-    for index, camera in enumerate(cameras):
+                        max_depth_jump: float | None = None, fill_holes: bool = False) -> trimesh.Trimesh:
+    """Fuse one depth image per keyframe into ``backend`` (a fresh TSDF, e.g. at 1 cm) and extract
+    its mesh, coloured by the field's renders. Each keyframe is ``(camera, sensor_depth)``: with
+    ``sensor_depth`` [H, W] (0 = none) that is fused, with ``fill_holes`` the field's rendered depth
+    where it has none; with ``sensor_depth`` None the rendered depth (the paper's protocol).
+    Rendered depth is Σwz / α where α >= 0.5, with ``max_depth_jump`` pixels at depth edges dropped
+    (:func:`drop_depth_edges`)."""
+    for index, (camera, sensor_depth) in enumerate(keyframes):
         out = rasterizer.render(gaussians, camera, background)
         depth = out.opaque_depth().cpu()
         if max_depth_jump is not None:
             depth = drop_depth_edges(depth, max_depth_jump)
+        if sensor_depth is not None:
+            sensor_depth = sensor_depth.cpu()
+            depth = torch.where(sensor_depth > 0, sensor_depth, depth) if fill_holes else sensor_depth
         backend.integrate(Frame(
             index=index, timestamp=float(index), rgb=np.ascontiguousarray(out.rgb.clamp(0, 1).cpu().numpy(), dtype=np.float32),
             depth=np.ascontiguousarray(depth.numpy(), dtype=np.float32), K=camera.K.cpu().numpy().astype(np.float64),

@@ -5,9 +5,10 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 
 import numpy as np
+import torch
 
 from .camera import CameraModel
-from .rasterizer import Gaussians, Rasterizer
+from .rasterizer import Gaussians, Rasterizer, RenderCamera
 from .types import Frame, VoxelUpdate
 from .volumetric import VolumetricBackend
 
@@ -45,6 +46,12 @@ class GaussianOptimizer(ABC):
     @abstractmethod
     def keyframe_indices(self) -> list[int]:
         """Frame indices in the keyframe buffer, in insertion order."""
+
+    def keyframe_depth(self, index: int) -> tuple[RenderCamera, torch.Tensor] | None:
+        """The camera and sensor depth (float32 [H, W], 0 = none) keyframe ``index`` is supervised
+        with, at the training resolution; None where the optimiser keeps no depth
+        (``mapping.mesh_source=keyframe_depth`` then refuses it)."""
+        return None
 
     def state_dict(self) -> dict[str, np.ndarray]:
         """The field, the optimiser's moments and step counts, the keyframes and every random

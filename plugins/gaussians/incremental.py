@@ -283,6 +283,10 @@ class IncrementalGaussians(GaussianOptimizer):
     def keyframe_indices(self) -> list[int]:
         return list(self.views)
 
+    def keyframe_depth(self, index: int) -> tuple[RenderCamera, torch.Tensor]:
+        view = self.views[index]
+        return view.camera, view.depth
+
     def seeding_band(self, voxel_size: float) -> float:
         return self.config.surface_band * voxel_size
 
