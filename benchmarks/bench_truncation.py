@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 from scipy import ndimage
 from bench_measure import BASE, object_rows
-from results import commit, machine, run_pipeline
+from results import commit, depth_agreement, machine, run_pipeline
 
 from omnimap_core.config import register_configs
 from omnimap_core.registry import PluginRegistry
@@ -139,7 +139,6 @@ def real(args) -> None:
     from omegaconf import OmegaConf
 
     from omnimap_apps.objects import SavedMap
-    from omnimap_core.mesh_render import MeshRenderer
 
     if not SEVEN_SCENES.is_dir():
         raise SystemExit(f"{SEVEN_SCENES} is not present (the shared real data lives in ../shared/data beside the checkout)")
@@ -152,21 +151,10 @@ def real(args) -> None:
             run_pipeline(registry, overrides, out)
             cfg = OmegaConf.load(f"{out}/config.yaml")
             cfg.dataset.stride = 1
-            renderer = MeshRenderer(SavedMap(out).mesh)
-            median, within, covered = [], [], []
-            for frame in registry.build("dataset", cfg.dataset):
-                if frame.index % 10 != 5:
-                    continue
-                depth = renderer.depth(frame.K, frame.T_world_cam, frame.depth.shape[1], frame.depth.shape[0])
-                sensed = frame.depth > 0
-                both = sensed & (depth > 0)
-                error = np.abs(depth[both] - frame.depth[both])
-                median.append(np.median(error))
-                within.append((error < 0.05).mean())
-                covered.append(both.sum() / sensed.sum())
-        row = {"multiplier": multiplier, "held_out_frames": len(median), "median_depth_error_cm": 100 * float(np.mean(median)),
-               "within_5cm": float(np.mean(within)), "sensor_pixels_covered": float(np.mean(covered)), "commit": commit(),
-               "machine": machine()}
+            frames = [f for f in registry.build("dataset", cfg.dataset) if f.index % 10 == 5]
+            agreement = depth_agreement(SavedMap(out).mesh, frames)
+        row = {"multiplier": multiplier, "held_out_frames": agreement["frames"], **{k: v for k, v in agreement.items() if k != "frames"},
+               "commit": commit(), "machine": machine()}
         print(json.dumps(row), flush=True)
 
 

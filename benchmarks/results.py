@@ -61,6 +61,29 @@ def run_pipeline(registry, overrides: list[str], out=None):
         return MappingPipeline(cfg, registry).run(out)
 
 
+def depth_agreement(mesh, frames) -> dict:
+    """``mesh`` (trimesh) rendered at each of ``frames`` (their K and pose) against the frame's own
+    sensor depth where it has some: the reference where no GT mesh exists, so it carries the
+    sensor's noise. Means over the frames of the median |difference| (cm), the share of pixels
+    within 5 cm and the share of the sensor's pixels the mesh covers."""
+    import numpy as np
+
+    from omnimap_core.mesh_render import MeshRenderer
+
+    renderer = MeshRenderer(mesh)
+    median, within, covered = [], [], []
+    for frame in frames:
+        depth = renderer.depth(frame.K, frame.T_world_cam, frame.depth.shape[1], frame.depth.shape[0])
+        sensed = frame.depth > 0
+        both = sensed & (depth > 0)
+        error = np.abs(depth[both] - frame.depth[both])
+        median.append(np.median(error))
+        within.append((error < 0.05).mean())
+        covered.append(both.sum() / sensed.sum())
+    return {"frames": len(median), "median_depth_error_cm": 100 * float(np.mean(median)), "within_5cm": float(np.mean(within)),
+            "sensor_pixels_covered": float(np.mean(covered))}
+
+
 def write_section(name: str, title: str, body: str) -> None:
     """Replace the ``<!-- name:begin -->`` ... ``<!-- name:end -->`` block of RESULTS.md (append it if absent)."""
     results = HERE / "RESULTS.md"
