@@ -12,7 +12,7 @@ and the geometry-only front end; one JSON line a run. Seed 1 chose the refinemen
 (``--write``: into RESULTS.md) the mean and spread over seeds per camera model of novel-view PSNR
 (clean views, observed pixels), train PSNR (every 5th mapped frame, all pixels, through the camera
 model), held-out PSNR / depth L1 (raw render, all pixels; depth against the noisy sensor depth and
-against the GT surface's depth), surface coverage, both
+against the GT surface's depth), surface coverage, the three
 meshes' accuracy and F-score at 5 cm, and the fitted shifts of keyframes (median |shift| on
 blurred vs sharp frames); then, per camera model, whether ``mesh.ply`` is at least as accurate
 and has as high an F-score as ``mesh_tsdf.ply`` (issue 11).
@@ -56,6 +56,7 @@ def run(args) -> None:
                 "coverage": metrics["gaussians"]["surface_coverage"],
                 "mesh_accuracy_cm": metrics["mesh"]["accuracy_cm"], "mesh_f": metrics["mesh"]["f_score"],
                 "tsdf_accuracy_cm": metrics["mesh_tsdf"]["accuracy_cm"], "tsdf_f": metrics["mesh_tsdf"]["f_score"],
+                "rendered_accuracy_cm": metrics["mesh_rendered"]["accuracy_cm"], "rendered_f": metrics["mesh_rendered"]["f_score"],
                 "shift_blurred_px": float(np.median([s for k, s in shifts.items() if k % blur_every == 0])) if shifts else None,
                 "shift_sharp_px": float(np.median([s for k, s in shifts.items() if k % blur_every])) if shifts else None,
             }
@@ -69,6 +70,7 @@ COLUMNS = [("novel_psnr", "novel PSNR", 1), ("train_psnr", "train PSNR (Ĉ)", 1)
            ("heldout_depth_l1_gt_cm", "held-out depth L1 cm (GT)", 1),
            ("coverage", "coverage %", 100), ("mesh_accuracy_cm", "mesh.ply acc. cm", 1), ("mesh_f", "mesh.ply F@5cm %", 100),
            ("tsdf_accuracy_cm", "mesh_tsdf.ply acc. cm", 1), ("tsdf_f", "mesh_tsdf.ply F@5cm %", 100),
+           ("rendered_accuracy_cm", "mesh_rendered.ply acc. cm", 1), ("rendered_f", "mesh_rendered.ply F@5cm %", 100),
            ("shift_blurred_px", "median shift blurred px", 1), ("shift_sharp_px", "median shift sharp px", 1)]
 
 
@@ -84,7 +86,7 @@ def table(args) -> None:
         mine = [r for r in rows if r["camera"] == camera]
         cells = []
         for key, _, scale in COLUMNS:
-            values = np.array([scale * r[key] for r in mine if r[key] is not None])
+            values = np.array([scale * r[key] for r in mine if r.get(key) is not None])  # rows from before a column lack it
             cells.append(f"{values.mean():.2f} ± {values.std():.2f}" if len(values) else "n/a")
         lines.append(f"| {camera} | " + " | ".join(cells) + f" | {np.mean([r['seconds'] for r in mine]) / 60:.1f} |")
         accuracy, tsdf_accuracy = (np.mean([r[key] for r in mine]) for key in ("mesh_accuracy_cm", "tsdf_accuracy_cm"))
