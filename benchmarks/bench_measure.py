@@ -6,8 +6,8 @@ Maps the room (320x240, 100 frames, oracle masks; ``--extra`` adds overrides, e.
 ``gaussians=none`` or the sensor effects' dataset keys; ``experiment=sensor_effects`` would also
 replace the oracle masks with realistic ones, as the last experiment wins), then measures every exported instance of
 a foreground class and compares its sizes (horizontal sides, larger first, then the height) and
-box centre with the smallest z-up box around its GT surface points that an input camera saw
-(``objects.brute_force_box_sides``; the GT instance is the one most of its surface points lie on). Also: the cosine similarity of the
+box centre with the smallest z-up box around its GT surface that an input camera saw (sampled
+densely: ``object_rows``; ``objects.brute_force_box_sides``; the GT instance is the one most of its surface points lie on). Also: the cosine similarity of the
 encoder between the room's class names and paraphrases / unrelated words, which
 ``objects.MIN_SIMILARITY`` must separate. ``--write`` appends the run's rows to RESULTS.md's
 "Applications: measure" section (rows of earlier runs are kept).
@@ -29,7 +29,11 @@ WORDS = {"paraphrases": ["the red chair", "a wooden table", "orange ball", "smal
          "unrelated": ["banana", "car", "river", "guitar", "sky"]}
 
 
-def object_rows(directory, truth) -> list[dict]:
+def object_rows(directory, truth, dataset) -> list[dict]:
+    """One row per exported foreground instance: its measured sides and box centre against the
+    smallest z-up box around its GT surface that an input camera saw, sampled at 10000 points per
+    m² (``dataset.seen_surface``): the GT's 1000 per m² leave each end of a side up to a sample
+    spacing (3 cm) short, which a mesh at 1 cm resolves."""
     from omnimap_apps.measure import measure_object
     from omnimap_apps.objects import SavedMap, brute_force_box_sides, match_ground_truth
 
@@ -41,7 +45,7 @@ def object_rows(directory, truth) -> list[dict]:
         gt_class = truth.class_names[gt_class_id]
         if gt_class in ("wall", "floor", "ceiling"):
             continue
-        sides, centre = brute_force_box_sides(truth.surface_points[(truth.point_instance_ids == gt) & truth.visible])
+        sides, centre = brute_force_box_sides(dataset.seen_surface(gt)[0])
         measured = measure_object(saved, obj, up, floor)
         rows.append({"gt_instance": gt, "class": gt_class, "caption": max(obj.captions, key=obj.captions.get),
                      "error_cm": 100 * (np.array(measured["dimensions_m"]) - sides),
@@ -90,7 +94,7 @@ def main() -> None:
         pipeline = MappingPipeline(cfg, registry)
         pipeline.run(out)
         truth = pipeline.dataset.ground_truth()
-        rows = object_rows(out, truth)
+        rows = object_rows(out, truth, pipeline.dataset)
         similarity = similarity_lines(out)
     label = args.label or " ".join(overrides)
     errors = np.array([r["error_cm"] for r in rows])
