@@ -8,8 +8,9 @@ default camera model), withholding every 10th of them from mapping (``mapping.ho
 and scores the withheld frames' renders (all pixels; depth L1 where the sensor has depth) against
 the anchor a user has without the field: the TSDF mesh's voxel colours rendered at the same poses.
 Also train-view PSNR (every 5th mapped frame, all pixels, raw and through the camera model), each
-of the map's meshes rendered at the withheld frames against their own depth, and the run's wall time. ``--write`` replaces this benchmark's section of RESULTS.md with the runs in
-``--out`` (one row each).
+of the map's meshes rendered at the withheld frames against their own depth, and the run's wall
+time. ``--write`` replaces this benchmark's section of RESULTS.md with the runs in ``--out`` (one
+row each).
 """
 
 from __future__ import annotations

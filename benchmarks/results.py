@@ -9,6 +9,7 @@ import subprocess
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 HERE = Path(__file__).resolve().parent
@@ -66,8 +67,6 @@ def depth_agreement(mesh, frames) -> dict:
     sensor depth where it has some: the reference where no GT mesh exists, so it carries the
     sensor's noise. Means over the frames of the median |difference| (cm), the share of pixels
     within 5 cm and the share of the sensor's pixels the mesh covers."""
-    import numpy as np
-
     from omnimap_core.mesh_render import MeshRenderer
 
     renderer = MeshRenderer(mesh)

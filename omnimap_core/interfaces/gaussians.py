@@ -47,11 +47,11 @@ class GaussianOptimizer(ABC):
     def keyframe_indices(self) -> list[int]:
         """Frame indices in the keyframe buffer, in insertion order."""
 
-    def keyframe_depth(self, index: int) -> tuple[RenderCamera, torch.Tensor] | None:
+    def keyframe_depth(self, index: int) -> tuple[RenderCamera, torch.Tensor]:
         """The camera and sensor depth (float32 [H, W], 0 = none) keyframe ``index`` is supervised
-        with, at the training resolution; None where the optimiser keeps no depth
-        (``mapping.mesh_source=keyframe_depth`` then refuses it)."""
-        return None
+        with, at the training resolution. Optional: an optimiser that keeps no depth leaves it
+        out, and the mapper refuses ``mapping.mesh_source=keyframe_depth`` for it at start."""
+        raise NotImplementedError(f"{type(self).__name__} keeps no keyframe depth")
 
     def state_dict(self) -> dict[str, np.ndarray]:
         """The field, the optimiser's moments and step counts, the keyframes and every random
